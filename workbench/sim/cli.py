@@ -1,0 +1,87 @@
+"""``uwb-sim``: run a scenario into an MCAP log and/or play it on pseudo-terminals.
+
+    uwb-sim scenario.toml --out session.mcap
+    uwb-sim scenario.toml --serve-pty [--speed 10] [--link-dir DIR]
+
+Thin: parse arguments, call the library, map known errors to ``error: ...``
+and a non-zero exit status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from workbench.errors import WorkbenchError
+from workbench.sim.scenario import load_scenario
+from workbench.sim.session import deliver_world, write_log
+from workbench.sim.world import simulate
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="uwb-sim", description="Simulate a DW1000 UWB session.")
+    p.add_argument("scenario", type=Path, help="scenario TOML file (docs/simulator.md)")
+    p.add_argument("--out", type=Path, help="write the session log (MCAP) here")
+    p.add_argument(
+        "--serve-pty",
+        action="store_true",
+        help="play every gateway's stream on its own pseudo-terminal in real time",
+    )
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="playback speed for --serve-pty (session seconds per second)",
+    )
+    p.add_argument("--link-dir", type=Path, help="directory for the per-gateway pty symlinks")
+    return p
+
+
+def _print_ports(urls: dict[str, str]) -> None:
+    for gateway, url in urls.items():
+        print(f"{gateway} {url}", flush=True)
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """Return the exit status after doing what the parsed arguments ask."""
+    if args.out is None and not args.serve_pty:
+        raise WorkbenchError("nothing to do: give --out FILE and/or --serve-pty")
+    if not args.speed > 0:
+        raise WorkbenchError(f"--speed {args.speed} must be > 0")
+    scenario = load_scenario(args.scenario)
+    world = simulate(scenario)
+    streams = deliver_world(world)
+    if args.out is not None:
+        s = write_log(args.out, world, streams)
+        print(
+            f"wrote {s.path}: {s.duration_s:g} s, {s.gateways} gateways, {s.lines} lines, "
+            f"{s.truth_rows} truth rows, {s.file_bytes} bytes"
+        )
+    if args.serve_pty:
+        from workbench.sim.pty import serve_pty  # only when asked: it owns terminals
+
+        report = serve_pty(streams, speed=args.speed, link_dir=args.link_dir, on_ready=_print_ports)
+        written = sum(g.bytes_written for g in report.gateways.values())
+        print(f"played {len(report.gateways)} gateways, {written} bytes in {report.wall_s:.1f} s")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``uwb-sim``; returns the process exit status."""
+    args = _parser().parse_args(argv)
+    try:
+        return run_cli(args)
+    except WorkbenchError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except OSError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
