@@ -1,0 +1,180 @@
+"""``uwb-record``: record serial gateways into an MCAP log, or recover a truncated one.
+
+    uwb-record --out session.mcap --port URL [--port URL ...] [--survey site.toml]
+               [--duration S] [--quiet] [--force]
+    uwb-record recover BROKEN.mcap FIXED.mcap
+
+Ctrl-C or SIGTERM ends a recording properly (exit 0). Errors are one line
+``error: ...`` on stderr and a non-zero exit status, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import signal
+import sys
+import threading
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from rich.console import Console
+from rich.live import Live
+
+from recorders.ports import parse_port_args
+from recorders.session import RecordConfig, RecordResult, Snapshot, record
+from recorders.status import RateMeter, live_table, summary_table
+from workbench.errors import WorkbenchError
+from workbench.logformat import recover
+from workbench.survey import load_survey
+
+
+class _ConsoleHandler(logging.Handler):
+    """Log records as ``warning: ...`` lines through a rich console (above a live table)."""
+
+    def __init__(self, console: Console) -> None:
+        super().__init__()
+        self.console = console
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.console.print(f"{record.levelname.lower()}: {record.getMessage()}",
+                           markup=False, highlight=False, soft_wrap=True)
+
+
+def _record_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="uwb-record",
+        description="Record UWB gateways (serial ports or pyserial URLs) into an MCAP log. "
+        "`uwb-record recover BROKEN.mcap FIXED.mcap` repairs a truncated log.",
+    )
+    p.add_argument("--out", required=True, type=Path, help="output .mcap file")
+    p.add_argument("--port", action="append", required=True, metavar="[LABEL=]URL",
+                   help="device path, rfc2217://host:port or socket://host:port; repeat per "
+                   "gateway; LABEL names the gateway (default: the device's basename)")
+    p.add_argument("--survey", type=Path, help="site survey TOML to store in the log")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--quiet", action="store_true",
+                   help="no live table, warnings or summary; only errors")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    return p
+
+
+def _recover_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="uwb-record recover",
+        description="Rewrite every complete message of a truncated log into a valid indexed one.",
+    )
+    p.add_argument("broken", type=Path)
+    p.add_argument("fixed", type=Path)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; return the exit status (0 ok, 1 error, 2 usage)."""
+    args = sys.argv[1:] if argv is None else argv
+    try:
+        if args[:1] == ["recover"]:
+            return _recover(_recover_parser().parse_args(args[1:]))
+        return _record(_record_parser().parse_args(args))
+    except WorkbenchError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+def _recover(ns: argparse.Namespace) -> int:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rep = recover(ns.broken, ns.fixed)
+    how = f"the source was cut ({rep.detail})" if rep.truncated else "the source was complete"
+    print(f"recovered {rep.messages} messages on {rep.channels} channels from {rep.src} "
+          f"into {rep.dst}; {how}")
+    return 0
+
+
+def _record(ns: argparse.Namespace) -> int:
+    if ns.duration is not None and not ns.duration > 0:
+        raise WorkbenchError(f"--duration {ns.duration} must be > 0")
+    cfg = RecordConfig(
+        out=ns.out,
+        ports=tuple(parse_port_args(ns.port)),
+        survey=load_survey(ns.survey) if ns.survey is not None else None,
+        duration_s=ns.duration,
+        overwrite=ns.force,
+    )
+    err_console = Console(stderr=True)
+    stop = threading.Event()
+    previous = _install_signals(stop)
+    try:
+        with _console_logging(err_console, ns.quiet):
+            if ns.quiet or not err_console.is_terminal:
+                result = record(cfg, stop=stop)
+            else:
+                result = _record_live(cfg, stop, err_console)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    if not ns.quiet:
+        _print_summary(result)
+    if result.error is not None:
+        print(f"error: {result.error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _print_summary(result: RecordResult) -> None:
+    """Print the summary table on stdout, as wide as it needs: it is never cut."""
+    table = summary_table(result)
+    need = Console(width=100_000).measure(table).maximum
+    out = Console(file=sys.stdout)
+    width = max(need, out.width) if out.is_terminal else need
+    Console(file=sys.stdout, width=width).print(table)
+
+
+def _record_live(cfg: RecordConfig, stop: threading.Event, console: Console) -> RecordResult:
+    meter = RateMeter()
+    with Live(console=console, refresh_per_second=4, transient=True) as live:
+
+        def show(snap: Snapshot) -> None:
+            live.update(live_table(snap, meter.update(snap)))
+
+        return record(cfg, stop=stop, on_tick=show)
+
+
+@contextlib.contextmanager
+def _console_logging(console: Console, quiet: bool) -> Iterator[None]:
+    """Show the packages' warnings as ``warning: ...`` lines while recording, then restore."""
+    handler = _ConsoleHandler(console)
+    handler.setLevel(logging.ERROR if quiet else logging.WARNING)
+    loggers = [logging.getLogger(name) for name in ("recorders", "workbench")]
+    saved = [(lg.level, lg.propagate) for lg in loggers]
+    for lg in loggers:
+        lg.addHandler(handler)
+        lg.setLevel(logging.WARNING)
+        lg.propagate = False
+    try:
+        yield
+    finally:
+        for lg, (level, propagate) in zip(loggers, saved, strict=True):
+            lg.removeHandler(handler)
+            lg.setLevel(level)
+            lg.propagate = propagate
+
+
+def _install_signals(stop: threading.Event) -> dict[int, Any]:
+    """Return the previous handlers after making SIGINT and SIGTERM end the session."""
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+if __name__ == "__main__":
+    sys.exit(main())
