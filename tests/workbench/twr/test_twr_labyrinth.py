@@ -1,0 +1,82 @@
+"""The Labyrinth TWR dataset (real radios): importer, and twr-ekf against its ground truth."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workbench.errors import ImportFormatError
+from workbench.importers.labyrinth import import_labyrinth, read_labyrinth
+from workbench.logformat import read_log
+from workbench.replay import estimates_frame
+from workbench.twr.calibrate_cli import calibrate, log_start_ns
+from workbench.twr.methods import run_twr, twr_methods
+
+DATA = Path(__file__).resolve().parents[4] / "shared" / "realdata" / "labyrinth-twr"
+pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="labyrinth-twr dataset not present")
+EKF = next(s for s in twr_methods() if s.name == "twr-ekf").params
+#: A wheeled robot at walking pace: less process noise than the drone default (0.5); the
+#: value was picked from a sweep (0.05 to 3) on this run (docs/twr.md says so).
+ROBOT = replace(EKF, accel_psd_m2_s3=0.1)
+
+
+@pytest.fixture(scope="module")
+def lab_log(tmp_path_factory: pytest.TempPathFactory):
+    path = tmp_path_factory.mktemp("lab") / "labyrinth.mcap"
+    import_labyrinth(DATA, path)
+    return read_log(path)
+
+
+def _rmse(log_, survey, params, t_from_s: float = 0.0) -> tuple[float, int]:
+    est = estimates_frame(run_twr(log_, params, survey), "twr-ekf", log_.truth)
+    ok = (est["status"] == "ok") & (est["t_ns"] > log_start_ns(log_) + t_from_s * 1e9)
+    return float(np.sqrt(np.mean(est.loc[ok, "err_m"] ** 2))), int(ok.sum())
+
+
+def test_import_reads_every_range_truth_row_and_anchor(lab_log) -> None:
+    assert len(lab_log.ranges) == 233 and len(lab_log.truth) == 233
+    assert lab_log.survey.anchors == ["A105", "A107", "A108", "A109"]
+    assert lab_log.survey.dimensions == 2
+    assert lab_log.survey.node("A108").position_m == (2.385, 2.36, 0.0)
+    assert (lab_log.ranges["var_m2"] == 0.01).all()
+    assert lab_log.ranges["t_ns"].iloc[0] == round(0.127943992614746 * 1e9)
+
+
+def test_twr_ekf_on_real_ranges_against_ground_truth(lab_log) -> None:
+    # Measured: 0.22 m RMSE uncalibrated. The ranges run long (mean +0.12 m against the
+    # ground truth, slopes 1.02-1.05): a calibration fitted on the first 15 s (uwb-calibrate
+    # --t-to-s 15) and replayed on the held-out last 15 s gives 0.134 m, within the issue's
+    # 0.15 m target. The bounds below are those figures plus 0.01 m.
+    raw, n = _rmse(lab_log, lab_log.survey, ROBOT)
+    assert n >= 225 and raw < 0.23
+    cal = calibrate(lab_log, lab_log.survey, t_to_s=15.0).survey
+    held_out, n_late = _rmse(lab_log, cal, ROBOT, t_from_s=15.0)
+    assert n_late >= 110 and held_out <= 0.145
+
+
+def test_windowed_least_squares_on_real_ranges(lab_log) -> None:
+    meas = next(s for s in twr_methods() if s.name == "twr-meas").params
+    # One range per epoch at 7.8 Hz over 4 anchors: a 0.6 s window holds all four.
+    est = estimates_frame(run_twr(lab_log, replace(meas, window_ms=600.0), lab_log.survey),
+                          "twr-meas", lab_log.truth)
+    ok = est["status"] == "ok"
+    assert ok.sum() >= 220 and np.sqrt(np.mean(est.loc[ok, "err_m"] ** 2)) < 0.23
+
+
+def test_importer_errors_name_the_file_and_line(tmp_path: Path) -> None:
+    with pytest.raises(ImportFormatError, match="does not exist"):
+        read_labyrinth(tmp_path)
+    (tmp_path / "Indoor_UWB_Input.txt").write_text(
+        "range2 0.1 2.0 0.01 0 0 105 0\nrange2 0.2 2.0 0.01 1 0 105 0\n")
+    (tmp_path / "Indoor_UWB_GT.txt").write_text("point2 0.1 1 1 0 0 0 0\n")
+    with pytest.raises(ImportFormatError, match=r"Indoor_UWB_Input.txt:2: anchor 105 moved"):
+        read_labyrinth(tmp_path)
+    (tmp_path / "Indoor_UWB_Input.txt").write_text("range2 0.1 two 0.01 0 0 105 0\n")
+    with pytest.raises(ImportFormatError, match=r":1: expected numbers"):
+        read_labyrinth(tmp_path)
+    (tmp_path / "Indoor_UWB_Input.txt").write_text("odom2diff 0.1 0 0 0 0.3 0 0 0 0 0\n")
+    with pytest.raises(ImportFormatError, match="no range2 lines"):
+        read_labyrinth(tmp_path)
