@@ -77,7 +77,8 @@ class LineFramer:
         if pieces and len(pieces[-1]) <= self._max_line:
             # The last '$' may start a fresh line still in flight: keep it pending.
             self._pending = pieces.pop()
-        else:
+        elif pieces:
+            # An over-long line was reported: drop the rest of it up to its LF.
             self._discarding = True
         return pieces
 
