@@ -1,0 +1,282 @@
+"""Kalman-filtered clocks: per anchor state [offset, skew] against the sync node's clock.
+
+State x = [offset_ticks, skew] with offset = anchor local time - sync-node time and
+skew = d(offset)/d(sync time) = m - 1. Between SYNCs i-1 and i (dt ticks of sync
+time) x' = F x with F = [[1, dt], [0, 1]] and process noise Q from the oscillators
+(:func:`workbench.clocks.base.process_noise_ticks`). A SYNC reception measures the
+offset, H = [1, 0], with variance R = sync_var_factor * sigma_ts^2.
+
+The filter steps through every SYNC of the table for every anchor at once (an anchor
+that missed a SYNC is only predicted; the model composes exactly, F(a) F(b) = F(a+b)
+and Q(a+b) = F(b) Q(a) F(b)^T + Q(b), so this equals predicting across the gap).
+``backend = "filterpy"`` runs the same filter with ``filterpy.kalman.KalmanFilter``,
+one anchor at a time; the vectorised one is the default because it is about 50x
+faster on logs with many SYNCs, and tests hold the two equal.
+
+Causal: a reception is mapped with the posterior of the last SYNC before it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from workbench.clocks.base import (
+    ClockEstimate,
+    ClockParams,
+    ClockStatus,
+    KfBackend,
+    SyncTable,
+    empty_estimate,
+    last_index_before,
+    offset_var_after_ticks2,
+    process_noise_ticks,
+    trace_frame,
+)
+from workbench.constants import TICK_S
+
+
+@dataclass(frozen=True, slots=True)
+class KfHistory:
+    """Filter states at every SYNC of the table, every anchor.
+
+    ``shift_ticks`` (K,): constant removed from each anchor's offsets (its first one), so
+    states stay small; ``x_prior``/``x_post`` (n, K, 2), ``p_prior``/``p_post`` (n, K, 2, 2);
+    ``innov_ticks``, ``innov_var_ticks2`` (n, K) NaN where no update; ``n_meas`` (n, K):
+    SYNCs received up to and including each row (0 = filter not started).
+    """
+
+    shift_ticks: np.ndarray
+    x_prior: np.ndarray
+    p_prior: np.ndarray
+    x_post: np.ndarray
+    p_post: np.ndarray
+    innov_ticks: np.ndarray
+    innov_var_ticks2: np.ndarray
+    n_meas: np.ndarray
+
+
+def centred_offsets(syncs: SyncTable) -> tuple[np.ndarray, np.ndarray]:
+    """Return (z (n, K), shift (K,)): offsets minus each anchor's first measured offset."""
+    z = syncs.offsets_ticks()
+    heard = ~np.isnan(z)
+    first = np.argmax(heard, axis=0)
+    shift = np.where(heard.any(axis=0), z[first, np.arange(z.shape[1])], 0.0)
+    return z - shift[None, :], shift
+
+
+def initial_covariance(params: ClockParams) -> np.ndarray:
+    """Return P0 (2, 2): one SYNC's offset variance, the crystal tolerance on the skew."""
+    return np.diag([params.sync_var_ticks2, (params.init_skew_sigma_ppm * 1e-6) ** 2])
+
+
+def run_filter(syncs: SyncTable, params: ClockParams) -> KfHistory:
+    """Return the Kalman filter's history over the SYNC table, with the configured backend."""
+    if params.backend is KfBackend.FILTERPY:
+        return _filter_filterpy(syncs, params)
+    return _filter_numpy(syncs, params)
+
+
+def _filter_numpy(syncs: SyncTable, params: ClockParams) -> KfHistory:
+    """Return the filter history, all anchors per SYNC step, the 2x2 algebra written out.
+
+    State (x0, x1) and covariance (p00, p01, p11) are (K,) arrays; the update is the
+    Joseph form (I - K H) P (I - K H)^T + K R K^T with H = [1, 0].
+    """
+    z, shift = centred_offsets(syncs)
+    n, k_count = z.shape
+    r_var = params.sync_var_ticks2
+    dts = np.diff(syncs.t_tx_ticks, prepend=syncs.t_tx_ticks[:1])
+    q = process_noise_ticks(dts, params)
+    p_init = initial_covariance(params)
+    names = ("x0", "x1", "p00", "p01", "p11")
+    prior = {name: np.empty((n, k_count)) for name in names}
+    post = {name: np.empty((n, k_count)) for name in names}
+    x0, x1 = np.zeros(k_count), np.zeros(k_count)
+    p00, p01, p11 = (
+        np.full(k_count, p_init[0, 0]),
+        np.zeros(k_count),
+        np.full(k_count, p_init[1, 1]),
+    )
+    started = np.zeros(k_count, dtype=bool)
+    innov, innov_var = np.full((n, k_count), np.nan), np.full((n, k_count), np.nan)
+    for i in range(n):
+        dt = dts[i]
+        x0 = x0 + dt * x1
+        p00, p01, p11 = (
+            p00 + 2.0 * dt * p01 + dt * dt * p11 + q[i, 0, 0],
+            p01 + dt * p11 + q[i, 0, 1],
+            p11 + q[i, 1, 1],
+        )
+        for name, v in zip(names, (x0, x1, p00, p01, p11)):
+            prior[name][i] = v
+        zi = z[i]
+        meas = ~np.isnan(zi)
+        upd = meas & started
+        y = np.where(upd, zi - x0, 0.0)
+        s = p00 + r_var
+        k0, k1 = np.where(upd, p00 / s, 0.0), np.where(upd, p01 / s, 0.0)
+        x0, x1 = x0 + k0 * y, x1 + k1 * y
+        a = 1.0 - k0
+        p00, p01, p11 = (
+            a * a * p00 + k0 * k0 * r_var,
+            a * (p01 - k1 * p00) + k0 * k1 * r_var,
+            p11 - 2.0 * k1 * p01 + k1 * k1 * (p00 + r_var),
+        )
+        innov[i] = np.where(upd, y, np.nan)
+        innov_var[i] = np.where(upd, s, np.nan)
+        new = meas & ~started
+        if new.any():
+            x0, x1 = np.where(new, zi, x0), np.where(new, 0.0, x1)
+            p00 = np.where(new, p_init[0, 0], p00)
+            p01 = np.where(new, 0.0, p01)
+            p11 = np.where(new, p_init[1, 1], p11)
+            started |= new
+        for name, v in zip(names, (x0, x1, p00, p01, p11)):
+            post[name][i] = v
+    n_meas = np.cumsum(~np.isnan(z), axis=0)
+    return KfHistory(
+        shift, _state(prior), _cov(prior), _state(post), _cov(post), innov, innov_var, n_meas
+    )
+
+
+def _state(h: dict[str, np.ndarray]) -> np.ndarray:
+    """Return (n, K, 2) states from the component histories."""
+    return np.stack([h["x0"], h["x1"]], axis=-1)
+
+
+def _cov(h: dict[str, np.ndarray]) -> np.ndarray:
+    """Return (n, K, 2, 2) symmetric covariances from the component histories."""
+    row0 = np.stack([h["p00"], h["p01"]], axis=-1)
+    row1 = np.stack([h["p01"], h["p11"]], axis=-1)
+    return np.stack([row0, row1], axis=-2)
+
+
+def _filter_filterpy(syncs: SyncTable, params: ClockParams) -> KfHistory:
+    """Return the filter history computed with filterpy's KalmanFilter, one anchor at a time."""
+    from filterpy.kalman import KalmanFilter
+
+    z, shift = centred_offsets(syncs)
+    n, k_count = z.shape
+    xa, xb = np.full((n, k_count, 2), np.nan), np.full((n, k_count, 2), np.nan)
+    pa = np.tile(np.eye(2), (n, k_count, 1, 1))
+    pb = pa.copy()
+    innov, innov_var = np.full((n, k_count), np.nan), np.full((n, k_count), np.nan)
+    dts = np.diff(syncs.t_tx_ticks, prepend=syncs.t_tx_ticks[:1])
+    qs = process_noise_ticks(dts, params)
+    for k in range(k_count):
+        heard = np.flatnonzero(~np.isnan(z[:, k]))
+        if not len(heard):
+            continue
+        kf = KalmanFilter(dim_x=2, dim_z=1)
+        kf.H = np.array([[1.0, 0.0]])
+        kf.R = np.array([[params.sync_var_ticks2]])
+        kf.x = np.array([[z[heard[0], k]], [0.0]])
+        kf.P = initial_covariance(params)
+        for i in range(heard[0], n):
+            if i > heard[0]:
+                kf.predict(F=np.array([[1.0, dts[i]], [0.0, 1.0]]), Q=qs[i])
+            xa[i, k], pa[i, k] = kf.x[:, 0], kf.P
+            if i > heard[0] and not np.isnan(z[i, k]):
+                kf.update(np.array([[z[i, k]]]))
+                innov[i, k], innov_var[i, k] = kf.y[0, 0], kf.S[0, 0]
+            xb[i, k], pb[i, k] = kf.x[:, 0], kf.P
+    n_meas = np.cumsum(~np.isnan(z), axis=0)
+    return KfHistory(shift, xa, pa, xb, pb, innov, innov_var, n_meas)
+
+
+def local_times_ticks(syncs: SyncTable, hist_x: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """Return (n, K): each anchor's local time of each SYNC according to states ``hist_x``."""
+    arrival = syncs.t_tx_ticks[:, None] + syncs.zeta_ticks[None, :]
+    return arrival + shift[None, :] + hist_x[:, :, 0]
+
+
+def map_from_states(
+    syncs: SyncTable,
+    x: np.ndarray,
+    p: np.ndarray,
+    local: np.ndarray,
+    j: np.ndarray,
+    k: int,
+    q: np.ndarray,
+    params: ClockParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (t_sync, var) of queries ``q`` of anchor ``k`` extrapolated from SYNC rows ``j``.
+
+    tau = arrival_j + (q - local_j) / (1 + skew_j); the variance is the offset variance
+    propagated over tau - arrival_j.
+    """
+    arrival = syncs.t_tx_ticks[j] + syncs.zeta_ticks[k]
+    since = (q - local[j, k]) / (1.0 + x[j, k, 1])
+    var = offset_var_after_ticks2(p[j, k], since, params)
+    return arrival + since, var
+
+
+def last_started_before(local_k: np.ndarray, n_meas_k: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Return, per query, the last started SYNC row whose local time precedes it (-1: none)."""
+    started = np.flatnonzero(n_meas_k > 0)
+    if not len(started):
+        return np.full(len(q), -1)
+    pos = last_index_before(local_k[started], q)
+    return np.where(pos >= 0, started[np.maximum(pos, 0)], -1)
+
+
+def classify(n_meas_j: np.ndarray, since_ticks: np.ndarray, params: ClockParams) -> np.ndarray:
+    """Return ClockStatus codes for queries with ``n_meas_j`` SYNCs received before them."""
+    status = np.full(len(n_meas_j), ClockStatus.OK, dtype=np.int8)
+    status[n_meas_j < params.min_syncs] = ClockStatus.NOT_READY
+    stale = since_ticks > params.max_extrapolation_s / TICK_S
+    status[(status == ClockStatus.OK) & stale] = ClockStatus.STALE
+    return status
+
+
+def causal_map(
+    syncs: SyncTable,
+    x: np.ndarray,
+    p: np.ndarray,
+    n_meas: np.ndarray,
+    shift: np.ndarray,
+    query_ticks: np.ndarray,
+    params: ClockParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (t_sync, var, status) (n, K): each query mapped from the SYNC state before it."""
+    local = local_times_ticks(syncs, x, shift)
+    t_out, v_out, s_out = empty_estimate(query_ticks.shape)
+    for k in range(syncs.n_anchors):
+        rows = np.flatnonzero(~np.isnan(query_ticks[:, k]))
+        if not len(rows):
+            continue
+        q = query_ticks[rows, k]
+        j = last_started_before(local[:, k], n_meas[:, k], q)
+        jj = np.maximum(j, 0)
+        t_sync, var = map_from_states(syncs, x, p, local, jj, k, q, params)
+        since = t_sync - (syncs.t_tx_ticks[jj] + syncs.zeta_ticks[k])
+        status = classify(np.where(j >= 0, n_meas[jj, k], 0), since, params)
+        ok = status == ClockStatus.OK
+        t_out[rows[ok], k], v_out[rows[ok], k] = t_sync[ok], var[ok]
+        s_out[rows, k] = status
+    return t_out, v_out, s_out
+
+
+def kalman(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> ClockEstimate:
+    """Return the receptions ``query_ticks`` (n, K) mapped with the causal Kalman clock."""
+    hist = run_filter(syncs, params)
+    t, v, s = causal_map(
+        syncs, hist.x_post, hist.p_post, hist.n_meas, hist.shift_ticks, query_ticks, params
+    )
+    return ClockEstimate(t, v, s, kf_trace(syncs, hist, hist.x_post, hist.p_post))
+
+
+def kf_trace(syncs: SyncTable, hist: KfHistory, x: np.ndarray, p: np.ndarray) -> pd.DataFrame:
+    """Return the clock trace of states ``x``, ``p`` (filtered or smoothed) and the innovations."""
+    z, _ = centred_offsets(syncs)
+    return trace_frame(
+        syncs,
+        skew=x[:, :, 1],
+        resid_ticks=z - x[:, :, 0],
+        innov_ticks=hist.innov_ticks,
+        sigma_offset_ticks=np.sqrt(np.maximum(p[:, :, 0, 0], 0.0)),
+        sigma_skew=np.sqrt(np.maximum(p[:, :, 1, 1], 0.0)),
+    )

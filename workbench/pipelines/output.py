@@ -1,0 +1,126 @@
+"""What every pipeline returns: fixes in columns, plus the details behind them."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from workbench.solvers import FixBatch
+
+
+@dataclass(frozen=True)
+class PipelineOutput:
+    """Fixes of a method over a log, one row each, time-ordered.
+
+    t_ns (n,) host time of the fix's first report (or newest sample); tag (n,) str;
+    seq (n,) RANGE seq (-1 for measurement-layer fixes); fixes: the solver's FixBatch, its
+    status "ok" or why the frame was rejected; n_anchors (n,); measurements: one row per
+    fix per anchor pair (columns fix, anchor_a, anchor_b, ddiff_m, sigma_m, gated,
+    residual_m); clock_traces: one row per anchor per SYNC (empty without clocks);
+    counts: event and rejection counts; timings_s: seconds per stage.
+    """
+
+    dims: int
+    t_ns: np.ndarray
+    tag: np.ndarray
+    seq: np.ndarray
+    fixes: FixBatch
+    n_anchors: np.ndarray
+    measurements: pd.DataFrame
+    clock_traces: pd.DataFrame
+    counts: dict[str, int]
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+class StageTimer:
+    """Collects wall-clock seconds per named stage."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        """Time the ``with`` block as stage ``name`` (accumulating)."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
+
+
+def measurement_frame(
+    names: tuple[str, ...],
+    pair_a: np.ndarray,
+    pair_b: np.ndarray,
+    ddiff_m: np.ndarray,
+    sigma_m: np.ndarray,
+    gated: np.ndarray,
+    residual_m: np.ndarray,
+) -> pd.DataFrame:
+    """Return one row per (fix, pair) of the padded (n, P) arrays, padding dropped.
+
+    ``names`` (K,) the anchor of each index used in pair_a / pair_b (may repeat: clock
+    columns of one anchor).
+    """
+    fix, col = np.nonzero(pair_a >= 0)
+    unique = pd.Index(list(dict.fromkeys(names)))
+    lut = unique.get_indexer(pd.Index(list(names))).astype(np.int64)
+    return pd.DataFrame(
+        {
+            "fix": fix.astype(np.int64),
+            "anchor_a": pd.Categorical.from_codes(lut[pair_a[fix, col]], categories=unique),
+            "anchor_b": pd.Categorical.from_codes(lut[pair_b[fix, col]], categories=unique),
+            "ddiff_m": ddiff_m[fix, col],
+            "sigma_m": sigma_m[fix, col],
+            "gated": gated[fix, col],
+            "residual_m": residual_m[fix, col],
+        }
+    )
+
+
+_FIX_FIELDS = ("xyz_m", "cov_m2", "residual_rms_m", "n_meas", "status")
+
+
+def concat_fixes(parts: list[FixBatch]) -> FixBatch:
+    """Return the FixBatch of consecutive row chunks (an empty batch for none)."""
+    if not parts:
+        return FixBatch(
+            np.empty((0, 3)),
+            np.empty((0, 3, 3)),
+            np.empty(0),
+            np.empty(0, dtype=np.int64),
+            np.empty(0, dtype="<U20"),
+        )
+    return FixBatch(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIX_FIELDS))
+
+
+def concat_outputs(outs: list[PipelineOutput], dims: int) -> PipelineOutput:
+    """Return the outputs of consecutive pieces of a log as one (``fix`` renumbered)."""
+    if len(outs) == 1:
+        return outs[0]
+    offsets = np.cumsum([0] + [len(o.t_ns) for o in outs[:-1]])
+    meas = pd.concat(
+        [o.measurements.assign(fix=o.measurements["fix"] + off) for o, off in zip(outs, offsets)],
+        ignore_index=True,
+    )
+    fixes = concat_fixes([o.fixes for o in outs])
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(o, name) for o in outs])
+
+    return PipelineOutput(
+        dims,
+        cat("t_ns"),
+        cat("tag"),
+        cat("seq"),
+        fixes,
+        cat("n_anchors"),
+        meas,
+        pd.concat([o.clock_traces for o in outs], ignore_index=True),
+        {},
+    )

@@ -1,0 +1,169 @@
+"""The method registry: a method is a named choice per layer plus its default parameters."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import pandas as pd
+
+from workbench.clocks import ClockModel
+from workbench.errors import MethodError
+from workbench.pipelines.config import (
+    GateParams,
+    LossKind,
+    MethodConfig,
+    SolverKind,
+    SolverParams,
+    apply_overrides,
+    read_variant,
+)
+from workbench.pipelines.output import PipelineOutput
+from workbench.pipelines.solve import Progress
+from workbench.pipelines.tdoa_meas import run_measurements
+from workbench.pipelines.tdoa_raw import run_radio
+from workbench.survey import Survey
+
+
+class Layer(enum.StrEnum):
+    """Where a method enters the data: raw radio events, or TDoA differences."""
+
+    RADIO = "radio"
+    TDOA = "tdoa"
+
+
+@dataclass(frozen=True)
+class Method:
+    """A registered method: name, one line on what it is, its entry layer and defaults."""
+
+    name: str
+    summary: str
+    layer: Layer
+    config: MethodConfig
+
+
+class LogTables(Protocol):
+    """The tables a method reads (workbench.logformat.Log satisfies this)."""
+
+    @property
+    def rx(self) -> pd.DataFrame: ...
+
+    @property
+    def tx(self) -> pd.DataFrame: ...
+
+    @property
+    def tdoa(self) -> pd.DataFrame: ...
+
+
+def _radio(name: str, summary: str, clock: ClockModel, solver: SolverKind) -> Method:
+    config = MethodConfig(clock_model=clock, solver=SolverParams(kind=solver))
+    return Method(name, summary, Layer.RADIO, config)
+
+
+_MEAS_DEFAULTS = MethodConfig(
+    solver=SolverParams(kind=SolverKind.TRF, loss=LossKind.SOFT_L1, f_scale_m=0.3),
+    gating=GateParams(physical=True, residual_sigma=4.0),
+)
+
+#: Every method, by name.
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        _radio(
+            "tdoa",
+            "two-SYNC skew + TRF least squares: the paper's 'no filter'",
+            ClockModel.TWO_SYNC,
+            SolverKind.TRF,
+        ),
+        _radio(
+            "tdoa-kf",
+            "Kalman clock [offset, skew] + TRF least squares: the paper's 'with filter'",
+            ClockModel.KF,
+            SolverKind.TRF,
+        ),
+        _radio(
+            "tdoa-kf-gn",
+            "Kalman clock + batched Gauss-Newton (same fixes as tdoa-kf, fast)",
+            ClockModel.KF,
+            SolverKind.GN,
+        ),
+        _radio(
+            "tdoa-rts",
+            "RTS-smoothed clock (SYNCs on both sides, offline) + TRF least squares",
+            ClockModel.RTS,
+            SolverKind.TRF,
+        ),
+        _radio(
+            "tdoa-lps",
+            "Bitcraze LPS clock-ratio estimator + TRF least squares (peer baseline)",
+            ClockModel.LPS,
+            SolverKind.TRF,
+        ),
+        _radio("tdoa-chan", "Kalman clock + Chan & Ho closed form", ClockModel.KF, SolverKind.CHAN),
+        Method(
+            "tdoa-meas",
+            "logged TDoA differences: windowed pairs per tag, soft-L1 TRF, gated",
+            Layer.TDOA,
+            _MEAS_DEFAULTS,
+        ),
+    )
+}
+
+
+def get_method(name: str) -> Method:
+    """Return the method ``name``; raises MethodError listing the known ones."""
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise MethodError(f"unknown method {name!r}; methods: {', '.join(METHODS)}") from None
+
+
+def configure(method: Method, variant: str | Path | dict[str, Any] | None = None) -> MethodConfig:
+    """Return the method's config with a variant (TOML path or table) applied."""
+    if variant is None:
+        return method.config
+    raw, source = (
+        (variant, "<variant>")
+        if isinstance(variant, dict)
+        else (read_variant(variant), str(variant))
+    )
+    named = raw.get("method")
+    if named is not None and named != method.name:
+        raise MethodError(f"{source}: method = {named!r} but it is applied to {method.name!r}")
+    return apply_overrides(method.config, raw, source)
+
+
+def method_label(method: Method, config: MethodConfig) -> str:
+    """Return the estimates' method column: the name, plus ``:variant`` for a named variant."""
+    return f"{method.name}:{config.variant}" if config.variant else method.name
+
+
+def run_method(
+    log: LogTables,
+    method: Method,
+    config: MethodConfig,
+    survey: Survey,
+    tag: str | None = None,
+    progress: Progress | None = None,
+) -> PipelineOutput:
+    """Return the fixes of ``method`` with ``config`` over the log's tables."""
+    try:
+        if method.layer is Layer.TDOA:
+            return run_measurements(log.tdoa, survey, config, tag, progress)
+        return run_radio(log.rx, log.tx, survey, config, tag, progress, getattr(log, "boot", None))
+    except MethodError as err:
+        raise MethodError(f"{method.name}: {err}") from err
+
+
+__all__ = [
+    "METHODS",
+    "Layer",
+    "LogTables",
+    "Method",
+    "configure",
+    "get_method",
+    "method_label",
+    "run_method",
+]

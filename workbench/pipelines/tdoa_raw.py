@@ -1,0 +1,207 @@
+"""Forward-TDoA pipeline over radio events: epochs -> clock model -> TDoA pairs -> solver."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pandas as pd
+
+from workbench.clocks import ClockEstimate, ClockStatus, estimate_clocks
+from workbench.constants import TICK_M
+from workbench.pipelines.config import MethodConfig, PairMode, SolverKind
+from workbench.pipelines.epochs import Epochs, assemble_epochs
+from workbench.pipelines.measurements import (
+    TdoaBatch,
+    anchor_variances_m2,
+    build_tdoa,
+    distinct_anchors,
+)
+from workbench.pipelines.output import (
+    PipelineOutput,
+    StageTimer,
+    concat_outputs,
+    measurement_frame,
+)
+from workbench.pipelines.solve import Progress, predicted_ddiff_m, solve_fixes
+from workbench.solvers import FixBatch
+from workbench.solvers.fixes import STATUS_DTYPE, FixStatus
+from workbench.survey import Survey
+
+log = logging.getLogger(__name__)
+
+
+def frame_status(est: ClockEstimate, batch: TdoaBatch, dims: int) -> np.ndarray:
+    """Return (n,) the reason a frame cannot be solved ("" when it can).
+
+    A frame needs dims + 1 anchors with a mapped time. Otherwise the reason is the most
+    common clock status among the anchors that heard it but were not mapped, else
+    ``too_few_anchors``; a frame the physical gate left short is ``physical_gate``.
+    """
+    status = np.full(len(batch.pair_a), "", dtype=object)
+    short = batch.n_anchors < dims + 1
+    reasons = (ClockStatus.NOT_READY, ClockStatus.STALE, ClockStatus.UNRELIABLE)
+    counts = np.stack([(est.status == r).sum(axis=1) for r in reasons], axis=1)
+    labels = np.array([r.label for r in reasons], dtype=object)[np.argmax(counts, axis=1)]
+    status[short] = np.where(counts.max(axis=1) > 0, labels, "too_few_anchors")[short]
+    gated_short = ~short & (batch.used.sum(axis=1) < dims) & batch.gated.any(axis=1)
+    status[gated_short] = FixStatus.PHYSICAL_GATE.value
+    return status
+
+
+def _toa(est: ClockEstimate, batch: TdoaBatch) -> np.ndarray:
+    """Return (n, K) arrival times x c, metres from each frame's earliest, without gated anchors."""
+    t = est.t_sync_ticks.copy()
+    rows, cols = np.nonzero(batch.gated)
+    t[rows, batch.pair_b[rows, cols]] = np.nan
+    with np.errstate(all="ignore"):
+        first = np.nanmin(np.where(np.isfinite(t), t, np.inf), axis=1)
+    return (t - np.where(np.isfinite(first), first, 0.0)[:, None]) * TICK_M
+
+
+def _n_anchors_used(
+    fixes: FixBatch,
+    batch: TdoaBatch,
+    rows: np.ndarray,
+    pairs: PairMode,
+    kind: SolverKind,
+    k_count: int,
+) -> np.ndarray:
+    """Return (len(rows),) anchors behind each solution: measurements + 1 with a reference, else
+    the distinct anchors of the pairs of frames ``rows``."""
+    if pairs is PairMode.REFERENCE or kind is SolverKind.CHAN:
+        return np.where(fixes.n_meas > 0, fixes.n_meas + 1, 0)
+    sub = batch.rows(rows)
+    return distinct_anchors(sub.pair_a, sub.pair_b, sub.used, k_count)
+
+
+def _solve(
+    epochs: Epochs,
+    est: ClockEstimate,
+    batch: TdoaBatch,
+    config: MethodConfig,
+    bounds: tuple[np.ndarray, np.ndarray] | None,
+    progress: Progress | None,
+) -> tuple[FixBatch, np.ndarray]:
+    """Return (fixes, n_anchors) for every frame, solving only the solvable ones."""
+    n = len(batch.pair_a)
+    pre = frame_status(est, batch, epochs.dims)
+    todo = np.flatnonzero(pre == "")
+    toa = _toa(est, batch)
+    sigma = np.sqrt(anchor_variances_m2(est.var_ticks2, config.clock.rx_var_ticks2, True))
+    solved = solve_fixes(
+        epochs.anchors_m,
+        epochs.dims,
+        batch,
+        toa,
+        sigma,
+        config.solver,
+        config.gating,
+        bounds,
+        progress,
+        rows=todo,
+    )
+    xyz, cov = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
+    rms, n_meas = np.full(n, np.nan), np.zeros(n, dtype=np.int64)
+    status = pre.astype(STATUS_DTYPE)
+    xyz[todo], cov[todo], rms[todo], n_meas[todo] = (
+        solved.xyz_m,
+        solved.cov_m2,
+        solved.residual_rms_m,
+        solved.n_meas,
+    )
+    status[todo] = solved.status
+    n_anchors = np.zeros(n, dtype=np.int64)
+    n_anchors[todo] = _n_anchors_used(
+        solved,
+        batch,
+        todo,
+        config.measurements.pairs,
+        config.solver.kind,
+        len(epochs.column_anchor),
+    )
+    return FixBatch(xyz, cov, rms, n_meas, status), n_anchors
+
+
+def _run_epochs(
+    epochs: Epochs,
+    survey: Survey,
+    config: MethodConfig,
+    timer: StageTimer,
+    progress: Progress | None,
+) -> PipelineOutput:
+    """Return the fixes of the frames of one sync-node time base."""
+    with timer.stage("clock"):
+        est = estimate_clocks(
+            config.clock_model, epochs.syncs, epochs.frames.rx_ticks, config.clock
+        )
+    with timer.stage("measurements"):
+        margin = config.gating.physical_margin_m if config.gating.physical else None
+        batch = build_tdoa(
+            est.t_sync_ticks,
+            est.var_ticks2,
+            epochs.frames.rxp_dbm,
+            epochs.anchors_m,
+            epochs.dims,
+            config.measurements,
+            config.clock.rx_var_ticks2,
+            margin,
+        )
+    margin_m = config.solver.bounds_margin_m
+    bounds = survey.bounds_m(margin_m) if margin_m >= 0 else None
+    with timer.stage("solve"):
+        fixes, n_anchors = _solve(epochs, est, batch, config, bounds, progress)
+    with timer.stage("details"):
+        resid = batch.measured_m - predicted_ddiff_m(
+            epochs.anchors_m, epochs.dims, fixes.xyz_m, batch.pair_a, batch.pair_b
+        )
+        details = measurement_frame(
+            epochs.syncs.anchors,
+            batch.pair_a,
+            batch.pair_b,
+            batch.measured_m,
+            batch.sigma_m,
+            batch.gated,
+            resid,
+        )
+    f = epochs.frames
+    counts = {"measurements_gated_physical": int(batch.gated.sum())}
+    return PipelineOutput(
+        epochs.dims, f.t_ns, f.tag, f.seq, fixes, n_anchors, details, est.trace, counts
+    )
+
+
+def run_radio(
+    rx: pd.DataFrame,
+    tx: pd.DataFrame,
+    survey: Survey,
+    config: MethodConfig,
+    tag: str | None = None,
+    progress: Progress | None = None,
+    boot: pd.DataFrame | None = None,
+) -> PipelineOutput:
+    """Return the fixes of every RANGE frame of the RX/TX tables with the configured stages.
+
+    ``boot`` (the log's BOOT lines, optional) marks counter restarts exactly.
+    """
+    timer = StageTimer()
+    with timer.stage("epochs"):
+        parts, counts = assemble_epochs(
+            rx, tx, survey, config.epochs, tag, boot, config.gating.nlos_gap_db
+        )
+    outs = [_run_epochs(ep, survey, config, timer, progress) for ep in parts]
+    out = concat_outputs(outs, survey.dimensions)
+    counts.update({k: sum(o.counts.get(k, 0) for o in outs) for k in outs[0].counts})
+    log.debug("stage seconds: %s", timer.seconds)
+    return PipelineOutput(
+        out.dims,
+        out.t_ns,
+        out.tag,
+        out.seq,
+        out.fixes,
+        out.n_anchors,
+        out.measurements,
+        out.clock_traces,
+        counts,
+        timer.seconds,
+    )
