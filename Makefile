@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    := out
 
-.PHONY: demo test venv samples bench clean
+.PHONY: demo test venv samples bench screenshot clean
 
 venv: $(STAMP)
 
@@ -18,9 +18,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	@touch $(STAMP)
 
+DEMO_LOG := data_samples/drone-flight.mcap
+
 demo: $(STAMP)
 	@mkdir -p $(OUT)
-	$(BIN)/python -m workbench.demo --out $(OUT)
+	$(BIN)/uwb-replay $(DEMO_LOG) --method tdoa-kf \
+		--estimates $(OUT)/drone-flight.tdoa-kf.parquet --rrd $(OUT)/drone-flight.tdoa-kf.rrd
+	@echo
+	@echo "Output is in $(OUT)/: the fixes table drone-flight.tdoa-kf.parquet and the Rerun recording"
+	@echo "drone-flight.tdoa-kf.rrd. Open the recording with:  $(BIN)/rerun $(OUT)/drone-flight.tdoa-kf.rrd"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
@@ -31,6 +37,16 @@ samples: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_codec.py
 	$(BIN)/python benchmarks/bench_log.py
+	$(BIN)/python benchmarks/bench_sim.py
+	$(BIN)/python benchmarks/bench_solvers.py
+	$(BIN)/python benchmarks/bench_replay.py
+	$(BIN)/python benchmarks/bench_rerun.py
+	$(BIN)/python benchmarks/bench_twr.py
+	$(BIN)/python benchmarks/bench_record.py
+
+# Headless screenshot of the demo recording for the README (installs Mesa's software Vulkan driver).
+screenshot: demo
+	bash tools/screenshot.sh $(OUT)/drone-flight.tdoa-kf.rrd docs/demo.png
 
 clean:
 	rm -rf $(VENV) $(OUT)

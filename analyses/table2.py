@@ -53,7 +53,7 @@ PAPER = {
     ("With filter", 500): (65.0, 30.0),
 }
 #: The paper's row each method reproduces.
-PAPER_ROW = {"tdoa": "No filter", "tdoa-kf": "With filter", "tdoa-kf-gn": "With filter"}
+PAPER_ROW = {"tdoa": "No filter", "tdoa-kf": "With filter", "tdoa-kf-trf": "With filter"}
 DEFAULT_METHODS = ("tdoa", "tdoa-kf", "tdoa-lps", "tdoa-chan", "tdoa-rts")
 
 

@@ -5,7 +5,7 @@ seconds of each stage, the solve stage's microseconds per fix with the batched
 Gauss-Newton solver next to scipy TRF's (tdoa-kf, on the first frames), the peak resident
 memory of the replay process, and a profile of where the replay's time goes.
 
-    python benchmarks/bench_replay.py [--log LOG.mcap] [--method tdoa-kf-gn] [--keep OUT.mcap]
+    python benchmarks/bench_replay.py [--log LOG.mcap] [--method tdoa-kf] [--keep OUT.mcap]
 
 Without --log the log is simulated first (the scenario of bench_sim.py), in a
 separate process so that its memory does not count.
@@ -78,7 +78,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--log", type=Path, help="replay this log instead of simulating one")
     ap.add_argument("--keep", type=Path, help="write the simulated log here (and keep it)")
-    ap.add_argument("--method", default="tdoa-kf-gn")
+    ap.add_argument("--method", default="tdoa-kf")
     ap.add_argument("--duration", type=float, default=600.0)
     ap.add_argument("--anchors", type=int, default=8)
     ap.add_argument("--tags", type=int, default=10)

@@ -27,7 +27,7 @@ from __future__ import annotations
 import enum
 from collections import deque
 from dataclasses import dataclass, field, replace
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -121,6 +121,8 @@ class Batch:
     events: Mapping[Kind, Columns]
     rejects: tuple[Rejected, ...] = ()
     duplicates: int = 0
+    #: Host time of each reject (the chunk that completed it); None: all at ``t_ns``.
+    reject_t_ns: np.ndarray | None = None
 
     @property
     def n_events(self) -> int:
@@ -217,6 +219,28 @@ class GatewayIngest:
         self._bump(bytes=len(data))
         return self._ingest(t_ns, self._framer.feed(data))
 
+    def feed_many(self, chunks: Sequence[tuple[int, bytes]]) -> Batch:
+        """Return what ``chunks`` (host t_ns, data) complete, parsed in one columnar pass.
+
+        Equal to feeding the chunks one by one, except that it is one batch: each line
+        keeps the host time of the chunk that completed it. Parsing many reads at once
+        is what lets the bulk parser pay off on the few lines a serial read returns.
+        """
+        if not chunks:
+            return Batch(self.gateway, 0, {})
+        pieces: list[bytes] = []
+        times: list[int] = []
+        n_bytes = 0
+        for t_ns, data in chunks:
+            n_bytes += len(data)
+            got = self._framer.feed(data)
+            pieces.extend(got)
+            times.extend([t_ns] * len(got))
+        self._bump(bytes=n_bytes)
+        if not pieces:
+            return Batch(self.gateway, chunks[0][0], {})
+        return self._ingest(np.array(times, dtype=np.int64), pieces)
+
     def disconnected(self, t_ns: int) -> Batch:
         """Return what the pending half line yields; marks the gateway disconnected."""
         batch = self._ingest(t_ns, self._framer.flush())
@@ -235,9 +259,10 @@ class GatewayIngest:
         s = self._stats
         self._stats = replace(s, **{k: getattr(s, k) + v for k, v in delta.items()})
 
-    def _ingest(self, t_ns: int, pieces: list[bytes]) -> Batch:
+    def _ingest(self, t_ns: int | np.ndarray, pieces: list[bytes]) -> Batch:
+        """Return the batch of ``pieces`` received at ``t_ns`` (one time, or one per piece)."""
         if not pieces:
-            return Batch(self.gateway, t_ns, {})
+            return Batch(self.gateway, int(np.min(t_ns)), {})
         parsed = parse_pieces(pieces)
         counts = _SeqCounts()
         keep = self._track(parsed, pieces, counts)
@@ -250,11 +275,16 @@ class GatewayIngest:
             lines_ok=n_ok, duplicates=counts.duplicates, lseq_gaps=counts.gaps,
             lines_lost=counts.lost, reboots=counts.reboots, **rejects,
         )
+        per_piece = isinstance(t_ns, np.ndarray)
         if n_ok:
-            self._stats = replace(self._stats, last_line_t_ns=t_ns)
-        return Batch(self.gateway, t_ns, events, parsed.rejects, counts.duplicates)
+            last = int(t_ns[np.flatnonzero(keep)[-1]]) if per_piece else t_ns
+            self._stats = replace(self._stats, last_line_t_ns=last)
+        first = int(t_ns[0]) if per_piece else t_ns
+        reject_t = t_ns[parsed.reject_index] if per_piece else None
+        return Batch(self.gateway, first, events, parsed.rejects, counts.duplicates, reject_t)
 
-    def _select(self, t_ns: int, parsed: Parsed, keep: np.ndarray) -> dict[Kind, Columns]:
+    def _select(self, t_ns: int | np.ndarray, parsed: Parsed, keep: np.ndarray
+                ) -> dict[Kind, Columns]:
         """Return the kept rows of each kind, with t_ns and gateway columns in front."""
         out: dict[Kind, Columns] = {}
         for kind in EVENT_COLUMNS:
@@ -263,8 +293,10 @@ class GatewayIngest:
             n = int(mask.sum())
             if n == 0:
                 continue
+            rows = table["index"] if n == len(mask) else table["index"][mask]
             sel: Columns = {
-                "t_ns": np.full(n, t_ns, dtype=np.int64),
+                "t_ns": t_ns[rows] if isinstance(t_ns, np.ndarray)
+                else np.full(n, t_ns, dtype=np.int64),
                 "gateway": np.full(n, self.gateway, dtype=object),
             }
             all_kept = n == len(mask)

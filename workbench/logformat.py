@@ -43,6 +43,10 @@ RAW_TOPIC_PREFIX = "raw/"
 LINK_TOPIC = "link"
 SURVEY_ATTACHMENT = "survey.toml"
 SCENARIO_ATTACHMENT = "scenario.toml"
+#: A gateway's raw chunks are parsed together once this many bytes or this much host time
+#: has accumulated (and at every status, flush and close, i.e. at least once a second).
+PARSE_BYTES = 256 * 1024
+PARSE_WINDOW_NS = 500_000_000
 _MAGIC = b"\x89MCAP0\r\n"
 _S, _I, _F, _B, _Y = (ColumnType.STR, ColumnType.INT, ColumnType.FLOAT, ColumnType.BOOL,
                       ColumnType.BYTES)
@@ -191,6 +195,9 @@ class LogWriter:
         self._next_status_ns: int | None = None
         self._last_t_ns: int | None = None
         self._ingests: dict[str, GatewayIngest] = {}
+        #: Raw chunks written but not parsed yet, per gateway (see write_raw).
+        self._unparsed: dict[str, list[tuple[int, bytes]]] = {}
+        self._unparsed_bytes: dict[str, int] = {}
         self._raw_channel: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         try:
@@ -249,19 +256,43 @@ class LogWriter:
         self._ingests[gateway] = GatewayIngest(gateway, port)
 
     def write_raw(self, gateway: str, t_ns: int, data: bytes) -> Batch:
-        """Return the ingested batch after writing ``data`` (received at ``t_ns``) losslessly."""
+        """Return what was parsed now, after writing ``data`` (received at ``t_ns``) losslessly.
+
+        The raw chunk is written at once. Parsing it into the typed tables is deferred
+        until the gateway has ``PARSE_BYTES`` unparsed or ``PARSE_WINDOW_NS`` of host time
+        has passed (and at every flush, status, disconnect and close), so that the
+        columnar parser sees many serial reads at once; each line keeps its chunk's time.
+        """
         ingest = self._ingest_of(gateway)
         with self._guard():
             self._add(self._raw_channel[gateway], t_ns, t_ns, bytes(data),
                       sequence=ingest.stats.reconnects + 1)
+        queue = self._unparsed.setdefault(gateway, [])
+        queue.append((t_ns, bytes(data)))
+        self._unparsed_bytes[gateway] = self._unparsed_bytes.get(gateway, 0) + len(data)
+        batch = Batch(gateway, t_ns, {})
+        if (self._unparsed_bytes[gateway] >= PARSE_BYTES
+                or t_ns - queue[0][0] >= PARSE_WINDOW_NS):
+            batch = self._parse_unparsed(gateway)
         self._tick(t_ns)
-        batch = ingest.feed(t_ns, data)
+        return batch
+
+    def _parse_unparsed(self, gateway: str) -> Batch:
+        """Return the batch of the gateway's deferred raw chunks, queued for writing."""
+        chunks = self._unparsed.pop(gateway, [])
+        self._unparsed_bytes[gateway] = 0
+        batch = self._ingests[gateway].feed_many(chunks)
         self._add_batch(batch)
         return batch
+
+    def _parse_all(self) -> None:
+        for gateway in list(self._unparsed):
+            self._parse_unparsed(gateway)
 
     def mark_disconnect(self, gateway: str, t_ns: int, reason: str) -> Batch:
         """Return what the pending half line yielded; records that the gateway went away."""
         ingest = self._ingest_of(gateway)
+        self._parse_unparsed(gateway)
         self._tick(t_ns)
         batch = ingest.disconnected(t_ns)
         self._link(gateway, t_ns, "disconnect", reason, batch)
@@ -270,6 +301,7 @@ class LogWriter:
     def mark_reconnect(self, gateway: str, t_ns: int) -> Batch:
         """Return what a pending half line yielded; records that the gateway is back."""
         ingest = self._ingest_of(gateway)
+        self._parse_unparsed(gateway)
         self._tick(t_ns)
         batch = ingest.reconnected(t_ns)
         self._link(gateway, t_ns, "reconnect", "", batch)
@@ -312,6 +344,7 @@ class LogWriter:
         self._check_open()
         if not self._ingests:
             return
+        self._parse_all()
         rows = [ing.stats for ing in self._ingests.values()]
         cols: Columns = {"t_ns": np.full(len(rows), t_ns, dtype=np.int64)}
         for name, _ in (*TABLES["status"][1:], *_STATUS_EXTRA):
@@ -321,6 +354,7 @@ class LogWriter:
     def flush(self) -> None:
         """Write every pending batch and close the open chunk, so a crash loses nothing before."""
         self._check_open()
+        self._parse_all()
         for key in list(self._pending):
             self._emit_pending(key)
         with self._guard():
@@ -407,8 +441,10 @@ class LogWriter:
             self._queue(TABLE_OF_KIND[kind], batch.gateway, batch.t_ns, cols)
         if batch.rejects:
             n = len(batch.rejects)
+            t_rej = (np.full(n, batch.t_ns, dtype=np.int64) if batch.reject_t_ns is None
+                     else batch.reject_t_ns.astype(np.int64))
             self._queue("rejects", batch.gateway, batch.t_ns, {
-                "t_ns": np.full(n, batch.t_ns, dtype=np.int64),
+                "t_ns": t_rej,
                 "reason": np.array([r.reason.value for r in batch.rejects], dtype=object),
                 "line": _objects([r.line for r in batch.rejects]),
             })

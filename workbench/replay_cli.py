@@ -1,7 +1,8 @@
 """``uwb-replay``: run a method over a log, print a summary, write the estimates.
 
-    uwb-replay LOG --method NAME [--config VARIANT.toml] [--estimates OUT.parquet|OUT.csv]
-               [--tag ID] [--survey site.toml]
+    uwb-replay LOG --method NAME[,NAME...] [--config VARIANT.toml]
+               [--estimates OUT.parquet|OUT.csv] [--tag ID] [--survey site.toml]
+               [--rrd OUT.rrd | --connect [URL] | --spawn | --no-rerun]
     uwb-replay --list-methods
 
 The summary goes to stdout, progress to stderr; an error is one line ``error: ...``
@@ -25,6 +26,7 @@ from analyses.metrics import summarize
 from workbench.errors import WorkbenchError
 from workbench.pipelines import METHODS
 from workbench.replay import ReplayResult, estimates_format, replay, resolve, write_estimates
+from workbench.rerun_sink import add_rerun_arguments, default_rrd_path, run_sinks
 from workbench.survey import load_survey
 
 #: Show a progress bar once a log has at least this many fixes to solve.
@@ -38,7 +40,7 @@ class Sink:
     name: str
     add_arguments: Callable[[argparse.ArgumentParser], None]
     wanted: Callable[[argparse.Namespace], bool]
-    write: Callable[[ReplayResult, argparse.Namespace], str]  # returns "what went where"
+    write: Callable[[list[ReplayResult], argparse.Namespace], str]  # returns "what went where"
 
 
 def _estimates_args(parser: argparse.ArgumentParser) -> None:
@@ -50,8 +52,12 @@ def _estimates_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _write_estimates(result: ReplayResult, args: argparse.Namespace) -> str:
-    write_estimates(result.estimates, args.estimates)
+def _write_estimates(results: list[ReplayResult], args: argparse.Namespace) -> str:
+    table = results[0].estimates
+    if len(results) > 1:  # several methods: one table, told apart by its method column
+        table = pd.concat([r.estimates for r in results], ignore_index=True)
+        table["method"] = table["method"].astype("category")
+    write_estimates(table, args.estimates)
     return f"estimates -> {args.estimates}"
 
 
@@ -74,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--list-methods", action="store_true", help="print the methods and exit")
     for sink in SINKS:
         sink.add_arguments(p)
+    add_rerun_arguments(p)
     return p
 
 
@@ -171,17 +178,28 @@ def run(args: argparse.Namespace) -> int:
         raise WorkbenchError("give a LOG and --method NAME (or --list-methods)")
     from workbench.logformat import read_log
 
-    method, config = resolve(args.method, args.config)  # bad inputs fail before a long run
+    names = [n.strip() for n in args.method.split(",") if n.strip()]
+    if not names:
+        raise WorkbenchError("--method needs at least one method name")
+    # bad inputs fail before a long run
+    resolved = [resolve(name, args.config) for name in names]
     if args.estimates is not None:
         estimates_format(args.estimates)
     survey = None if args.survey is None else load_survey(args.survey)
-    lg = read_log(args.log, tables={"rx", "tx", "boot", "truth", "tdoa"})
+    lg = read_log(args.log, tables={"rx", "tx", "boot", "truth", "tdoa", "ranges", "status"})
+    results = []
     with _progress() as progress:
-        result = replay(lg, method, config=config, tag=args.tag, survey=survey, progress=progress)
-    print(summary_text(result))
+        for method, config in resolved:
+            results.append(replay(lg, method, config=config, tag=args.tag, survey=survey,
+                                  progress=progress))
+    print("\n\n".join(summary_text(r) for r in results))
     for sink in SINKS:
         if sink.wanted(args):
-            print(sink.write(result, args))
+            print(sink.write(results, args))
+    default = default_rrd_path(args.log, [r.method for r in results], args.estimates)
+    rrd = run_sinks(args, results, lg, default)
+    if rrd is not None:
+        print(f"rerun -> {rrd}  (open it with: rerun {rrd})")
     return 0
 
 

@@ -54,10 +54,10 @@ def _fixes(err_m: np.ndarray, resid_m: np.ndarray | None = None, t0_ns: int = 0)
     })
 
 
-def _result(fixes: pd.DataFrame, label: str = "tdoa-kf-gn", failures: tuple[Failure, ...] = ()):
-    run = Run(label, "tdoa-kf-gn", get_method("tdoa-kf-gn").config)
+def _result(fixes: pd.DataFrame, label: str = "tdoa-kf", failures: tuple[Failure, ...] = ()):
+    run = Run(label, "tdoa-kf", get_method("tdoa-kf").config)
     log = LogResult("site.mcap", "site.mcap", "abc", 2, (),
-                    (MethodRun(label, "tdoa-kf-gn", "", 1.0, fixes),) if fixes is not None else (),
+                    (MethodRun(label, "tdoa-kf", "", 1.0, fixes),) if fixes is not None else (),
                     failures)
     return assemble([log], [run])
 
@@ -129,8 +129,8 @@ def test_the_baseline_keeps_every_fix_compactly_with_method_variant_and_version(
     raw = json.loads(path.read_text())
     assert raw["workbench_version"] == __version__
     (entry,) = raw["entries"]
-    assert (entry["log"], entry["label"], entry["method"]) == ("site.mcap", "tdoa-kf-gn",
-                                                                "tdoa-kf-gn")
+    assert (entry["log"], entry["label"], entry["method"]) == ("site.mcap", "tdoa-kf",
+                                                                "tdoa-kf")
     assert entry["config"]["clock_model"] == "kf" and entry["metrics"]["fixes"] == 2000 - 118
     # float32 values and deflated deltas: well under the 72 bytes of nine float64 columns
     assert path.stat().st_size / len(fixes) < 36
@@ -178,7 +178,7 @@ def test_fixes_that_cannot_be_paired_are_compared_unpaired(tmp_path: Path) -> No
 
 def test_a_run_that_fails_on_a_baselined_log_fails_the_gate(tmp_path: Path) -> None:
     baseline = _baseline(tmp_path, _fixes(np.full(50, 0.1)))
-    broken = _result(None, failures=(Failure("site.mcap", "tdoa-kf-gn", "solver exploded"),))
+    broken = _result(None, failures=(Failure("site.mcap", "tdoa-kf", "solver exploded"),))
     comparison = compare_to_baseline(broken, baseline)
     (check,) = comparison.regressions
     assert check.verdict is Verdict.FAILED and "solver exploded" in check.describe()
@@ -202,14 +202,14 @@ def wrong_q(tmp_path: Path) -> Path:
     # The KF's process noise set 1000x (h0) and 10^4x (h-2) above the TCXO the sample was
     # simulated with: the filter follows each SYNC's timestamp noise instead of averaging it.
     path = tmp_path / "wrong-q.toml"
-    path.write_text('name = "wrong-q"\nmethod = "tdoa-kf-gn"\n[clock]\nh0 = 2e-16\nhm2 = 2e-16\n')
+    path.write_text('name = "wrong-q"\nmethod = "tdoa-kf"\n[clock]\nh0 = 2e-16\nhm2 = 2e-16\n')
     return path
 
 
 def test_a_worse_variant_is_flagged_and_an_identical_rerun_passes(tmp_path: Path, wrong_q: Path,
                                                                  capsys) -> None:
     base = tmp_path / "baseline.json"
-    common = [str(PAPER), "--method", "tdoa-kf-gn", "--window", "0:30", "--jobs", "1"]
+    common = [str(PAPER), "--method", "tdoa-kf", "--window", "0:30", "--jobs", "1"]
     assert main([*common, "--save-baseline", str(base)]) == 0
     capsys.readouterr()
 
@@ -221,11 +221,11 @@ def test_a_worse_variant_is_flagged_and_an_identical_rerun_passes(tmp_path: Path
                  "--out", str(tmp_path / "out")]) == 1
     out, err = capsys.readouterr()
     regressions = [line for line in err.splitlines() if line.startswith("regression: ")]
-    assert any(line.startswith("regression: paper-tdoa-100ms.mcap tdoa-kf-gn:wrong-q vs "
-                               "tdoa-kf-gn rmse_m: ") for line in regressions)
+    assert any(line.startswith("regression: paper-tdoa-100ms.mcap tdoa-kf:wrong-q vs "
+                               "tdoa-kf rmse_m: ") for line in regressions)
     table = pd.read_csv(tmp_path / "out" / "comparison.csv")
-    default = table[table["label"] == "tdoa-kf-gn"]
+    default = table[table["label"] == "tdoa-kf"]
     assert len(default) == 7 and (default["verdict"] == "same").all()
-    flagged = table[(table["label"] == "tdoa-kf-gn:wrong-q") & (table["verdict"] == "regressed")]
+    flagged = table[(table["label"] == "tdoa-kf:wrong-q") & (table["verdict"] == "regressed")]
     assert {"rmse_m", "mean_m", "within_20cm_pct"} <= set(flagged["metric"])
     assert len(regressions) == len(flagged)

@@ -36,7 +36,7 @@ from workbench.replay import replay
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples"
 PAPER = SAMPLES / "paper-tdoa-100ms.mcap"
 DRONE = SAMPLES / "drone-flight.mcap"
-FAST = ["tdoa-kf-gn", "tdoa-chan"]  # batched / closed-form solvers: a 20 s window in < 1 s
+FAST = ["tdoa-kf", "tdoa-chan"]  # batched / closed-form solvers: a 20 s window in < 1 s
 
 
 def _fixes(err: np.ndarray, ok: np.ndarray, tags: list[str], dt_ms: float = 100.0,
@@ -110,12 +110,12 @@ def test_a_track_is_zero_distance_from_itself_and_distances_pair_by_frame() -> N
 
 def test_runs_are_defaults_then_variants_each_with_a_distinct_label(tmp_path: Path) -> None:
     named = tmp_path / "slow-q.toml"
-    named.write_text('name = "slow-q"\nmethod = "tdoa-kf-gn"\n[clock]\nh0 = 2e-21\n')
+    named.write_text('name = "slow-q"\nmethod = "tdoa-kf"\n[clock]\nh0 = 2e-21\n')
     anon = tmp_path / "wide.toml"
     anon.write_text("[solver]\nbounds_margin_m = 3.0\n")
-    runs = build_runs(["tdoa-kf-gn", "tdoa-chan"], [named, anon])
-    assert [r.label for r in runs] == ["tdoa-kf-gn", "tdoa-chan", "tdoa-kf-gn:slow-q",
-                                      "tdoa-kf-gn:wide", "tdoa-chan:wide"]
+    runs = build_runs(["tdoa-kf", "tdoa-chan"], [named, anon])
+    assert [r.label for r in runs] == ["tdoa-kf", "tdoa-chan", "tdoa-kf:slow-q",
+                                      "tdoa-kf:wide", "tdoa-chan:wide"]
     assert runs[2].config.clock.h0 == 2e-21 and runs[2].source == str(named)
     assert runs[4].config.solver.bounds_margin_m == 3.0
 
@@ -147,10 +147,10 @@ def test_the_table_equals_a_direct_replay_of_the_same_window(corpus) -> None:
     t0 = int(lg.rx["t_ns"].min())
     cut = {name: t[(t["t_ns"] >= t0) & (t["t_ns"] < t0 + 20_000_000_000)]
            for name, t in (("rx", lg.rx), ("tx", lg.tx), ("boot", lg.boot), ("truth", lg.truth))}
-    est = replay(dataclasses.replace(lg, **cut), "tdoa-kf-gn").estimates
+    est = replay(dataclasses.replace(lg, **cut), "tdoa-kf").estimates
     ok = (est["status"] == "ok").to_numpy()
     want = summarize(np.where(ok, est["err_m"].to_numpy(), np.nan))
-    row = corpus.table.set_index(["log", "method"]).loc[(PAPER.name, "tdoa-kf-gn")]
+    row = corpus.table.set_index(["log", "method"]).loc[(PAPER.name, "tdoa-kf")]
     assert row["frames"] == len(est) and row["fixes"] == ok.sum()
     assert row["availability_pct"] == pytest.approx(100 * ok.mean())
     for col, value in (("rmse_m", want.rmse_m), ("cep50_m", want.cep50_m),
@@ -190,9 +190,9 @@ def test_a_log_without_truth_compares_methods_against_each_other(tmp_path: Path)
     text = tables_text(result)
     assert "without truth: distance to the first method's track" in text
     last = text.splitlines()[-1].split()
-    assert last[:3] == ["tdoa-chan", "tdoa-kf-gn", str(len(common))]
+    assert last[:3] == ["tdoa-chan", "tdoa-kf", str(len(common))]
     index = write_report(result, tmp_path / "report")
-    assert "| drone-flight.mcap | tdoa-chan | tdoa-kf-gn |" in index.read_text()
+    assert "| drone-flight.mcap | tdoa-chan | tdoa-kf |" in index.read_text()
     assert (tmp_path / "report" / "drone-flight-map.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -206,7 +206,7 @@ def test_the_report_embeds_every_picture_beside_its_table(corpus, tmp_path: Path
     for name in pngs:
         assert f"]({name})" in text
         assert (index.parent / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "| paper-tdoa-100ms.mcap | tdoa-kf-gn |" in text
+    assert "| paper-tdoa-100ms.mcap | tdoa-kf |" in text
     assert "skipped log: " in text and "garbage.mcap" in text
 
 

@@ -15,7 +15,7 @@ from analyses.parallel import ParallelError, check_scheduler, run_parallel
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples"
 LOGS = [SAMPLES / "paper-tdoa-100ms.mcap", SAMPLES / "paper-tdoa-300ms.mcap",
         SAMPLES / "drone-flight.mcap"]
-RUNS = build_runs(["tdoa-kf-gn", "tdoa-chan"])
+RUNS = build_runs(["tdoa-kf", "tdoa-chan"])
 WINDOW = Window(0.0, 15.0)
 
 

@@ -66,10 +66,10 @@ def test_experiment_comes_from_the_scenario() -> None:
 
 def test_table_rows_are_the_replays_with_the_papers_numbers_beside() -> None:
     _need_samples()
-    df = table2(SAMPLES, ["tdoa-kf-gn", "tdoa-rts"], fast=True)
-    assert list(df["method"]) == ["tdoa-kf-gn"] * 3 + ["tdoa-rts"] * 3
+    df = table2(SAMPLES, ["tdoa-kf", "tdoa-rts"], fast=True)
+    assert list(df["method"]) == ["tdoa-kf"] * 3 + ["tdoa-rts"] * 3
     assert list(df["sync_ms"]) == [100, 300, 500] * 2
-    kf = df[df["method"] == "tdoa-kf-gn"]
+    kf = df[df["method"] == "tdoa-kf"]
     assert list(zip(kf["paper_20cm"], kf["paper_10cm"])) == [
         PAPER[("With filter", s)] for s in (100, 300, 500)
     ]
@@ -77,7 +77,7 @@ def test_table_rows_are_the_replays_with_the_papers_numbers_beside() -> None:
     from workbench.logformat import read_log
 
     lg = read_log(SAMPLES / "paper-tdoa-300ms.mcap")
-    est = replay(lg, "tdoa-kf-gn").estimates
+    est = replay(lg, "tdoa-kf").estimates
     row = kf[kf["sync_ms"] == 300].iloc[0]
     ok = est["status"] == "ok"
     assert row["frames"] == len(est) and row["fixes"] == ok.sum()
@@ -96,10 +96,10 @@ def test_main_prints_the_table_and_reports_a_missing_sample(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     _need_samples()
-    assert main(["--samples", str(SAMPLES), "--methods", "tdoa-kf-gn"]) == 0
+    assert main(["--samples", str(SAMPLES), "--methods", "tdoa-kf"]) == 0
     out = capsys.readouterr().out
-    assert out.count("tdoa-kf-gn") == 3
-    assert main(["--samples", str(tmp_path), "--methods", "tdoa-kf-gn"]) == 1
+    assert out.count("tdoa-kf") == 3
+    assert main(["--samples", str(tmp_path), "--methods", "tdoa-kf"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: sample ") and "does not exist" in err[-1]
 

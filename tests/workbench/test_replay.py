@@ -74,11 +74,11 @@ def _causal_bound(lg: Log) -> float:
 
 
 def test_estimates_table_has_the_documented_columns_in_2d(paper100: Log) -> None:
-    est = replay(paper100, "tdoa-kf-gn").estimates
+    est = replay(paper100, "tdoa-kf").estimates
     assert tuple(est.columns) == BASE_COLUMNS + TAIL_COLUMNS + TRUTH_COLUMNS
     assert est["z_m"].isna().all()
     assert set(est["status"].astype(str)) <= {"ok", "too_few_anchors", "clock_not_ready"}
-    assert (est["method"] == "tdoa-kf-gn").all() and (est["tag"] == "T1").all()
+    assert (est["method"] == "tdoa-kf").all() and (est["tag"] == "T1").all()
     assert est["t_ns"].is_monotonic_increasing
     ok = est["status"] == "ok"
     assert (est.loc[ok, "n_anchors"] == 3).all()
@@ -86,7 +86,7 @@ def test_estimates_table_has_the_documented_columns_in_2d(paper100: Log) -> None
 
 def test_estimates_table_has_z_covariances_in_3d() -> None:
     lg = _read("drone-flight.mcap")
-    est = replay(lg, "tdoa-kf-gn").estimates
+    est = replay(lg, "tdoa-kf").estimates
     assert tuple(est.columns) == BASE_COLUMNS + COV_Z_COLUMNS + TAIL_COLUMNS + TRUTH_COLUMNS
     ok = est["status"] == "ok"
     assert ok.mean() > 0.85 and est.loc[ok, "z_m"].notna().all()
@@ -113,7 +113,7 @@ def test_kalman_fixes_reach_the_causal_bound_at_100_and_500_ms(
     paper100: Log, paper500: Log
 ) -> None:
     for lg in (paper100, paper500):
-        ratio = _rmse(replay(lg, "tdoa-kf-gn").estimates) / _causal_bound(lg)
+        ratio = _rmse(replay(lg, "tdoa-kf").estimates) / _causal_bound(lg)
         assert 0.9 < ratio < 1.15
 
 
@@ -128,13 +128,13 @@ def test_rts_at_500_ms_is_within_10_percent_of_itself_at_100_ms(
 
 def test_kalman_beats_two_sync_on_every_sample(paper100: Log, paper500: Log) -> None:
     for lg in (paper100, paper500):
-        kf = _rmse(replay(lg, "tdoa-kf-gn").estimates)
+        kf = _rmse(replay(lg, "tdoa-kf").estimates)
         two = _rmse(replay(lg, "tdoa", config=FAST).estimates)
         assert kf < 0.85 * two
 
 
 def test_result_carries_clock_traces_and_measurements_for_plotting(paper100: Log) -> None:
-    r = replay(paper100, "tdoa-kf-gn")
+    r = replay(paper100, "tdoa-kf")
     assert {
         "t_ns",
         "anchor",
@@ -152,7 +152,7 @@ def test_result_carries_clock_traces_and_measurements_for_plotting(paper100: Log
 
 def test_progress_reports_the_solve_stage(paper100: Log) -> None:
     seen: list[tuple[str, int, int]] = []
-    replay(paper100, "tdoa-kf-gn", progress=lambda s, d, t: seen.append((s, d, t)))
+    replay(paper100, "tdoa-kf", progress=lambda s, d, t: seen.append((s, d, t)))
     assert seen and seen[-1][0] == "solve" and seen[-1][1] == seen[-1][2]
 
 
@@ -167,8 +167,8 @@ def test_a_log_without_a_survey_needs_one_given(paper100: Log) -> None:
         rx, tx, tdoa, truth, survey = paper100.rx, paper100.tx, paper100.tdoa, paper100.truth, None
 
     with pytest.raises(MethodError, match="no survey attached"):
-        replay(NoSurvey(), "tdoa-kf-gn")
-    assert len(replay(NoSurvey(), "tdoa-kf-gn", survey=paper100.survey).estimates)
+        replay(NoSurvey(), "tdoa-kf")
+    assert len(replay(NoSurvey(), "tdoa-kf", survey=paper100.survey).estimates)
 
 
 def test_crazyflie_wrap_outliers_are_rejected_and_the_tag_is_at_the_origin() -> None:
@@ -196,7 +196,7 @@ def test_crazyflie_wrap_outliers_are_rejected_and_the_tag_is_at_the_origin() -> 
 
 
 def test_write_estimates_parquet_csv_and_a_bad_suffix(tmp_path: Path, paper100: Log) -> None:
-    est = replay(paper100, "tdoa-kf-gn").estimates
+    est = replay(paper100, "tdoa-kf").estimates
     back = pd.read_parquet(write_estimates(est, tmp_path / "e.parquet"))
     pd.testing.assert_frame_equal(back, est, check_categorical=False)
     csv = pd.read_csv(write_estimates(est, tmp_path / "e.csv"))
@@ -223,7 +223,7 @@ def test_cli_prints_a_summary_and_writes_estimates(
     if not log.exists():
         pytest.skip("sample not generated")
     out = tmp_path / "est.csv"
-    assert main([str(log), "--method", "tdoa-kf-gn", "--estimates", str(out)]) == 0
+    assert main([str(log), "--method", "tdoa-kf", "--estimates", str(out)]) == 0
     text = capsys.readouterr().out
     for key in ("fixes", "update rate", "RMSE", "CEP50", "CEP95", "within 10 cm", "within 20 cm"):
         assert key in text

@@ -25,6 +25,7 @@ from typing import Any
 
 from workbench.clocks import ClockModel, ClockParams
 from workbench.errors import MethodError
+from workbench.twr.params import TwrParams, apply_twr_overrides
 
 
 class PairMode(enum.StrEnum):
@@ -92,7 +93,7 @@ class MeasurementParams:
 class SolverParams:
     """Position solver."""
 
-    kind: SolverKind = SolverKind.TRF
+    kind: SolverKind = SolverKind.GN
     loss: LossKind = LossKind.LINEAR
     f_scale_m: float = 0.3
     max_iter: int = 100
@@ -138,10 +139,11 @@ class MethodConfig:
     solver: SolverParams = field(default_factory=SolverParams)
     gating: GateParams = field(default_factory=GateParams)
     window: WindowParams = field(default_factory=WindowParams)
+    twr: TwrParams = field(default_factory=TwrParams)
     variant: str = ""
 
 
-_SECTIONS = ("epochs", "clock", "measurements", "solver", "gating", "window")
+_SECTIONS = ("epochs", "clock", "measurements", "solver", "gating", "window", "twr")
 _TOP_KEYS = ("name", "method", "clock_model")
 
 
@@ -169,6 +171,8 @@ def _coerce(value: Any, default: Any, where: str) -> Any:
 
 def _override_section(section: Any, values: Any, name: str, source: str) -> Any:
     """Return ``section`` with ``values`` (a TOML table) applied, validating each key."""
+    if name == "twr":
+        return apply_twr_overrides(section, values, source)
     if not isinstance(values, dict):
         raise MethodError(f"{source}: [{name}] must be a table")
     known = {f.name: f for f in fields(section)}

@@ -25,13 +25,16 @@ from workbench.pipelines.solve import Progress
 from workbench.pipelines.tdoa_meas import run_measurements
 from workbench.pipelines.tdoa_raw import run_radio
 from workbench.survey import Survey
+from workbench.twr.methods import run_twr, twr_methods
 
 
 class Layer(enum.StrEnum):
-    """Where a method enters the data: raw radio events, or TDoA differences."""
+    """Where a method enters the data: raw radio events (TDoA or TWR), or logged measurements."""
 
     RADIO = "radio"
     TDOA = "tdoa"
+    TWR = "twr"
+    RANGES = "ranges"
 
 
 @dataclass(frozen=True)
@@ -67,39 +70,41 @@ _MEAS_DEFAULTS = MethodConfig(
     gating=GateParams(physical=True, residual_sigma=4.0),
 )
 
-#: Every method, by name.
+#: Every method, by name. The least-squares methods minimise the paper's TRF cost with the
+#: batched Gauss-Newton solver, which agrees with scipy's TRF to 1 mm at a hundredth of
+#: the cost per fix; ``tdoa-kf-trf`` runs scipy's TRF per fix as the reference.
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         _radio(
             "tdoa",
-            "two-SYNC skew + TRF least squares: the paper's 'no filter'",
+            "two-SYNC skew + least squares: the paper's 'no filter'",
             ClockModel.TWO_SYNC,
-            SolverKind.TRF,
+            SolverKind.GN,
         ),
         _radio(
             "tdoa-kf",
-            "Kalman clock [offset, skew] + TRF least squares: the paper's 'with filter'",
-            ClockModel.KF,
-            SolverKind.TRF,
-        ),
-        _radio(
-            "tdoa-kf-gn",
-            "Kalman clock + batched Gauss-Newton (same fixes as tdoa-kf, fast)",
+            "Kalman clock [offset, skew] + least squares: the paper's 'with filter'",
             ClockModel.KF,
             SolverKind.GN,
         ),
         _radio(
-            "tdoa-rts",
-            "RTS-smoothed clock (SYNCs on both sides, offline) + TRF least squares",
-            ClockModel.RTS,
+            "tdoa-kf-trf",
+            "Kalman clock + scipy least_squares TRF per fix (reference for tdoa-kf; slow)",
+            ClockModel.KF,
             SolverKind.TRF,
         ),
         _radio(
+            "tdoa-rts",
+            "RTS-smoothed clock (SYNCs on both sides, offline) + least squares",
+            ClockModel.RTS,
+            SolverKind.GN,
+        ),
+        _radio(
             "tdoa-lps",
-            "Bitcraze LPS clock-ratio estimator + TRF least squares (peer baseline)",
+            "Bitcraze LPS clock-ratio estimator + least squares (peer baseline)",
             ClockModel.LPS,
-            SolverKind.TRF,
+            SolverKind.GN,
         ),
         _radio("tdoa-chan", "Kalman clock + Chan & Ho closed form", ClockModel.KF, SolverKind.CHAN),
         Method(
@@ -107,6 +112,15 @@ METHODS: dict[str, Method] = {
             "logged TDoA differences: windowed pairs per tag, soft-L1 TRF, gated",
             Layer.TDOA,
             _MEAS_DEFAULTS,
+        ),
+        *(
+            Method(
+                s.name,
+                s.summary,
+                Layer.RANGES if s.layer == "ranges" else Layer.TWR,
+                MethodConfig(twr=s.params),
+            )
+            for s in twr_methods()
         ),
     )
 }
@@ -152,6 +166,8 @@ def run_method(
     try:
         if method.layer is Layer.TDOA:
             return run_measurements(log.tdoa, survey, config, tag, progress)
+        if method.layer in (Layer.TWR, Layer.RANGES):
+            return run_twr(log, config.twr, survey, tag, progress)
         return run_radio(log.rx, log.tx, survey, config, tag, progress, getattr(log, "boot", None))
     except MethodError as err:
         raise MethodError(f"{method.name}: {err}") from err

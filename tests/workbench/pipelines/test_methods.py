@@ -13,7 +13,8 @@ from workbench.pipelines.config import LossKind, SolverKind
 
 
 def test_the_required_methods_are_registered_with_a_summary() -> None:
-    required = {"tdoa", "tdoa-kf", "tdoa-rts", "tdoa-lps", "tdoa-chan", "tdoa-kf-gn", "tdoa-meas"}
+    required = {"tdoa", "tdoa-kf", "tdoa-rts", "tdoa-lps", "tdoa-chan", "tdoa-kf-trf", "tdoa-meas",
+                "twr-closed", "twr-powell", "twr-bfgs", "twr-lsq", "twr-ekf", "twr-meas"}
     assert required <= set(METHODS)
     for m in METHODS.values():
         assert m.summary and "\n" not in m.summary
@@ -22,8 +23,10 @@ def test_the_required_methods_are_registered_with_a_summary() -> None:
 def test_methods_pick_their_layers() -> None:
     assert METHODS["tdoa"].config.clock_model is ClockModel.TWO_SYNC
     assert METHODS["tdoa-kf"].config.clock_model is ClockModel.KF
-    assert METHODS["tdoa-kf"].config.solver.kind is SolverKind.TRF
-    assert METHODS["tdoa-kf-gn"].config.solver.kind is SolverKind.GN
+    assert METHODS["tdoa-kf"].config.solver.kind is SolverKind.GN
+    assert METHODS["tdoa-kf-trf"].config.solver.kind is SolverKind.TRF
+    assert METHODS["twr-ekf"].layer is Layer.TWR
+    assert METHODS["twr-meas"].layer is Layer.RANGES
     assert METHODS["tdoa-rts"].config.clock_model is ClockModel.RTS
     assert METHODS["tdoa-lps"].config.clock_model is ClockModel.LPS
     assert METHODS["tdoa-chan"].config.solver.kind is SolverKind.CHAN

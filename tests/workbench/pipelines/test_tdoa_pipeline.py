@@ -55,7 +55,7 @@ def log60() -> SynthLog:
 
 
 def test_two_sync_error_is_the_crb_of_its_extrapolated_clock(log60: SynthLog) -> None:
-    est = replay(log60, "tdoa-kf-gn", config={**IDEAL, "clock_model": "two-sync"}).estimates
+    est = replay(log60, "tdoa-kf", config={**IDEAL, "clock_model": "two-sync"}).estimates
     a = 0.099 / 0.1
     bound = _crb(log60, SIGMA_M * math.sqrt((1 + a) ** 2 + a**2 + 1))
     assert _rmse(est) == pytest.approx(bound, rel=TOL)
@@ -65,7 +65,7 @@ def test_two_sync_error_is_the_crb_of_its_extrapolated_clock(log60: SynthLog) ->
 
 
 def test_kalman_clock_leaves_only_the_range_stamps(log60: SynthLog) -> None:
-    est = replay(log60, "tdoa-kf-gn", config=IDEAL).estimates
+    est = replay(log60, "tdoa-kf", config=IDEAL).estimates
     assert _rmse(est, skip=100) == pytest.approx(_crb(log60, SIGMA_M), rel=TOL)
 
 
@@ -83,8 +83,8 @@ def test_lps_clock_is_about_as_good_as_two_sync(log60: SynthLog) -> None:
 
 def test_trf_and_batched_gauss_newton_give_the_same_fixes() -> None:
     lg = make_log(22, duration_s=6.0)
-    trf = replay(lg, "tdoa-kf", config=IDEAL).estimates
-    gn = replay(lg, "tdoa-kf-gn", config=IDEAL).estimates
+    trf = replay(lg, "tdoa-kf-trf", config=IDEAL).estimates
+    gn = replay(lg, "tdoa-kf", config=IDEAL).estimates
     assert (trf["status"] == gn["status"]).all()
     d = np.hypot(trf["x_m"] - gn["x_m"], trf["y_m"] - gn["y_m"])
     assert np.nanmax(d) < 1e-3
@@ -93,7 +93,7 @@ def test_trf_and_batched_gauss_newton_give_the_same_fixes() -> None:
 def test_chan_equals_least_squares_with_three_anchors(log60: SynthLog) -> None:
     # three anchors in 2-D: both solve the same two equations exactly
     chan = replay(log60, "tdoa-chan", config=IDEAL).estimates
-    gn = replay(log60, "tdoa-kf-gn", config=IDEAL).estimates
+    gn = replay(log60, "tdoa-kf", config=IDEAL).estimates
     d = np.hypot(chan["x_m"] - gn["x_m"], chan["y_m"] - gn["y_m"])
     assert np.nanmax(d) < 1e-3
 
@@ -104,7 +104,7 @@ def test_a_moving_tag_is_tracked_against_interpolated_truth() -> None:
         return np.column_stack([2.5 + 1.5 * np.cos(w * t), 2.2 + 1.5 * np.sin(w * t), 0 * t])
 
     lg = make_log(23, duration_s=60.0, tags={"T1": circle})
-    est = replay(lg, "tdoa-kf-gn", config=IDEAL).estimates
+    est = replay(lg, "tdoa-kf", config=IDEAL).estimates
     ok = est["status"] == "ok"
     assert ok.mean() > 0.99
     # host time is 1-3 ms after the true time: at 0.94 m/s that adds about 2 mm, far inside TOL
@@ -113,7 +113,7 @@ def test_a_moving_tag_is_tracked_against_interpolated_truth() -> None:
 
 def test_an_anchor_reboot_costs_two_syncs_then_fixes_recover() -> None:
     lg = make_log(24, duration_s=30.0, reboots={"B": 15.02})
-    est = replay(lg, "tdoa-kf-gn", config=IDEAL).estimates
+    est = replay(lg, "tdoa-kf", config=IDEAL).estimates
     t_s = (est["t_ns"] - START_NS).to_numpy() * 1e-9  # true time + 1-3 ms of latency
     status = est["status"].astype(str).to_numpy()
     # RANGEs at 15.049 and 15.149 s: B's new clock has 0 and 1 SYNCs (at 15.05 s); 2 are needed
@@ -128,7 +128,7 @@ def test_an_anchor_reboot_costs_two_syncs_then_fixes_recover() -> None:
 
 def test_a_sync_node_reboot_starts_a_new_time_base() -> None:
     lg = make_log(25, duration_s=30.0, reboots={"S": 15.02})
-    r = replay(lg, "tdoa-kf-gn", config=IDEAL)
+    r = replay(lg, "tdoa-kf", config=IDEAL)
     assert r.counts["sync_clock_segments"] == 2
     est = r.estimates
     t_s = (est["t_ns"] - START_NS).to_numpy() * 1e-9
@@ -139,7 +139,7 @@ def test_a_sync_node_reboot_starts_a_new_time_base() -> None:
 
 def test_lost_receptions_reject_frames_with_a_reason() -> None:
     lg = make_log(26, duration_s=20.0, loss_prob=0.1)
-    est = replay(lg, "tdoa-kf-gn", config=IDEAL).estimates
+    est = replay(lg, "tdoa-kf", config=IDEAL).estimates
     status = est["status"].astype(str)
     assert {"ok", "too_few_anchors"} <= set(status)
     # a frame needs all three anchors: P(ok) = 0.9^3 = 0.73 (binomial sd 1.8 % over 200 frames)
