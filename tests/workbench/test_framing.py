@@ -18,7 +18,9 @@ lines = st.sampled_from(PROTOCOL_EXAMPLES)
 half_lines = lines.flatmap(lambda line: st.integers(1, len(line) - 3).map(lambda n: line[:n]))
 # Noise avoids the bytes of the over-long runs below, so that no piece can be mistaken for a
 # part of a run the framer dropped.
-noise = st.binary(min_size=1, max_size=30).map(lambda b: b.translate(None, b"7Ax\r\n")).filter(
+FILLS = b"abcdefghijklmnopqrstuvwxyz"
+noise = st.binary(min_size=1, max_size=30).map(
+    lambda b: b.translate(None, b"7A\r\n" + FILLS)).filter(
     lambda b: b.strip(WHITESPACE) != b"")
 short_parts = st.one_of(lines, lines, half_lines, noise, st.just(b"\r\n"), st.just(b"\n"),
                         st.just(b"  \r\n"), lines.map(lambda line: line[:-2] + b"\n"))
@@ -29,7 +31,19 @@ long_parts = st.one_of(
     st.integers(260, 400).map(lambda n: b"$" + b"A" * n + b"$UWB"),
 )
 short_streams = st.lists(short_parts, max_size=12).map(b"".join)
-any_streams = st.lists(st.one_of(short_parts, long_parts), max_size=10).map(b"".join)
+
+
+def _distinct_fills(parts: list[bytes]) -> bytes:
+    """Join ``parts``, giving each '$'-less over-long run its own fill letter.
+
+    Otherwise a later run could also be found inside an earlier one's dropped tail,
+    and locating the pieces in the stream (``gaps``) would be ambiguous.
+    """
+    return b"".join(p.replace(b"x", FILLS[i:i + 1]) if p[:1] == b"x" else p
+                    for i, p in enumerate(parts))
+
+
+any_streams = st.lists(st.one_of(short_parts, long_parts), max_size=10).map(_distinct_fills)
 
 
 def feed_in_chunks(stream: bytes, cuts: list[int]) -> tuple[list[bytes], bytes]:
