@@ -44,9 +44,10 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_twr.py
 	$(BIN)/python benchmarks/bench_record.py
 
-# Headless screenshot of the demo recording for the README (installs Mesa's software Vulkan driver).
-screenshot: demo
-	bash tools/screenshot.sh $(OUT)/drone-flight.tdoa-kf.rrd docs/demo.png
+# The README picture: tdoa and tdoa-kf over the paper room at 300 ms, rendered headless
+# (installs Mesa's software Vulkan driver when missing).
+screenshot: $(STAMP)
+	bash tools/screenshot.sh
 
 clean:
 	rm -rf $(VENV) $(OUT)

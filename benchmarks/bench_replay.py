@@ -2,7 +2,7 @@
 
 Prints radio events/s (RX + TX lines of the log per wall second of read + replay), the
 seconds of each stage, the solve stage's microseconds per fix with the batched
-Gauss-Newton solver next to scipy TRF's (tdoa-kf, on the first frames), the peak resident
+Gauss-Newton solver next to scipy TRF's (tdoa-kf-trf, on the first frames), the peak resident
 memory of the replay process, and a profile of where the replay's time goes.
 
     python benchmarks/bench_replay.py [--log LOG.mcap] [--method tdoa-kf] [--keep OUT.mcap]
@@ -54,7 +54,7 @@ def make_log(path: Path, args: argparse.Namespace) -> None:
 
 
 def trf_us_per_fix(lg: Any, frames_t_ns: np.ndarray, n_frames: int) -> tuple[float, int]:
-    """Return (solve-stage us per fix, fixes) of tdoa-kf (TRF) on the first ``n_frames`` frames."""
+    """Return (solve-stage us per fix, fixes) of tdoa-kf-trf (scipy TRF) on the first frames."""
     from types import SimpleNamespace
 
     from workbench.replay import replay
@@ -69,7 +69,7 @@ def trf_us_per_fix(lg: Any, frames_t_ns: np.ndarray, n_frames: int) -> tuple[flo
         truth=lg.truth,
         survey=lg.survey,
     )
-    r = replay(part, "tdoa-kf")
+    r = replay(part, "tdoa-kf-trf")
     return r.timings_s["solve"] / len(r.estimates) * 1e6, len(r.estimates)
 
 
@@ -128,12 +128,12 @@ def run(path: Path, args: argparse.Namespace) -> None:
     trf, n_trf = trf_us_per_fix(lg, est["t_ns"].to_numpy(), args.trf_fixes)
     print(
         f"solve stage per fix: {args.method} {gn:.1f} us (batched over {len(est):,} fixes); "
-        f"tdoa-kf (scipy TRF, one call per fix) {trf:.0f} us over its first {n_trf:,} fixes; "
+        f"tdoa-kf-trf (scipy TRF, one call per fix) {trf:.0f} us over its first {n_trf:,} fixes; "
         f"ratio {trf / gn:.0f}x"
     )
     trf_wall = wall - result.timings_s["solve"] + trf * 1e-6 * len(est)
     print(
-        f"tdoa-kf (TRF) on the whole log would take about {trf_wall:.0f} s "
+        f"tdoa-kf-trf on the whole log would take about {trf_wall:.0f} s "
         f"({events / trf_wall:,.0f} radio events/s)"
     )
     prof = cProfile.Profile()
