@@ -40,7 +40,7 @@ from analyses.compare import (
     write_outputs,
 )
 from analyses.parallel import check_scheduler, progress_bar
-from workbench.errors import WorkbenchError
+from workbench.cli import guarded
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -155,14 +155,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: parse, run, map known errors to one line and exit status 2."""
     args = build_parser().parse_args(argv)
-    try:
-        return run(args)
-    except WorkbenchError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    return guarded(lambda: run(args), error_status=2)
 
 
 if __name__ == "__main__":

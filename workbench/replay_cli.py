@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from analyses.metrics import summarize
+from workbench.cli import guarded
 from workbench.errors import WorkbenchError
 from workbench.pipelines import METHODS
 from workbench.replay import ReplayResult, estimates_format, replay, resolve, write_estimates
@@ -206,14 +207,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: parse, run, map known errors to one line and exit status 1."""
     args = build_parser().parse_args(argv)
-    try:
-        return run(args)
-    except WorkbenchError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    except OSError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    return guarded(lambda: run(args))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from workbench.errors import WorkbenchError
+from workbench.cli import guarded
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,12 +49,12 @@ def run(args: argparse.Namespace) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Run ``uwb-import``; returns the process exit status."""
     args = build_parser().parse_args(argv)
-    try:
+
+    def run_and_print() -> int:
         print(run(args))
-    except WorkbenchError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    return 0
+        return 0
+
+    return guarded(run_and_print)
 
 
 if __name__ == "__main__":

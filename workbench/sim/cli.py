@@ -13,6 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from workbench.cli import guarded
 from workbench.errors import WorkbenchError
 from workbench.sim.scenario import load_scenario
 from workbench.sim.session import deliver_world, write_log
@@ -70,17 +71,7 @@ def run_cli(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Run ``uwb-sim``; returns the process exit status."""
     args = _parser().parse_args(argv)
-    try:
-        return run_cli(args)
-    except WorkbenchError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    except OSError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
+    return guarded(lambda: run_cli(args))
 
 
 if __name__ == "__main__":
