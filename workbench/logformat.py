@@ -9,10 +9,12 @@ caps Python at about 200k messages/s.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import logging
 import struct
 import warnings
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Iterator, Mapping, NamedTuple
@@ -25,6 +27,8 @@ import pyarrow.json as pajson
 import zstandard
 from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
@@ -557,7 +561,7 @@ class _Stream:
         self.cut: str | None = None
         self.complete = False
 
-    def records(self) -> Iterator[Any]:
+    def records(self, skip: set[int] | None = None) -> Iterator[Any]:
         """Yield every complete record up to the end of the file or the first damaged byte.
 
         Chunks are opened here, with their CRC checked, rather than by the stream
@@ -565,12 +569,12 @@ class _Stream:
         nothing when the writer leaves the data section CRC at 0, as mcap's does.
         """
         with self._open() as f:
-            records = StreamReader(f, emit_chunks=True).records
+            records = _IndexSkippingReader(f, emit_chunks=True).records
             while True:
                 try:
                     record = next(records)
-                    inner = breakup_chunk(record, validate_crc=True) \
-                        if isinstance(record, Chunk) else (record,)
+                    inner = (chunk_records(record, skip) if isinstance(record, Chunk)
+                             else (record,))
                 except StopIteration:
                     self.complete = True
                     return
@@ -603,6 +607,59 @@ class _Stream:
             )
 
 
+class _IndexSkippingReader(StreamReader):
+    """mcap's stream reader, minus the parsing of message index records, which reading
+    a whole log never uses (one per channel per chunk: a third of the reading time).
+    mcap is pinned to 1.6, whose ``_read_record`` this overrides."""
+
+    def _read_record(self, opcode: int, length: int) -> Any:
+        if opcode == Opcode.MESSAGE_INDEX:
+            self._stream.read(length)
+            return None
+        return super()._read_record(opcode, length)
+
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
+
+
+def chunk_records(chunk: Chunk, skip: set[int] | None = None) -> list[Any]:
+    """Return the records of ``chunk``, its CRC checked, like mcap's ``breakup_chunk``;
+    messages of the channels in ``skip`` are left out.
+
+    Messages, nearly every record of a log, are cut out of the decompressed chunk with one
+    struct call each instead of mcap's five stream reads: reading a log with half a
+    million raw chunks spent most of its time there. Other records go through mcap.
+    """
+    if chunk.compression not in ("zstd", ""):
+        return breakup_chunk(chunk, validate_crc=True)
+    data = (zstandard.decompress(chunk.data, chunk.uncompressed_size)
+            if chunk.compression == "zstd" else chunk.data)
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError(f"chunk CRC mismatch at log time {chunk.message_start_time}")
+    out: list[Any] = []
+    view = memoryview(data)
+    pos, end, head = 0, len(data), _MESSAGE_HEAD.size
+    while pos < end:
+        opcode, length = data[pos], int.from_bytes(view[pos + 1:pos + 9], "little")
+        body = pos + 9
+        if opcode == Opcode.MESSAGE:
+            _, _, channel, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
+            if skip and channel in skip:
+                pos = body + length
+                continue
+            out.append(Message(channel_id=channel, log_time=log_time,
+                               data=data[pos + head:body + length],
+                               publish_time=publish_time, sequence=sequence))
+        elif opcode == Opcode.CHANNEL:
+            out.append(Channel.read(ReadDataStream(io.BytesIO(data[body:body + length]))))
+        elif opcode == Opcode.SCHEMA:
+            out.append(Schema.read(ReadDataStream(io.BytesIO(data[body:body + length]))))
+        pos = body + length
+    if pos != end:
+        raise ValueError("chunk records overrun the chunk")
+    return out
+
+
 class _LogScan:
     """Walk a uwb-workbench log: check its format record, collect attachments, yield messages."""
 
@@ -613,9 +670,10 @@ class _LogScan:
         self.gateways: dict[str, str] = {}
         self._channels: dict[int, Channel] = {}
 
-    def messages(self) -> Iterator[tuple[str, Message]]:
-        """Yield (topic, message) in file order."""
-        for record in self.stream.records():
+    def messages(self, raw: bool = True) -> Iterator[tuple[str, Message]]:
+        """Yield (topic, message) in file order; without the raw chunks unless ``raw``."""
+        skip: set[int] | None = None if raw else set()
+        for record in self.stream.records(skip):
             if self.metadata is None and not isinstance(record, Header):
                 self._check_format(record)
             elif isinstance(record, Message):
@@ -627,6 +685,8 @@ class _LogScan:
                 yield channel.topic, record
             elif isinstance(record, Channel):
                 self._channels[record.id] = record
+                if record.topic.startswith(RAW_TOPIC_PREFIX) and skip is not None:
+                    skip.add(record.id)
                 if record.topic.startswith(RAW_TOPIC_PREFIX):
                     gateway = record.topic[len(RAW_TOPIC_PREFIX):]
                     self.gateways[gateway] = record.metadata.get("port", "")
@@ -909,7 +969,7 @@ def read_log(
     from_batches = wanted - set(_EVENT_TABLES) if reparse else wanted
     decoders = {t: _TableDecoder(t, scan.stream.path) for t in from_batches}
     feeder = _Reparser(scan.gateways) if reparse and wanted & set(_EVENT_TABLES) else None
-    for topic, msg in scan.messages():
+    for topic, msg in scan.messages(raw=feeder is not None):
         decoder = decoders.get(topic)
         if decoder is not None:
             decoder.add(msg.data)
