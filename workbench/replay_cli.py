@@ -116,7 +116,19 @@ def summary_text(result: ReplayResult) -> str:
             f"within 10 cm  {s.pct_within_10cm:.1f} %",
             f"within 20 cm  {s.pct_within_20cm:.1f} %",
         ]
+        lines += _split_3d(est, ok)
     return "\n".join(lines)
+
+
+def _split_3d(est: pd.DataFrame, ok: np.ndarray) -> list[str]:
+    """Return horizontal and vertical RMSE lines for a 3-D log (none in 2-D)."""
+    if "cov_zz_m2" not in est.columns or not ok.any():
+        return []
+    d = est.loc[ok, ["x_m", "y_m", "z_m"]].to_numpy() - est.loc[
+        ok, ["truth_x_m", "truth_y_m", "truth_z_m"]].to_numpy()
+    horizontal = float(np.sqrt(np.nanmean(d[:, 0] ** 2 + d[:, 1] ** 2)))
+    vertical = float(np.sqrt(np.nanmean(d[:, 2] ** 2)))
+    return [f"RMSE x-y      {horizontal:.3f} m", f"RMSE z        {vertical:.3f} m"]
 
 
 #: Rejection counters of the pipelines and how the summary names them.

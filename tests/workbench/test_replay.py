@@ -268,3 +268,16 @@ def test_cli_missing_log_and_missing_arguments(
     assert capsys.readouterr().err.startswith("error: ")
     assert main([]) == 1
     assert "give a LOG and --method" in capsys.readouterr().err
+
+
+def test_summary_splits_a_3d_error_into_horizontal_and_vertical() -> None:
+    from workbench.replay_cli import summary_text
+
+    result = replay(_read("drone-flight.mcap"), "tdoa-kf")
+    text = summary_text(result)
+    value = {k: float(re.search(rf"{k}\s+([0-9.]+) m", text).group(1))  # type: ignore[union-attr]
+             for k in ("RMSE", "RMSE x-y", "RMSE z")}
+    # err_m is the 3-D error, so the mean squares add up (to the 3 decimals printed)
+    assert value["RMSE"] ** 2 == pytest.approx(value["RMSE x-y"] ** 2 + value["RMSE z"] ** 2,
+                                               abs=2e-3)
+    assert "RMSE x-y" not in summary_text(replay(_read("paper-tdoa-100ms.mcap"), "tdoa-kf"))
