@@ -275,13 +275,13 @@ class GatewayIngest:
             lines_ok=n_ok, duplicates=counts.duplicates, lseq_gaps=counts.gaps,
             lines_lost=counts.lost, reboots=counts.reboots, **rejects,
         )
-        per_piece = isinstance(t_ns, np.ndarray)
+        times = np.broadcast_to(np.asarray(t_ns, dtype=np.int64), (len(pieces),))
         if n_ok:
-            last = int(t_ns[np.flatnonzero(keep)[-1]]) if per_piece else t_ns
+            last = int(times[np.flatnonzero(keep)[-1]])
             self._stats = replace(self._stats, last_line_t_ns=last)
-        first = int(t_ns[0]) if per_piece else t_ns
-        reject_t = t_ns[parsed.reject_index] if per_piece else None
-        return Batch(self.gateway, first, events, parsed.rejects, counts.duplicates, reject_t)
+        reject_t = times[parsed.reject_index] if isinstance(t_ns, np.ndarray) else None
+        return Batch(self.gateway, int(times[0]), events, parsed.rejects, counts.duplicates,
+                     reject_t)
 
     def _select(self, t_ns: int | np.ndarray, parsed: Parsed, keep: np.ndarray
                 ) -> dict[Kind, Columns]:
