@@ -25,6 +25,7 @@ from typing import Any
 
 from workbench.clocks import ClockModel, ClockParams
 from workbench.errors import MethodError
+from workbench.solvers.chan import ChanVariant
 from workbench.twr.params import TwrParams, apply_twr_overrides
 
 
@@ -102,6 +103,9 @@ class SolverParams:
     bounds_margin_m: float = 1.0
     #: Fixes per solver call (the granularity of progress reports).
     chunk: int = 2048
+    #: Chan & Ho with K >= dims + 2 anchors: Chan & Ho's own two steps, or "constrained"
+    #: (step 1 under its constraint), which has no singular locus with exactly dims + 2.
+    chan_variant: ChanVariant = ChanVariant.TWO_STEP
 
 
 @dataclass(frozen=True, slots=True)

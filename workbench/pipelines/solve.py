@@ -21,10 +21,12 @@ def solve_chan(
     toa_m: np.ndarray,
     sigma_m: np.ndarray,
     bounds: tuple[np.ndarray, np.ndarray] | None,
+    variant: str = "two-step",
 ) -> FixBatch:
     """Return Chan & Ho fixes of arrivals ``toa_m`` (n, K) metres (NaN: not used)."""
     safe_sigma = np.where(np.isfinite(toa_m), sigma_m, 1.0)
-    return solve_tdoa_chan(anchors_m, toa_m, dims=dims, sigma_m=safe_sigma, bounds=bounds)
+    return solve_tdoa_chan(anchors_m, toa_m, dims=dims, sigma_m=safe_sigma, bounds=bounds,
+                           variant=variant)
 
 
 def _solve_chunk(
@@ -40,7 +42,7 @@ def _solve_chunk(
     """Return the fixes of one chunk of frames with the configured solver."""
     chan = None
     if params.kind is SolverKind.CHAN or params.start is StartPoint.CHAN:
-        chan = solve_chan(anchors_m, dims, toa_m, toa_sigma_m, bounds)
+        chan = solve_chan(anchors_m, dims, toa_m, toa_sigma_m, bounds, params.chan_variant.value)
         if params.kind is SolverKind.CHAN:
             return chan
     return solve_tdoa(

@@ -89,3 +89,14 @@ def test_a_variant_table_works_like_a_file() -> None:
         get_method("tdoa-kf"), {"solver": {"kind": "gn"}, "epochs": {"frame_gap_ms": 50}}
     )
     assert cfg.solver.kind is SolverKind.GN and cfg.epochs.frame_gap_ms == 50.0
+
+
+def test_a_variant_selects_the_constrained_chan_solver() -> None:
+    from workbench.solvers.chan import ChanVariant
+
+    chan = get_method("tdoa-chan")
+    assert chan.config.solver.chan_variant is ChanVariant.TWO_STEP  # Chan & Ho's own steps
+    cfg = configure(chan, {"solver": {"chan_variant": "constrained"}})
+    assert cfg.solver.chan_variant is ChanVariant.CONSTRAINED
+    with pytest.raises(MethodError, match="solver.chan_variant = 'magic': choose one of"):
+        configure(chan, {"solver": {"chan_variant": "magic"}})
