@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from workbench.errors import WorkbenchError
+from workbench.cli import guarded
 from workbench.events import Frame, Role
 from workbench.logformat import Log, read_log, recover
 
@@ -169,15 +169,15 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Return the exit status of ``uwb-log`` with ``argv`` (default: the command line)."""
     args = _parser().parse_args(argv)
-    try:
+
+    def run() -> int:
         if args.command == "info":
             _info(args.log)
         else:
             _recover(args.broken, args.fixed)
-    except WorkbenchError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    return 0
+        return 0
+
+    return guarded(run, error_status=2)
 
 
 if __name__ == "__main__":
