@@ -28,6 +28,7 @@ from rich.live import Live
 from recorders.ports import parse_port_args
 from recorders.session import RecordConfig, RecordResult, Snapshot, record
 from recorders.status import RateMeter, live_table, summary_table
+from workbench.cli import guarded
 from workbench.errors import WorkbenchError
 from workbench.logformat import recover
 from workbench.survey import load_survey
@@ -76,16 +77,11 @@ def _recover_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; return the exit status (0 ok, 1 error, 2 usage)."""
     args = sys.argv[1:] if argv is None else argv
-    try:
-        if args[:1] == ["recover"]:
-            return _recover(_recover_parser().parse_args(args[1:]))
-        return _record(_record_parser().parse_args(args))
-    except WorkbenchError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
+    if args[:1] == ["recover"]:
+        ns = _recover_parser().parse_args(args[1:])
+        return guarded(lambda: _recover(ns))
+    ns = _record_parser().parse_args(args)
+    return guarded(lambda: _record(ns))
 
 
 def _recover(ns: argparse.Namespace) -> int:

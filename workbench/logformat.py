@@ -329,6 +329,11 @@ class LogWriter:
             cols[name] = arr
         self._write_table("truth", cols)
 
+    def write_truth_table(self, df: pd.DataFrame) -> None:
+        """Write a truth table (columns t_ns, tag, x_m, y_m, z_m), as :meth:`write_truth`."""
+        self.write_truth(df["t_ns"].to_numpy(), df["tag"].to_numpy(), df["x_m"].to_numpy(),
+                         df["y_m"].to_numpy(), df["z_m"].to_numpy())
+
     def write_ranges(self, df: pd.DataFrame) -> None:
         """Write a ranges table (columns t_ns, tag, anchor, range_m, var_m2)."""
         self._write_table("ranges", _frame_columns("ranges", df))

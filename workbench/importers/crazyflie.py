@@ -362,9 +362,7 @@ def import_crazyflie(log_path: str | Path, anchors_yaml: str | Path, out_mcap: s
     data = read_crazyflie(log_path, anchors_yaml, t0_ns=t0_ns, sigma_m=sigma_m)
     with LogWriter(out_mcap, survey=data.survey, source=f"crazyflie uSD import of {log_path}") as w:
         w.write_tdoa(data.tdoa)
-        tr = data.truth
-        w.write_truth(tr["t_ns"].to_numpy(), TAG, tr["x_m"].to_numpy(), tr["y_m"].to_numpy(),
-                      tr["z_m"].to_numpy())
+        w.write_truth_table(data.truth)
     log.info("crazyflie: %d tdoa rows, %d truth rows, %d anchors", len(data.tdoa),
              len(data.truth), len(data.survey.anchors))
     return data

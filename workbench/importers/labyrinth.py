@@ -131,9 +131,7 @@ def import_labyrinth(folder: str | Path, out: str | Path, *, t0_ns: int = 0) -> 
     data = read_labyrinth(folder, t0_ns=t0_ns)
     with LogWriter(out, survey=data.survey, source=f"labyrinth-twr import of {folder}") as w:
         w.write_ranges(data.ranges)
-        tr = data.truth
-        w.write_truth(tr["t_ns"].to_numpy(), TAG, tr["x_m"].to_numpy(), tr["y_m"].to_numpy(),
-                      tr["z_m"].to_numpy())
+        w.write_truth_table(data.truth)
     log.info("labyrinth: %d ranges, %d truth rows, %d other lines skipped", len(data.ranges),
              len(data.truth), data.skipped_lines)
     return data

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from workbench.errors import WorkbenchError
+from workbench.cli import guarded
 from workbench.logformat import Log, read_log
 from workbench.survey import Survey, load_survey
 from workbench.twr.calibration import (
@@ -151,28 +151,27 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run uwb-calibrate; returns the exit status (0 ok, 1 on an error, printed as one line)."""
     args = _parser().parse_args(argv)
+    return guarded(lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
+    log_ = read_log(args.log, tables={"rx", "tx", "ranges", "truth"})
+    survey = load_survey(args.survey) if args.survey else log_.survey
+    if survey is None:
+        raise CalibrationError(f"{args.log} carries no survey; pass --survey site.toml")
+    stations = read_stations(args.stations) if args.stations else None
+    if not args.bin_m > 0:
+        raise CalibrationError(f"--bin-m must be positive, got {args.bin_m}")
+    result = calibrate(log_, survey, stations=stations, scheme=args.scheme, tag=args.tag,
+                       t_from_s=args.t_from_s, t_to_s=args.t_to_s, bin_m=args.bin_m)
     try:
-        log_ = read_log(args.log, tables={"rx", "tx", "ranges", "truth"})
-        survey = load_survey(args.survey) if args.survey else log_.survey
-        if survey is None:
-            raise CalibrationError(f"{args.log} carries no survey; pass --survey site.toml")
-        stations = read_stations(args.stations) if args.stations else None
-        if not args.bin_m > 0:
-            raise CalibrationError(f"--bin-m must be positive, got {args.bin_m}")
-        result = calibrate(log_, survey, stations=stations, scheme=args.scheme, tag=args.tag,
-                           t_from_s=args.t_from_s, t_to_s=args.t_to_s, bin_m=args.bin_m)
         Path(args.out).write_text(result.survey.to_toml(), encoding="utf-8")
-    except WorkbenchError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
     except OSError as err:
-        print(f"error: cannot write {args.out}: {err.strerror}", file=sys.stderr)
-        return 1
+        raise CalibrationError(f"cannot write {args.out}: {err.strerror}") from err
     print(report(result))
     print(f"wrote {args.out} ({len(result.fits)} anchors fitted from {result.n_ranges} ranges)",
           file=sys.stderr)
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())
