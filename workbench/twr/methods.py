@@ -4,7 +4,7 @@
     twr-powell   Powell on the range cost; two-anchor mode with bounds and history
     twr-bfgs     BFGS on the range cost; two-anchor mode with history (clipped to the box)
     twr-lsq      least squares (TRF) on the range cost; two-anchor mode with bounds and history
-    twr-ekf      constant-velocity EKF over single ranges, with innovation gating
+    twr-ekf      constant-velocity EKF over single ranges with the tag's range bias, gated
     twr-meas     a log that already holds ranges: windowed batched least squares
 
 Every method takes ranges from DS-TWR exchanges in the rx/tx tables (asymmetric
@@ -72,7 +72,7 @@ def twr_methods() -> list[TwrMethodSpec]:
         TwrMethodSpec("twr-lsq", "DS-TWR ranges, least squares (TRF) on the range cost; two-anchor "
                       "mode with bounds and history", "radio", replace(p, solver=TwrSolver.TRF)),
         TwrMethodSpec("twr-ekf", "DS-TWR or logged ranges, constant-velocity EKF over single "
-                      "ranges with innovation gating", "radio", replace(p, solver=TwrSolver.EKF)),
+                      "ranges with the tag's range bias, Huber-weighted and gated", "radio", replace(p, solver=TwrSolver.EKF)),
         TwrMethodSpec("twr-meas", "logged ranges (imported data): each anchor's latest range in "
                       "a window, batched least squares", "ranges",
                       replace(p, solver=TwrSolver.BATCHED, source=RangeSource.RANGES)),
@@ -175,10 +175,16 @@ def _track(e: Epochs, anchors_m: np.ndarray, dims: int, params: TwrParams) -> Fi
         return _empty(len(e))
     i0 = int(full[ok[0]])
     cfg = EkfConfig(accel_psd_m2_s3=params.accel_psd_m2_s3, gate_sigma=params.gate_sigma,
-                    reset_after=params.reset_after)
+                    reset_after=params.reset_after, range_bias_sigma_m=params.range_bias_sigma_m,
+                    range_bias_walk_m_sqrt_s=params.range_bias_walk_m_sqrt_s,
+                    huber_k=params.huber_k)
     r, v = e.arriving()
-    fb = run_ekf(anchors_m, e.t_ns[i0:], e.trigger[i0:], r[i0:], v[i0:], first.xyz_m[ok[0]],
-                 dims=dims, cfg=cfg)
+    track = run_ekf(anchors_m, e.t_ns[i0:], e.trigger[i0:], r[i0:], v[i0:], first.xyz_m[ok[0]],
+                    dims=dims, cfg=cfg)
+    fb = track.fixes
+    if cfg.has_bias:
+        log.info("twr-ekf: tag %s range bias %+.3f +- %.3f m at the end", e.tag[0],
+                 track.range_bias_m[-1], track.range_bias_sigma_m[-1])
     head = _empty(i0)
     return FixBatch(*(np.concatenate([getattr(head, f), getattr(fb, f)])
                       for f in ("xyz_m", "cov_m2", "residual_rms_m", "n_meas", "status")))

@@ -73,6 +73,11 @@ class TwrParams:
     accel_psd_m2_s3: float = 0.5
     gate_sigma: float = 4.0
     reset_after: int = 8
+    #: twr-ekf: prior 1-sigma of the tag's range bias (0: not estimated), its random walk
+    #: (m per root second), and Huber's constant on the normalized innovation (0: off).
+    range_bias_sigma_m: float = 0.2
+    range_bias_walk_m_sqrt_s: float = 0.001
+    huber_k: float = 1.345
 
 
 _ENUMS: dict[str, type[enum.StrEnum]] = {"solver": TwrSolver, "source": RangeSource,
@@ -153,8 +158,9 @@ def validate_twr(p: TwrParams, source: str) -> None:
     for key in _POSITIVE:
         if not getattr(p, key) > 0:
             raise MethodError(f"{source}: twr.{key} must be positive, got {getattr(p, key)!r}")
-    if p.margin_m < 0:
-        raise MethodError(f"{source}: twr.margin_m must be >= 0, got {p.margin_m!r}")
+    for key in ("margin_m", "range_bias_sigma_m", "range_bias_walk_m_sqrt_s", "huber_k"):
+        if not getattr(p, key) >= 0:
+            raise MethodError(f"{source}: twr.{key} must be >= 0, got {getattr(p, key)!r}")
     if p.reset_after < 1:
         raise MethodError(f"{source}: twr.reset_after must be >= 1, got {p.reset_after!r}")
     if p.bounds == "box" and (len(p.box_m) != 6 or not all(

@@ -39,10 +39,19 @@ def _one_round_bound_m(xy: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.trace(np.linalg.inv(fim), axis1=1, axis2=2))))
 
 
-def _run(r: np.ndarray, start_xy: np.ndarray, cfg: EkfConfig | None = None):
+def _track(r: np.ndarray, start_xy: np.ndarray, cfg: EkfConfig | None = None):
     t, idx, _ = _circle()
     x0 = np.array([start_xy[0], start_xy[1], 0.0])
     return run_ekf(ANCHORS, t, idx, r, np.full(N, SIGMA**2), x0, dims=2, cfg=cfg)
+
+
+def _run(r: np.ndarray, start_xy: np.ndarray, cfg: EkfConfig | None = None):
+    return _track(r, start_xy, cfg).fixes
+
+
+def _rmse(fb, xy: np.ndarray, rows: np.ndarray) -> float:
+    err = fb.xyz_m[rows, :2] - xy[rows]
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
 
 
 def test_ekf_tracks_a_moving_tag_from_single_ranges() -> None:
@@ -87,7 +96,41 @@ def test_a_lost_filter_reopens_after_a_run_of_gated_ranges() -> None:
     assert fb.ok[200:].all() and np.sqrt(np.mean(err**2)) <= _one_round_bound_m(xy)
 
 
+def test_ekf_estimates_the_tag_range_bias_every_range_carries() -> None:
+    # A tag's antenna-delay error adds the same offset to its range to every anchor.
+    _, idx, xy = _circle()
+    bias_m = 0.12
+    r = _ranges(idx, xy, 4) + bias_m
+    track = _track(r, xy[0])
+    settled = np.arange(100, N)
+    # The filter must find the bias within 3 of its own sigmas, and be sure of it: four
+    # anchors around the tag make a common offset observable, like a GNSS clock bias.
+    sd = track.range_bias_sigma_m[-1]
+    assert sd < SIGMA / 2 and abs(track.range_bias_m[-1] - bias_m) < 3 * sd
+    assert _rmse(track.fixes, xy, settled) <= _one_round_bound_m(xy)
+    # Without the bias state the same ranges pull every fix: the error is several times the
+    # bound (the bias is 2.4 sigma of a range, on every range).
+    plain = _run(r, xy[0], EkfConfig(range_bias_sigma_m=0.0))
+    assert _rmse(plain, xy, settled[plain.ok[settled]]) > 1.5 * _one_round_bound_m(xy)
+
+
+def test_huber_weight_bounds_the_pull_of_ranges_inside_the_gate() -> None:
+    # NLOS-like positive errors of 2-3.5 sigma pass the 4-sigma gate; Huber's weight takes
+    # them at reduced gain, so the track stays closer to the truth than at full weight.
+    _, idx, xy = _circle()
+    rng = np.random.default_rng(11)
+    nlos = rng.random(N) < 0.15
+    r = _ranges(idx, xy, 5) + nlos * rng.uniform(2.0, 3.5, N) * SIGMA
+    settled = np.arange(100, N)
+    robust = _run(r, xy[0], EkfConfig(range_bias_sigma_m=0.0))
+    full = _run(r, xy[0], EkfConfig(range_bias_sigma_m=0.0, huber_k=0.0))
+    assert _rmse(robust, xy, settled[robust.ok[settled]]) < _rmse(
+        full, xy, settled[full.ok[settled]])
+
+
 @pytest.mark.parametrize(("kwargs", "message"), [
+    ({"range_bias_sigma_m": -0.1}, "range_bias_sigma_m must be a number >= 0"),
+    ({"huber_k": float("nan")}, "huber_k must be a number >= 0"),
     ({"accel_psd_m2_s3": 0.0}, "accel_psd_m2_s3 must be a positive"),
     ({"gate_sigma": -1.0}, "gate_sigma must be a positive"),
     ({"reset_after": 0}, "reset_after must be >= 1"),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -18,9 +20,6 @@ from workbench.twr.methods import run_twr, twr_methods
 DATA = Path(__file__).resolve().parents[4] / "shared" / "realdata" / "labyrinth-twr"
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="labyrinth-twr dataset not present")
 EKF = next(s for s in twr_methods() if s.name == "twr-ekf").params
-#: A wheeled robot at walking pace: less process noise than the drone default (0.5); the
-#: value was picked from a sweep (0.05 to 3) on this run (docs/twr.md says so).
-ROBOT = replace(EKF, accel_psd_m2_s3=0.1)
 
 
 @pytest.fixture(scope="module")
@@ -45,16 +44,34 @@ def test_import_reads_every_range_truth_row_and_anchor(lab_log) -> None:
     assert lab_log.ranges["t_ns"].iloc[0] == round(0.127943992614746 * 1e9)
 
 
-def test_twr_ekf_on_real_ranges_against_ground_truth(lab_log) -> None:
-    # Measured: 0.22 m RMSE uncalibrated. The ranges run long (mean +0.12 m against the
-    # ground truth, slopes 1.02-1.05): a calibration fitted on the first 15 s (uwb-calibrate
-    # --t-to-s 15) and replayed on the held-out last 15 s gives 0.134 m, within the issue's
-    # 0.15 m target. The bounds below are those figures plus 0.01 m.
-    raw, n = _rmse(lab_log, lab_log.survey, ROBOT)
-    assert n >= 225 and raw < 0.23
+def test_twr_ekf_on_real_ranges_against_ground_truth(lab_log, caplog) -> None:
+    # twr-ekf as registered (drone process noise, no calibration) on the whole run. Measured
+    # 0.143 m over 231 fixes, against the 0.15 m target; the bound is that target.
+    with caplog.at_level(logging.INFO, logger="workbench.twr.methods"):
+        rmse, n = _rmse(lab_log, lab_log.survey, EKF)
+    assert n >= 225 and rmse <= 0.15
+    # The ranges run long: against the ground truth their median error is +0.104 m (mean
+    # +0.118 m, pulled up by NLOS-like outliers). The filter's range-bias state must find it
+    # within 3 of its own sigmas plus the median's standard error (0.0088 m = 1.2533 x
+    # 0.107 m / sqrt(233)).
+    found = re.search(r"range bias ([-+.0-9]+) \+- ([.0-9]+) m", caplog.text)
+    assert found, caplog.text
+    bias_m, sd_m = float(found[1]), float(found[2])
+    assert abs(bias_m - 0.104) < 3 * np.hypot(sd_m, 0.0088)
+    # Without the bias state every range pulls the track by the bias: measured 0.223 m.
+    plain, _ = _rmse(lab_log, lab_log.survey, replace(EKF, range_bias_sigma_m=0.0))
+    assert plain > 0.2
+
+
+def test_calibration_fitted_on_one_half_holds_on_the_other(lab_log) -> None:
+    # uwb-calibrate on the first 15 s, twr-ekf scored on the held-out last 15 s: measured
+    # 0.155 m against 0.157 m uncalibrated on the same span (the online range bias already
+    # takes the offset common to all anchors). The bounds are those figures plus 0.01 m.
+    raw, n_late = _rmse(lab_log, lab_log.survey, EKF, t_from_s=15.0)
     cal = calibrate(lab_log, lab_log.survey, t_to_s=15.0).survey
-    held_out, n_late = _rmse(lab_log, cal, ROBOT, t_from_s=15.0)
-    assert n_late >= 110 and held_out <= 0.145
+    held_out, n_cal = _rmse(lab_log, cal, EKF, t_from_s=15.0)
+    assert n_late >= 110 and n_cal >= 110
+    assert raw <= 0.167 and held_out <= 0.165
 
 
 def test_windowed_least_squares_on_real_ranges(lab_log) -> None:
