@@ -64,6 +64,7 @@ class StartPoint(enum.StrEnum):
 
     CENTROID = "centroid"
     CHAN = "chan"  # the closed-form fix where it exists
+    TRACK = "track"  # an earlier fix of the same tag (centroid for the first ones)
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,7 +99,7 @@ class SolverParams:
     loss: LossKind = LossKind.LINEAR
     f_scale_m: float = 0.3
     max_iter: int = 100
-    start: StartPoint = StartPoint.CENTROID
+    start: StartPoint = StartPoint.TRACK
     #: Bound the solution to the infrastructure's bounding box plus this margin; < 0: unbounded.
     bounds_margin_m: float = 1.0
     #: Fixes per solver call (the granularity of progress reports).

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -13,6 +14,10 @@ from workbench.solvers import FixBatch, solve_tdoa, solve_tdoa_chan
 
 #: progress(stage, done, total)
 Progress = Callable[[str, int, int], None]
+#: Per tag, the frames solved in each wave of a tracked start: every 16th, every 4th, all.
+_TRACK_STRIDES = (16, 4, 1)
+#: A tracked start older than this is not used: the fix starts at the configured point.
+TRACK_MAX_GAP_NS = 1_000_000_000
 
 
 def solve_chan(
@@ -38,13 +43,16 @@ def _solve_chunk(
     params: SolverParams,
     gating: GateParams,
     bounds: tuple[np.ndarray, np.ndarray] | None,
+    x0: np.ndarray | None = None,
 ) -> FixBatch:
-    """Return the fixes of one chunk of frames with the configured solver."""
+    """Return the fixes of one chunk of frames with the configured solver, started at ``x0``
+    (n, 3) where it is finite."""
     chan = None
     if params.kind is SolverKind.CHAN or params.start is StartPoint.CHAN:
         chan = solve_chan(anchors_m, dims, toa_m, toa_sigma_m, bounds, params.chan_variant.value)
         if params.kind is SolverKind.CHAN:
             return chan
+        x0 = chan.xyz_m
     return solve_tdoa(
         anchors_m,
         batch.pair_a,
@@ -53,7 +61,7 @@ def _solve_chunk(
         dims=dims,
         sigma_m=batch.sigma_m,
         cov_meas=batch.cov_m2,
-        x0=None if chan is None else chan.xyz_m,
+        x0=x0,
         method=params.kind.value,
         loss=params.loss.value,
         f_scale_m=params.f_scale_m,
@@ -61,6 +69,48 @@ def _solve_chunk(
         bounds=bounds,
         residual_gate_sigma=gating.residual_sigma or None,
     )
+
+
+@dataclass(frozen=True, slots=True)
+class Track:
+    """Which fixes follow one another: ``key`` (n,) the tag of each frame, ``t_ns`` (n,) its
+    time, for the frames of the batch in time order."""
+
+    key: np.ndarray
+    t_ns: np.ndarray
+
+
+def track_waves(track: Track, rows: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Return the solve order of ``rows`` as waves of (rows, seed): seed is the row whose
+    solution starts each fix, -1 for none (the configured start point).
+
+    Per tag, every 16th frame is solved first; then every 4th from the 16th frame before
+    it, then the rest from the 4th before: every seed is solved in an earlier wave, and is
+    at most 3 frames (at 50 Hz 60 ms) from the fixes of the last, largest wave. A seed more
+    than ``TRACK_MAX_GAP_NS`` older than its fix is not used.
+    """
+    _, key = np.unique(track.key[rows], return_inverse=True)
+    order = np.lexsort((track.t_ns[rows], key))  # by tag, then time
+    first = np.r_[True, key[order][1:] != key[order][:-1]]
+    start = np.maximum.accumulate(np.where(first, np.arange(len(rows)), 0))
+    rank = np.empty(len(rows), dtype=np.int64)
+    rank[order] = np.arange(len(rows)) - start
+    row_at = np.empty(len(rows), dtype=np.int64)  # (group start + rank) -> position in rows
+    row_at[np.arange(len(rows))] = order
+    base = np.empty(len(rows), dtype=np.int64)
+    base[order] = start
+    waves, done = [], np.zeros(len(rows), dtype=bool)
+    for stride, parent in zip(_TRACK_STRIDES, (None, *_TRACK_STRIDES[:-1])):
+        here = (rank % stride == 0) & ~done
+        pos = np.flatnonzero(here)
+        seed = np.full(len(pos), -1, dtype=np.int64)
+        if parent is not None:
+            src = row_at[base[pos] + rank[pos] // parent * parent]
+            near = track.t_ns[rows[pos]] - track.t_ns[rows[src]] <= TRACK_MAX_GAP_NS
+            seed = np.where(near, rows[src], -1)
+        waves.append((rows[pos], seed))
+        done |= here
+    return waves
 
 
 def solve_fixes(
@@ -74,31 +124,43 @@ def solve_fixes(
     bounds: tuple[np.ndarray, np.ndarray] | None,
     progress: Progress | None = None,
     rows: np.ndarray | None = None,
+    track: Track | None = None,
 ) -> FixBatch:
     """Return the fixes of the frames ``rows`` of ``batch`` (default: all), in chunks.
 
     Chan solves the arrivals ``toa_m`` (n, K) m with ``toa_sigma_m`` (n, K); TRF and GN
-    the batch's pairs.
+    the batch's pairs. With ``params.start = "track"`` and a ``track``, each fix starts from
+    an earlier fix of the same tag (:func:`track_waves`) where that one solved.
     """
     todo = np.arange(len(batch.pair_a)) if rows is None else rows
+    n = len(batch.pair_a)
+    if params.start is not StartPoint.TRACK or track is None or params.kind is SolverKind.CHAN:
+        waves = [(todo, np.full(len(todo), -1, dtype=np.int64))]
+    else:
+        waves = track_waves(track, todo)
+    xyz = np.full((n, 3), np.nan)
     parts: list[FixBatch] = []
-    for start in range(0, len(todo), params.chunk):
-        idx = todo[start : start + params.chunk]
-        parts.append(
-            _solve_chunk(
-                anchors_m,
-                dims,
-                batch.rows(idx),
-                toa_m[idx],
-                toa_sigma_m[idx],
-                params,
-                gating,
-                bounds,
-            )
-        )
-        if progress is not None:
-            progress("solve", start + len(idx), len(todo))
-    return concat_fixes(parts)
+    solved: list[np.ndarray] = []
+    done = 0
+    for wave, seed in waves:
+        for start in range(0, len(wave), params.chunk):
+            idx, src = wave[start : start + params.chunk], seed[start : start + params.chunk]
+            x0 = np.where((src >= 0)[:, None], xyz[np.maximum(src, 0)], np.nan)
+            fb = _solve_chunk(anchors_m, dims, batch.rows(idx), toa_m[idx], toa_sigma_m[idx],
+                              params, gating, bounds, x0)
+            xyz[idx] = np.where(fb.ok[:, None], fb.xyz_m, np.nan)
+            parts.append(fb)
+            solved.append(idx)
+            done += len(idx)
+            if progress is not None:
+                progress("solve", done, len(todo))
+    if len(waves) == 1:
+        return concat_fixes(parts)
+    at = np.empty(n, dtype=np.int64)  # batch row -> its position in the concatenated parts
+    at[np.concatenate(solved)] = np.arange(len(todo))
+    whole, take = concat_fixes(parts), at[todo]
+    return FixBatch(whole.xyz_m[take], whole.cov_m2[take], whole.residual_rms_m[take],
+                    whole.n_meas[take], whole.status[take])
 
 
 def predicted_ddiff_m(

@@ -23,7 +23,7 @@ from workbench.pipelines.output import (
     concat_outputs,
     measurement_frame,
 )
-from workbench.pipelines.solve import Progress, predicted_ddiff_m, solve_fixes
+from workbench.pipelines.solve import Progress, Track, predicted_ddiff_m, solve_fixes
 from workbench.solvers import FixBatch
 from workbench.solvers.fixes import STATUS_DTYPE, FixStatus
 from workbench.survey import Survey
@@ -100,6 +100,7 @@ def _solve(
         bounds,
         progress,
         rows=todo,
+        track=Track(epochs.frames.tag, epochs.frames.t_ns),
     )
     xyz, cov = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
     rms, n_meas = np.full(n, np.nan), np.zeros(n, dtype=np.int64)

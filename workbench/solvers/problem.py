@@ -305,7 +305,10 @@ def whitened(
     # exactly zero without masking.
     h, jac = predict(prob.anchors, prob.pa, prob.pb, x)
     r = prob.ddiff - h
-    return r, wh.apply(r), wh.apply(jac)
+    if wh.linv is None:
+        return r, wh.apply(r), wh.apply(jac)
+    both = wh.apply(np.concatenate([r[:, :, None], jac], axis=2))  # one stacked product
+    return r, both[:, :, 0], both[:, :, 1:]
 
 
 def robust_cost(e: np.ndarray, c: np.ndarray, loss: Loss) -> np.ndarray:
