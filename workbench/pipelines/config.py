@@ -103,7 +103,7 @@ class SolverParams:
     #: Bound the solution to the infrastructure's bounding box plus this margin; < 0: unbounded.
     bounds_margin_m: float = 1.0
     #: Fixes per solver call (the granularity of progress reports).
-    chunk: int = 2048
+    chunk: int = 8192
     #: Chan & Ho with K >= dims + 2 anchors: Chan & Ho's own two steps, or "constrained"
     #: (step 1 under its constraint), which has no singular locus with exactly dims + 2.
     chan_variant: ChanVariant = ChanVariant.TWO_STEP

@@ -30,6 +30,7 @@ from workbench.solvers.problem import (
     robust_cost,
     whitened,
 )
+from workbench.solvers.small import solve_small
 
 #: A fix has converged when its step is shorter than XTOL_M and shorter than CONTRACTION
 #: times its last accepted step: near a minimum Gauss-Newton contracts the error by about
@@ -81,35 +82,6 @@ class _State:
             fine=self.fine[idx],
             last=self.last[idx],
         )
-
-
-def solve_small(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Return x (n, d) with a x = b for stacked symmetric positive definite a (n, d, d).
-
-    d = 2 and 3 by the adjugate, other sizes by LAPACK. A singular matrix gives a NaN step,
-    whose cost is not finite, so the step is refused and the damping grows.
-    """
-    with np.errstate(divide="ignore", invalid="ignore"):  # a singular row gives NaN: refused
-        return _adjugate_solve(a, b)
-
-
-def _adjugate_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    d = a.shape[-1]
-    if d == 2:
-        a00, a01, a11 = a[:, 0, 0], a[:, 0, 1], a[:, 1, 1]
-        det = a00 * a11 - a01 * a01
-        return np.stack([a11 * b[:, 0] - a01 * b[:, 1], a00 * b[:, 1] - a01 * b[:, 0]],
-                        axis=1) / det[:, None]
-    if d == 3:
-        a00, a01, a02 = a[:, 0, 0], a[:, 0, 1], a[:, 0, 2]
-        a11, a12, a22 = a[:, 1, 1], a[:, 1, 2], a[:, 2, 2]
-        c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
-        c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
-        det = a00 * c00 + a01 * c01 + a02 * c02
-        b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-        return np.stack([c00 * b0 + c01 * b1 + c02 * b2, c01 * b0 + c11 * b1 + c12 * b2,
-                         c02 * b0 + c12 * b1 + c22 * b2], axis=1) / det[:, None]
-    return np.linalg.solve(a, b[:, :, None])[:, :, 0]
 
 
 def _damped_step(st: _State, loss: Loss, low: np.ndarray, high: np.ndarray) -> np.ndarray:

@@ -26,6 +26,7 @@ from workbench.solvers.fixes import (
     finish_batch,
 )
 from workbench.solvers.gauss_newton import solve_gn_core
+from workbench.solvers.small import inv_spd_small
 from workbench.solvers.problem import (
     Loss,
     TdoaProblem,
@@ -130,10 +131,7 @@ def _finalize(
     r, e, jw = whitened(prob, wh, x)
     jr = jw * loss_weights(e, c, loss)[:, :, None]
     normal = np.matmul(jr.transpose(0, 2, 1), jw)
-    eig = np.linalg.eigvalsh(normal)
-    singular = ~(eig[:, 0] > _SINGULAR_RATIO * eig[:, -1])
-    cov = np.full_like(normal, np.nan)
-    cov[~singular] = np.linalg.inv(normal[~singular])
+    cov, singular = inv_spd_small(normal, _SINGULAR_RATIO)
     n_meas = prob.valid.sum(axis=1)
     status = np.where(conv, FixStatus.OK.value, FixStatus.NO_CONVERGENCE.value)
     status = np.where(singular, FixStatus.SINGULAR_GEOMETRY.value, status)
