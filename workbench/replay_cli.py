@@ -16,8 +16,9 @@ import argparse
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -26,6 +27,8 @@ from analyses.metrics import summarize
 from workbench.cli import guarded
 from workbench.errors import WorkbenchError
 from workbench.pipelines import METHODS
+from workbench.pipelines.config import MethodConfig
+from workbench.pipelines.pool import warm
 from workbench.replay import ReplayResult, estimates_format, replay, resolve, write_estimates
 from workbench.rerun_sink import add_rerun_arguments, default_rrd_path, run_sinks
 from workbench.survey import load_survey
@@ -78,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--survey", type=Path, metavar="site.toml", help="use this survey, not the log's"
     )
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="processes for the solve stage (default: one per core; 1: none)")
     p.add_argument("--list-methods", action="store_true", help="print the methods and exit")
     for sink in SINKS:
         sink.add_arguments(p)
@@ -182,6 +187,23 @@ def _progress() -> Iterator[Callable[[str, int, int], None]]:
             bar.stop()
 
 
+#: Logs this large (about 90 s of a 10-tag, 50 Hz session) have enough fixes for the solve
+#: to go to worker processes; smaller ones never start them.
+WARM_LOG_BYTES = 16 << 20
+
+
+def _with_workers(resolved: tuple[Any, MethodConfig], workers: int | None
+                  ) -> tuple[Any, MethodConfig]:
+    """Return (method, config) solving on ``workers`` processes: --workers N if given, else
+    the variant's ``[solver] workers`` if it sets one other than 1, else one per core."""
+    method, config = resolved
+    if workers is None:
+        workers = config.solver.workers if config.solver.workers != 1 else 0
+    if workers < 0:
+        raise WorkbenchError(f"--workers must be >= 0, got {workers}")
+    return method, replace(config, solver=replace(config.solver, workers=workers))
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the command of parsed ``args``; returns the exit status."""
     if args.list_methods:
@@ -195,10 +217,12 @@ def run(args: argparse.Namespace) -> int:
     if not names:
         raise WorkbenchError("--method needs at least one method name")
     # bad inputs fail before a long run
-    resolved = [resolve(name, args.config) for name in names]
+    resolved = [_with_workers(resolve(name, args.config), args.workers) for name in names]
     if args.estimates is not None:
         estimates_format(args.estimates)
     survey = None if args.survey is None else load_survey(args.survey)
+    if args.log.is_file() and args.log.stat().st_size >= WARM_LOG_BYTES:
+        warm(resolved[0][1].solver.workers)  # worker processes start while the log is read
     lg = read_log(args.log, tables={"rx", "tx", "boot", "truth", "tdoa", "ranges", "status"})
     results = []
     with _progress() as progress:

@@ -104,6 +104,10 @@ class SolverParams:
     bounds_margin_m: float = 1.0
     #: Fixes per solver call (the granularity of progress reports).
     chunk: int = 8192
+    #: Processes that solve the chunks of a wave: 1 this process only, 0 one per core, N.
+    #: A solve of fewer than four chunks always runs here (workbench/pipelines/pool.py).
+    #: uwb-replay uses one per core unless told otherwise (--workers).
+    workers: int = 1
     #: Chan & Ho with K >= dims + 2 anchors: Chan & Ho's own two steps, or "constrained"
     #: (step 1 under its constraint), which has no singular locus with exactly dims + 2.
     chan_variant: ChanVariant = ChanVariant.TWO_STEP
@@ -225,6 +229,7 @@ def validate(config: MethodConfig, source: str) -> None:
         ("solver.f_scale_m", config.solver.f_scale_m > 0),
         ("solver.max_iter", config.solver.max_iter >= 1),
         ("solver.chunk", config.solver.chunk >= 1),
+        ("solver.workers", config.solver.workers >= 0),
         ("gating.residual_sigma", config.gating.residual_sigma >= 0),
         ("gating.nlos_gap_db", config.gating.nlos_gap_db >= 0),
         ("window.window_ms", config.window.window_ms > 0),

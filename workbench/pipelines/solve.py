@@ -10,6 +10,7 @@ import numpy as np
 from workbench.pipelines.config import GateParams, SolverKind, SolverParams, StartPoint
 from workbench.pipelines.measurements import TdoaBatch
 from workbench.pipelines.output import concat_fixes
+from workbench.pipelines.pool import map_ordered, workers_for
 from workbench.solvers import FixBatch, solve_tdoa, solve_tdoa_chan
 
 #: progress(stage, done, total)
@@ -141,19 +142,19 @@ def solve_fixes(
     xyz = np.full((n, 3), np.nan)
     parts: list[FixBatch] = []
     solved: list[np.ndarray] = []
-    done = 0
+    workers = workers_for(params.workers, -(-len(todo) // params.chunk))
     for wave, seed in waves:
-        for start in range(0, len(wave), params.chunk):
-            idx, src = wave[start : start + params.chunk], seed[start : start + params.chunk]
-            x0 = np.where((src >= 0)[:, None], xyz[np.maximum(src, 0)], np.nan)
-            fb = _solve_chunk(anchors_m, dims, batch.rows(idx), toa_m[idx], toa_sigma_m[idx],
-                              params, gating, bounds, x0)
+        chunks = [(wave[i : i + params.chunk], seed[i : i + params.chunk])
+                  for i in range(0, len(wave), params.chunk)]
+        tasks = ((anchors_m, dims, batch.rows(idx), toa_m[idx], toa_sigma_m[idx], params,
+                  gating, bounds, np.where((src >= 0)[:, None], xyz[np.maximum(src, 0)], np.nan))
+                 for idx, src in chunks)
+        for (idx, _), fb in zip(chunks, map_ordered(_solve_chunk, tasks, workers)):
             xyz[idx] = np.where(fb.ok[:, None], fb.xyz_m, np.nan)
             parts.append(fb)
             solved.append(idx)
-            done += len(idx)
             if progress is not None:
-                progress("solve", done, len(todo))
+                progress("solve", sum(len(s) for s in solved), len(todo))
     if len(waves) == 1:
         return concat_fixes(parts)
     at = np.empty(n, dtype=np.int64)  # batch row -> its position in the concatenated parts
