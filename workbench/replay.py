@@ -23,7 +23,7 @@ from workbench.pipelines import (
     method_label,
     run_method,
 )
-from workbench.pipelines.output import PipelineOutput
+from workbench.pipelines.output import PipelineOutput, str_categorical
 from workbench.pipelines.registry import LogTables
 from workbench.pipelines.solve import Progress
 from workbench.survey import Survey, load_survey
@@ -90,38 +90,62 @@ def _survey_of(log: Any, survey: Survey | str | Path | None) -> Survey:
     return own
 
 
-def truth_at(truth: pd.DataFrame, t_ns: np.ndarray, tag: np.ndarray) -> np.ndarray:
-    """Return (n, 3) truth positions interpolated at ``t_ns`` per ``tag`` (NaN outside its span)."""
+def truth_at(
+    truth: pd.DataFrame, t_ns: np.ndarray, tag: np.ndarray | pd.Categorical
+) -> np.ndarray:
+    """Return (n, 3) truth positions interpolated at ``t_ns`` per ``tag`` (NaN outside its span).
+
+    ``tag`` (n,): names, or a Categorical of them (as in an estimates table).
+    """
     out = np.full((len(t_ns), 3), np.nan)
     if not len(truth):
         return out
-    names = truth["tag"].astype(str).to_numpy()
-    for name in np.unique(tag.astype(str)):
-        rows = np.flatnonzero(tag == name)
-        sel = np.flatnonzero(names == name)
+    fix_tags = tag if isinstance(tag, pd.Categorical) else str_categorical(np.asarray(tag))
+    fix_codes = fix_tags.codes
+    truth_tags = truth["tag"].astype("category")
+    # a missing truth tag reads "nan", as astype(str) spells it: code -1 picks the last name
+    truth_names = np.append(np.asarray(truth_tags.cat.categories, dtype=object).astype(str), "nan")
+    truth_codes = truth_tags.cat.codes.to_numpy()
+    t_all = truth["t_ns"].to_numpy()
+    xyz = [truth[col].to_numpy(dtype=float) for col in ("x_m", "y_m", "z_m")]
+    for code, name in enumerate(fix_tags.categories):
+        sel = np.flatnonzero(np.isin(truth_codes, _code_positions(truth_names, str(name))))
         if not len(sel):
             continue
-        t = truth["t_ns"].to_numpy()[sel]
-        order = np.argsort(t, kind="stable")
-        t = t[order]
-        for j, col in enumerate(("x_m", "y_m", "z_m")):
-            v = truth[col].to_numpy(dtype=float)[sel][order]
-            out[rows, j] = np.interp(t_ns[rows], t, v, left=np.nan, right=np.nan)
+        rows = np.flatnonzero(fix_codes == code)
+        order = np.argsort(t_all[sel], kind="stable")
+        t = t_all[sel][order]
+        for j, v in enumerate(xyz):
+            out[rows, j] = np.interp(t_ns[rows], t, v[sel][order], left=np.nan, right=np.nan)
     return out
+
+
+def _code_positions(names: np.ndarray, name: str) -> np.ndarray:
+    """Return the categorical codes whose name is ``name`` (-1 for the trailing "nan")."""
+    hits = np.flatnonzero(names == name)
+    return np.where(hits == len(names) - 1, -1, hits)
+
+
+def _constant_categorical(value: str, n: int) -> pd.Categorical:
+    """Return ``pd.Categorical([value] * n)`` without building the list."""
+    if not n:
+        return pd.Categorical([value] * n)
+    return pd.Categorical.from_codes(np.zeros(n, dtype=np.int8), categories=[value])
 
 
 def estimates_frame(out: PipelineOutput, label: str, truth: pd.DataFrame | None) -> pd.DataFrame:
     """Return the estimates table of a pipeline's output (columns: BASE, [COV_Z], TAIL, [TRUTH])."""
     f = out.fixes
     cov = f.cov_m2
+    n = len(out.t_ns)
     cols: dict[str, Any] = {
         "t_ns": out.t_ns.astype(np.int64),
-        "tag": pd.Categorical(out.tag.astype(str)),
+        "tag": str_categorical(out.tag),
         "seq": out.seq.astype(np.int64),
-        "method": pd.Categorical([label] * len(out.t_ns)),
+        "method": _constant_categorical(label, n),
         "x_m": f.xyz_m[:, 0],
         "y_m": f.xyz_m[:, 1],
-        "z_m": f.xyz_m[:, 2] if out.dims == 3 else np.full(len(out.t_ns), np.nan),
+        "z_m": f.xyz_m[:, 2] if out.dims == 3 else np.full(n, np.nan),
         "cov_xx_m2": cov[:, 0, 0],
         "cov_xy_m2": cov[:, 0, 1],
         "cov_yy_m2": cov[:, 1, 1],
@@ -131,10 +155,10 @@ def estimates_frame(out: PipelineOutput, label: str, truth: pd.DataFrame | None)
     cols.update(
         n_anchors=out.n_anchors.astype(np.int64),
         residual_rms_m=f.residual_rms_m,
-        status=pd.Categorical(f.status.astype(str)),
+        status=str_categorical(f.status),
     )
     if truth is not None and len(truth):
-        p = truth_at(truth, out.t_ns, out.tag.astype(str))
+        p = truth_at(truth, out.t_ns, cols["tag"])
         d = f.xyz_m[:, : out.dims] - p[:, : out.dims]
         cols.update(
             truth_x_m=p[:, 0],

@@ -104,9 +104,13 @@ def test_truth_is_interpolated_at_each_fix_per_tag() -> None:
             "z_m": [0.0, 0.0, 0.0, 3.0],
         }
     )
-    p = truth_at(truth, np.array([5, 5, 20]), np.array(["T1", "T2", "T1"]))
+    tags = np.array(["T1", "T2", "T1", "T3"])  # T3 has no truth
+    p = truth_at(truth, np.array([5, 5, 20, 5]), tags)
     np.testing.assert_allclose(p[:2], [[0.5, 1.0, 0.0], [5.0, 0.0, 1.5]])
-    assert np.isnan(p[2]).all()  # no extrapolation past the truth
+    assert np.isnan(p[2:]).all()  # no extrapolation past the truth, nothing for T3
+    # the estimates table's categorical tag column gives the same positions
+    same = truth_at(truth.iloc[::-1], np.array([5, 5, 20, 5]), pd.Categorical(tags))
+    np.testing.assert_array_equal(same, p)
 
 
 def test_kalman_fixes_reach_the_causal_bound_at_100_and_500_ms(

@@ -142,8 +142,7 @@ def process_noise_ticks(dt_ticks: np.ndarray, params: ClockParams) -> np.ndarray
     offset row scaled from seconds to ticks; both oscillators of the pair contribute.
     """
     dt_s = np.asarray(dt_ticks, dtype=float) * TICK_S
-    q1 = params.clock_pair_factor * params.h0 / 2.0
-    q2 = params.clock_pair_factor * 2.0 * math.pi**2 * params.hm2
+    q1, q2 = _noise_coefficients(params)
     q = np.empty(dt_s.shape + (2, 2))
     q[..., 0, 0] = (q1 * dt_s + q2 * dt_s**3 / 3.0) / TICK_S**2
     q[..., 0, 1] = q[..., 1, 0] = q2 * dt_s**2 / 2.0 / TICK_S
@@ -151,9 +150,23 @@ def process_noise_ticks(dt_ticks: np.ndarray, params: ClockParams) -> np.ndarray
     return q
 
 
+def _noise_coefficients(params: ClockParams) -> tuple[float, float]:
+    """Return (q1, q2) of :func:`process_noise_ticks`: white FM and random-walk FM."""
+    q1 = params.clock_pair_factor * params.h0 / 2.0
+    q2 = params.clock_pair_factor * 2.0 * math.pi**2 * params.hm2
+    return q1, q2
+
+
+def offset_noise_ticks2(dt_ticks: np.ndarray, params: ClockParams) -> np.ndarray:
+    """Return Q[0, 0] (...,), ticks^2, of :func:`process_noise_ticks` over ``dt_ticks``."""
+    dt_s = np.asarray(dt_ticks, dtype=float) * TICK_S
+    q1, q2 = _noise_coefficients(params)
+    return (q1 * dt_s + q2 * dt_s**3 / 3.0) / TICK_S**2
+
+
 def offset_var_after_ticks2(p: np.ndarray, dt_ticks: np.ndarray, params: ClockParams) -> np.ndarray:
     """Return the offset variance (...,), ticks^2, of covariances ``p`` (..., 2, 2) after dt."""
-    q00 = process_noise_ticks(dt_ticks, params)[..., 0, 0]
+    q00 = offset_noise_ticks2(dt_ticks, params)
     return p[..., 0, 0] + 2.0 * dt_ticks * p[..., 0, 1] + dt_ticks**2 * p[..., 1, 1] + q00
 
 

@@ -6,18 +6,21 @@ time) x' = F x with F = [[1, dt], [0, 1]] and process noise Q from the oscillato
 (:func:`workbench.clocks.base.process_noise_ticks`). A SYNC reception measures the
 offset, H = [1, 0], with variance R = sync_var_factor * sigma_ts^2.
 
-The filter steps through every SYNC of the table for every anchor at once (an anchor
-that missed a SYNC is only predicted; the model composes exactly, F(a) F(b) = F(a+b)
-and Q(a+b) = F(b) Q(a) F(b)^T + Q(b), so this equals predicting across the gap).
-``backend = "filterpy"`` runs the same filter with ``filterpy.kalman.KalmanFilter``,
-one anchor at a time; the vectorised one is the default because it is about 50x
-faster on logs with many SYNCs, and tests hold the two equal.
+The filter steps through every SYNC of the table, one clock column at a time (an
+anchor that missed a SYNC is only predicted; the model composes exactly, F(a) F(b) =
+F(a+b) and Q(a+b) = F(b) Q(a) F(b)^T + Q(b), so this equals predicting across the gap).
+The default backend (``"numpy"``: numpy in, numpy out) writes the 2x2 algebra out on
+Python floats, a few dozen float operations per step; stepping (K,) numpy vectors
+instead costs a microsecond per call and was 4x slower with 8 anchors. ``backend =
+"filterpy"`` runs the same filter with ``filterpy.kalman.KalmanFilter``; the default
+is about 60x faster, and tests hold the two equal.
 
 Causal: a reception is mapped with the posterior of the last SYNC before it.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,78 +82,79 @@ def run_filter(syncs: SyncTable, params: ClockParams) -> KfHistory:
     return _filter_numpy(syncs, params)
 
 
-def _filter_numpy(syncs: SyncTable, params: ClockParams) -> KfHistory:
-    """Return the filter history, all anchors per SYNC step, the 2x2 algebra written out.
+#: Filter components kept per step, in the order of the history arrays.
+_COMPONENTS = ("x0", "x1", "p00", "p01", "p11")
 
-    State (x0, x1) and covariance (p00, p01, p11) are (K,) arrays; the update is the
-    Joseph form (I - K H) P (I - K H)^T + K R K^T with H = [1, 0].
-    """
+
+def _filter_numpy(syncs: SyncTable, params: ClockParams) -> KfHistory:
+    """Return the filter history, one clock column after another (:func:`_filter_column`)."""
     z, shift = centred_offsets(syncs)
     n, k_count = z.shape
-    r_var = params.sync_var_ticks2
     dts = np.diff(syncs.t_tx_ticks, prepend=syncs.t_tx_ticks[:1])
     q = process_noise_ticks(dts, params)
-    p_init = initial_covariance(params)
-    names = ("x0", "x1", "p00", "p01", "p11")
-    prior = {name: np.empty((n, k_count)) for name in names}
-    post = {name: np.empty((n, k_count)) for name in names}
-    x0, x1 = np.zeros(k_count), np.zeros(k_count)
-    p00, p01, p11 = (
-        np.full(k_count, p_init[0, 0]),
-        np.zeros(k_count),
-        np.full(k_count, p_init[1, 1]),
-    )
-    started = np.zeros(k_count, dtype=bool)
-    innov, innov_var = np.full((n, k_count), np.nan), np.full((n, k_count), np.nan)
-    for i in range(n):
-        dt = dts[i]
-        x0 = x0 + dt * x1
-        p00, p01, p11 = (
-            p00 + 2.0 * dt * p01 + dt * dt * p11 + q[i, 0, 0],
-            p01 + dt * p11 + q[i, 0, 1],
-            p11 + q[i, 1, 1],
-        )
-        for name, v in zip(names, (x0, x1, p00, p01, p11)):
-            prior[name][i] = v
-        zi = z[i]
-        meas = ~np.isnan(zi)
-        upd = meas & started
-        y = np.where(upd, zi - x0, 0.0)
-        s = p00 + r_var
-        k0, k1 = np.where(upd, p00 / s, 0.0), np.where(upd, p01 / s, 0.0)
-        x0, x1 = x0 + k0 * y, x1 + k1 * y
-        a = 1.0 - k0
-        p00, p01, p11 = (
-            a * a * p00 + k0 * k0 * r_var,
-            a * (p01 - k1 * p00) + k0 * k1 * r_var,
-            p11 - 2.0 * k1 * p01 + k1 * k1 * (p00 + r_var),
-        )
-        innov[i] = np.where(upd, y, np.nan)
-        innov_var[i] = np.where(upd, s, np.nan)
-        new = meas & ~started
-        if new.any():
-            x0, x1 = np.where(new, zi, x0), np.where(new, 0.0, x1)
-            p00 = np.where(new, p_init[0, 0], p00)
-            p01 = np.where(new, 0.0, p01)
-            p11 = np.where(new, p_init[1, 1], p11)
-            started |= new
-        for name, v in zip(names, (x0, x1, p00, p01, p11)):
-            post[name][i] = v
+    steps = (dts.tolist(), q[:, 0, 0].tolist(), q[:, 0, 1].tolist(), q[:, 1, 1].tolist())
+    prior, post = np.empty((5, n, k_count)), np.empty((5, n, k_count))
+    innov, innov_var = np.empty((n, k_count)), np.empty((n, k_count))
+    for k in range(k_count):
+        pr, po, y, s = _filter_column(z[:, k].tolist(), steps, params)
+        prior[:, :, k], post[:, :, k] = pr, po
+        innov[:, k], innov_var[:, k] = y, s
     n_meas = np.cumsum(~np.isnan(z), axis=0)
     return KfHistory(
         shift, _state(prior), _cov(prior), _state(post), _cov(post), innov, innov_var, n_meas
     )
 
 
-def _state(h: dict[str, np.ndarray]) -> np.ndarray:
-    """Return (n, K, 2) states from the component histories."""
-    return np.stack([h["x0"], h["x1"]], axis=-1)
+def _filter_column(
+    z: list[float],
+    steps: tuple[list[float], list[float], list[float], list[float]],
+    params: ClockParams,
+) -> tuple[list[list[float]], list[list[float]], list[float], list[float]]:
+    """Return (prior, post, innovation, innovation variance) of one column's filter.
+
+    ``z`` (n,) centred offsets (NaN: not heard); ``steps`` (dt, q00, q01, q11) per SYNC;
+    prior and post are the five components of :data:`_COMPONENTS`, each (n,). Until its
+    first SYNC the column is predicted from x = 0 and P0, then initialised on it; the
+    update is the Joseph form (I - K H) P (I - K H)^T + K R K^T with H = [1, 0].
+    """
+    n, r_var = len(z), params.sync_var_ticks2
+    p_init = initial_covariance(params)
+    pi00, pi11 = float(p_init[0, 0]), float(p_init[1, 1])
+    prior, post = [[0.0] * n for _ in _COMPONENTS], [[0.0] * n for _ in _COMPONENTS]
+    a0, a1, a2, a3, a4 = prior  # locals: the loop runs once per SYNC and column
+    b0, b1, b2, b3, b4 = post
+    innov, innov_var = [math.nan] * n, [math.nan] * n
+    x0 = x1 = p01 = 0.0
+    p00, p11, started = pi00, pi11, False
+    for i, (dt, q00, q01, q11, zi) in enumerate(zip(*steps, z)):
+        x0 = x0 + dt * x1
+        p00, p01, p11 = p00 + 2.0 * dt * p01 + dt * dt * p11 + q00, p01 + dt * p11 + q01, p11 + q11
+        a0[i], a1[i], a2[i], a3[i], a4[i] = x0, x1, p00, p01, p11
+        if zi == zi and started:  # a SYNC heard (not NaN): update
+            y, s = zi - x0, p00 + r_var
+            k0, k1 = p00 / s, p01 / s
+            x0, x1, a = x0 + k0 * y, x1 + k1 * y, 1.0 - k0
+            p00, p01, p11 = (
+                a * a * p00 + k0 * k0 * r_var,
+                a * (p01 - k1 * p00) + k0 * k1 * r_var,
+                p11 - 2.0 * k1 * p01 + k1 * k1 * (p00 + r_var),
+            )
+            innov[i], innov_var[i] = y, s
+        elif zi == zi:  # the first SYNC heard: initialise on it
+            x0, x1, p00, p01, p11, started = zi, 0.0, pi00, 0.0, pi11, True
+        b0[i], b1[i], b2[i], b3[i], b4[i] = x0, x1, p00, p01, p11
+    return prior, post, innov, innov_var
 
 
-def _cov(h: dict[str, np.ndarray]) -> np.ndarray:
-    """Return (n, K, 2, 2) symmetric covariances from the component histories."""
-    row0 = np.stack([h["p00"], h["p01"]], axis=-1)
-    row1 = np.stack([h["p01"], h["p11"]], axis=-1)
+def _state(h: np.ndarray) -> np.ndarray:
+    """Return (n, K, 2) states from the component histories (5, n, K)."""
+    return np.stack([h[0], h[1]], axis=-1)
+
+
+def _cov(h: np.ndarray) -> np.ndarray:
+    """Return (n, K, 2, 2) symmetric covariances from the component histories (5, n, K)."""
+    row0 = np.stack([h[2], h[3]], axis=-1)
+    row1 = np.stack([h[3], h[4]], axis=-1)
     return np.stack([row0, row1], axis=-2)
 
 
@@ -209,8 +213,9 @@ def map_from_states(
     propagated over tau - arrival_j.
     """
     arrival = syncs.t_tx_ticks[j] + syncs.zeta_ticks[k]
-    since = (q - local[j, k]) / (1.0 + x[j, k, 1])
-    var = offset_var_after_ticks2(p[j, k], since, params)
+    # take() on the anchor's column: numpy's slow path is fancy indexing with a scalar mixed in
+    since = (q - local[:, k].take(j)) / (1.0 + x[:, k, 1].take(j))
+    var = offset_var_after_ticks2(p[:, k].take(j, axis=0), since, params)
     return arrival + since, var
 
 
@@ -253,10 +258,13 @@ def causal_map(
         jj = np.maximum(j, 0)
         t_sync, var = map_from_states(syncs, x, p, local, jj, k, q, params)
         since = t_sync - (syncs.t_tx_ticks[jj] + syncs.zeta_ticks[k])
-        status = classify(np.where(j >= 0, n_meas[jj, k], 0), since, params)
+        status = classify(np.where(j >= 0, n_meas[:, k].take(jj), 0), since, params)
         ok = status == ClockStatus.OK
-        t_out[rows[ok], k], v_out[rows[ok], k] = t_sync[ok], var[ok]
-        s_out[rows, k] = status
+        # one write per column (a slice when every frame has a query); rows not OK stay NaN
+        at = slice(None) if len(rows) == len(query_ticks) else rows
+        t_out[at, k] = np.where(ok, t_sync, np.nan)
+        v_out[at, k] = np.where(ok, var, np.nan)
+        s_out[at, k] = status
     return t_out, v_out, s_out
 
 

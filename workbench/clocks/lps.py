@@ -26,7 +26,7 @@ from workbench.clocks.base import (
     SyncTable,
     empty_estimate,
     last_index_before,
-    process_noise_ticks,
+    offset_noise_ticks2,
     trace_frame,
 )
 from workbench.constants import TICK_S
@@ -93,7 +93,7 @@ def lps(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> Clock
         t_out[rows[good], k] = tx[jj[good]] + syncs.zeta_ticks[k] + since[good] * ratio[jj[good]]
         # the ratio is (mostly) the last two-SYNC ratio: the two-SYNC variance applies
         a = since[good] / np.diff(rx)[np.maximum(jj[good] - 1, 0)]
-        wander = process_noise_ticks(since[good], params)[:, 0, 0]
+        wander = offset_noise_ticks2(since[good], params)
         v_out[rows[good], k] = r_var * ((1 + a) ** 2 + a**2) + wander
         s_out[rows, k] = status
     resid = np.where(np.isnan(syncs.rx_ticks), np.nan, 0.0)

@@ -24,7 +24,7 @@ from workbench.clocks.base import (
     SyncTable,
     empty_estimate,
     last_index_before,
-    process_noise_ticks,
+    offset_noise_ticks2,
     trace_frame,
 )
 from workbench.constants import TICK_S
@@ -76,7 +76,7 @@ def two_sync(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> 
         status[(status == ClockStatus.OK) & (since > max_ticks)] = ClockStatus.STALE
         ok = status == ClockStatus.OK
         t_out[rows[ok], k] = t_hat[ok]
-        wander = process_noise_ticks(since[ok], params)[:, 0, 0]
+        wander = offset_noise_ticks2(since[ok], params)
         v_out[rows[ok], k] = r_var * ((1 + a[ok]) ** 2 + a[ok] ** 2) + wander
         s_out[rows, k] = status
     return ClockEstimate(t_out, v_out, s_out, _trace(syncs, params))

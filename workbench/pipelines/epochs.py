@@ -28,7 +28,12 @@ from workbench.errors import MethodError
 from workbench.events import Frame
 from workbench.pipelines.config import EpochParams
 from workbench.pipelines.corrections import power_bias_ticks
-from workbench.pipelines.unwrap import segment_starts, unwrap_groups
+from workbench.pipelines.unwrap import (
+    group_starts,
+    group_time_order,
+    segment_starts,
+    unwrap_groups,
+)
 from workbench.survey import Survey
 
 _RANGE, _SYNC = 0, 1  # codes of codes_of(rx["frame"], [RANGE, SYNC])
@@ -78,7 +83,7 @@ class Epochs:
 
 @dataclass(frozen=True)
 class _Columns:
-    """Per RX row: clock column (-1: not an anchor's) and local ticks since the column's origin.
+    """Per RX row: clock column (-1: not an anchor's), local ticks since the column's origin.
 
     ``local`` is float: the integer ticks plus any reception correction.
     """
@@ -86,6 +91,7 @@ class _Columns:
     of_row: np.ndarray
     local: np.ndarray
     anchor: np.ndarray  # (C,) anchor index of each column
+    node: np.ndarray  # per RX row: the index of its node among the anchors (-1: not one)
 
 
 def codes_of(column: pd.Series, names: list[str] | tuple[str, ...]) -> np.ndarray:
@@ -96,7 +102,9 @@ def codes_of(column: pd.Series, names: list[str] | tuple[str, ...]) -> np.ndarra
 
 
 def _col(df: pd.DataFrame, name: str, rows: np.ndarray) -> np.ndarray:
-    return df[name].to_numpy()[rows]
+    """Return column ``name`` at the ascending ``rows`` (the column itself, read-only, for all)."""
+    values = df[name].to_numpy()
+    return values if len(rows) == len(values) else values[rows]
 
 
 def _require_events(frames: np.ndarray) -> None:
@@ -112,8 +120,9 @@ def _require_events(frames: np.ndarray) -> None:
 def _pick_sync_node(rx: pd.DataFrame, frames: np.ndarray, survey: Survey, wanted: str) -> str:
     """Return the sync node: ``wanted`` if set, else the surveyed one heard most."""
     is_sync = frames == _SYNC
-    names = sorted(_values(rx["src"], is_sync))
-    counts = [int((is_sync & (codes_of(rx["src"], [n]) == 0)).sum()) for n in names]
+    heard = _code_counts(rx["src"], is_sync)
+    names = sorted(name for name, count in heard.items() if count)
+    counts = [heard[n] for n in names]
     if wanted:
         if wanted not in survey.sync_nodes:
             raise MethodError(f"epochs.sync_node {wanted!r} is not a sync node of the survey")
@@ -147,13 +156,11 @@ def _segments(
 
     A column is one stretch of a clock between restarts.
     """
-    order = np.lexsort((t_ns, group))
+    order = group_time_order(t_ns, group)
     ts, t_ns, group = ts[order], t_ns[order], group[order]
     unwrapped = unwrap_groups(ts, t_ns, group)
     restart = segment_starts(unwrapped, t_ns, group, params.clock_jump_ms * 1e-3, *boots)
-    first = np.ones(len(ts), dtype=bool)
-    first[1:] = group[1:] != group[:-1]
-    return order, unwrapped, np.cumsum(first | restart) - 1
+    return order, unwrapped, np.cumsum(group_starts(group) | restart) - 1
 
 
 def _anchor_columns(
@@ -167,20 +174,28 @@ def _anchor_columns(
     k_rx, k_tx = codes_of(rx["node"], anchors), codes_of(tx["node"], anchors)
     rx_rows = np.flatnonzero((k_rx >= 0) & (rx["ts"].to_numpy() >= 0))
     tx_rows = np.flatnonzero((k_tx >= 0) & (tx["ts"].to_numpy() >= 0))
-    ts = np.concatenate([_col(rx, "ts", rx_rows), _col(tx, "ts", tx_rows)]).astype(np.int64)
-    t_ns = np.concatenate([_col(rx, "t_ns", rx_rows), _col(tx, "t_ns", tx_rows)]).astype(np.int64)
+    ts = np.concatenate([_col(rx, "ts", rx_rows), _col(tx, "ts", tx_rows)])
+    t_ns = np.concatenate([_col(rx, "t_ns", rx_rows), _col(tx, "t_ns", tx_rows)])
+    ts, t_ns = ts.astype(np.int64, copy=False), t_ns.astype(np.int64, copy=False)
     group = np.concatenate([k_rx[rx_rows], k_tx[tx_rows]])
     order, unwrapped, column = _segments(ts, t_ns, group, params, _boots(boot, anchors))
-    starts = np.flatnonzero(np.diff(column, prepend=-1))
+    starts = np.flatnonzero(group_starts(column))
     origin = np.minimum.reduceat(unwrapped, starts) if len(starts) else np.empty(0, np.int64)
+    # a column's rows are one run of the sorted order: its origin repeats over the run
+    since_origin = unwrapped - np.repeat(origin, np.diff(np.append(starts, len(column))))
     of_row = np.full(len(rx), -1, dtype=np.int64)
     local = np.full(len(rx), -1.0)
     from_rx = order < len(rx_rows)
-    of_row[rx_rows[order[from_rx]]] = column[from_rx]
-    local[rx_rows[order[from_rx]]] = (unwrapped[from_rx] - origin[column[from_rx]]).astype(float)
+    target = rx_rows[order[from_rx]]
+    of_row[target] = column[from_rx]
+    local[target] = since_origin[from_rx].astype(float)
     if params.power_bias_correction:
-        local[rx_rows] += power_bias_ticks(rx["rxp_dbm"].to_numpy(dtype=float)[rx_rows])
-    return _Columns(of_row, local, group[order][starts])
+        rxp = rx["rxp_dbm"].to_numpy(dtype=float)
+        if len(rx_rows) == len(rx):  # every row: no gather and scatter
+            local += power_bias_ticks(rxp)
+        else:
+            local[rx_rows] += power_bias_ticks(rxp[rx_rows])
+    return _Columns(of_row, local, group[order][starts], k_rx)
 
 
 @dataclass(frozen=True)
@@ -213,8 +228,7 @@ def _sync_epochs(
     order, unwrapped, segment = _segments(
         ts, t_ns, np.zeros(len(ts), dtype=np.int64), params, _boots(boot, (sync,))
     )
-    keys, inverse = np.unique(np.column_stack([segment, unwrapped]), axis=0, return_inverse=True)
-    inverse = inverse.ravel()
+    keys, inverse = _unique_pairs(segment, unwrapped)
     epoch_t_ns = np.full(len(keys), np.iinfo(np.int64).max)
     np.minimum.at(epoch_t_ns, inverse, t_ns[order])
     of_source = np.empty(len(ts), dtype=np.int64)
@@ -225,6 +239,20 @@ def _sync_epochs(
     if len(missing) and len(tx_rows):
         of_row[missing] = _match_by_seq(rx, tx, missing, tx_rows, of_source[: len(tx_rows)], params)
     return _SyncEpochs(keys[:, 1], keys[:, 0], epoch_t_ns, of_row)
+
+
+def _unique_pairs(major: np.ndarray, minor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (keys (m, 2), inverse (n,)): np.unique of the rows (major, minor), axis=0.
+
+    The distinct pairs in lexicographic order and, per row, the index of its pair.
+    """
+    order = np.lexsort((minor, major))
+    ma, mi = major[order], minor[order]
+    new = np.ones(len(order), dtype=bool)
+    new[1:] = (ma[1:] != ma[:-1]) | (mi[1:] != mi[:-1])
+    inverse = np.empty(len(order), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return np.column_stack([ma[new], mi[new]]).astype(np.int64), inverse
 
 
 def _match_by_seq(
@@ -264,41 +292,88 @@ def _match_by_seq(
     return out
 
 
+def _frame_key(tag_code: np.ndarray, seq: np.ndarray) -> np.ndarray:
+    """Return one int64 per report, equal exactly when (tag, seq) are: a compact sort key."""
+    tag64, seq64 = tag_code.astype(np.int64), seq.astype(np.int64)
+    if not len(seq64):
+        return seq64
+    low, span = int(seq64.min()), int(seq64.max()) - int(seq64.min()) + 1
+    if span < 1 << 32:
+        return (tag64 + 1) * span + (seq64 - low)
+    return np.unique(np.column_stack([tag64, seq64]), axis=0, return_inverse=True)[1].ravel()
+
+
+def _first_per_cell(cell: np.ndarray, n_cells: int, order: np.ndarray) -> np.ndarray | None:
+    """Return the entries to keep, ascending: of each cell the one first in ``order``.
+
+    None when every cell holds at most one entry (nothing to drop).
+    """
+    counts = np.bincount(cell, minlength=n_cells)
+    if not len(cell) or counts.max() <= 1:
+        return None
+    position = np.empty(len(order), dtype=np.int64)
+    position[order] = np.arange(len(order))
+    repeated = np.flatnonzero(counts[cell] > 1)
+    repeated = repeated[np.lexsort((position[repeated], cell[repeated]))]
+    keep = counts[cell] == 1
+    keep[repeated[group_starts(cell[repeated])]] = True
+    return np.flatnonzero(keep)
+
+
+def _frames_of(
+    tag_code: np.ndarray, seq: np.ndarray, t_ns: np.ndarray, gap_ns: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (order, frame, firsts) of RANGE reports (n,).
+
+    ``order``: the reports by (tag, seq, host time); ``frame`` (n,): each report's frame
+    number in that order (a new tag+seq, or a gap over ``gap_ns``, starts one);
+    ``firsts``: each frame's first report.
+    """
+    key = _frame_key(tag_code, seq)
+    order = group_time_order(t_ns, key)
+    new = group_starts(key[order])
+    new[1:] |= np.diff(t_ns[order]) > gap_ns
+    frame = np.empty(len(order), dtype=np.int64)
+    frame[order] = np.cumsum(new) - 1
+    return order, frame, order[np.flatnonzero(new)]
+
+
 def _range_frames(
     rx: pd.DataFrame, is_range: np.ndarray, cols: _Columns, params: EpochParams
 ) -> tuple[FrameTable, int]:
-    """Return (frames, duplicate reports dropped) from the RX RANGE rows of anchors."""
+    """Return (frames, duplicate reports dropped) from the RX RANGE rows of anchors.
+
+    A clock column's second report of one frame (by host time) is a duplicate. Reports
+    are written into the table in row order: a log's rows are in time order, so the
+    reads and writes run along memory.
+    """
     rows = np.flatnonzero(is_range & (cols.of_row >= 0))
     src = rx["src"].astype("category")
     tag_code = src.cat.codes.to_numpy()[rows]
-    seq, t_ns = _col(rx, "seq", rows), _col(rx, "t_ns", rows).astype(np.int64)
-    order = np.lexsort((t_ns, seq, tag_code))
-    rows, tag_code, seq, t_ns = rows[order], tag_code[order], seq[order], t_ns[order]
-    new = np.ones(len(rows), dtype=bool)
-    new[1:] = (
-        (tag_code[1:] != tag_code[:-1])
-        | (seq[1:] != seq[:-1])
-        | (np.diff(t_ns) > params.frame_gap_ms * 1e6)
-    )
-    frame = np.cumsum(new) - 1
-    firsts = np.flatnonzero(new)
-    c_count = len(cols.anchor)
-    _, keep = np.unique(frame * c_count + cols.of_row[rows], return_index=True)
-    rx_ticks = np.full((len(firsts), c_count), np.nan)
-    rxp = np.full((len(firsts), c_count), np.nan)
-    where = (frame[keep], cols.of_row[rows[keep]])
-    rx_ticks[where] = cols.local[rows[keep]]
-    rxp[where] = rx["rxp_dbm"].to_numpy(dtype=float)[rows[keep]]
+    seq, t_ns = _col(rx, "seq", rows), _col(rx, "t_ns", rows).astype(np.int64, copy=False)
+    order, frame, firsts = _frames_of(tag_code, seq, t_ns, params.frame_gap_ms * 1e6)
     by_time = np.argsort(t_ns[firsts], kind="stable")
-    tags = np.asarray(src.cat.categories, dtype=object)[tag_code[firsts]]
+    rank = np.empty(len(firsts), dtype=np.int64)
+    rank[by_time] = np.arange(len(firsts))
+    c_count = len(cols.anchor)
+    column = cols.of_row[rows]
+    keep = _first_per_cell(frame * c_count + column, len(firsts) * c_count, order)
+    if keep is not None:
+        rows, frame, column = rows[keep], frame[keep], column[keep]
+    cell = rank[frame] * c_count + column  # the frame's row in time order, the report's column
+    rx_ticks = np.full(len(firsts) * c_count, np.nan)
+    rxp = np.full(len(firsts) * c_count, np.nan)
+    rx_ticks[cell] = cols.local[rows]
+    rxp[cell] = rx["rxp_dbm"].to_numpy(dtype=float)[rows]
+    first = firsts[by_time]
     table = FrameTable(
-        t_ns[firsts][by_time],
-        tags[by_time],
-        seq[firsts][by_time].astype(np.int64),
-        rx_ticks[by_time],
-        rxp[by_time],
+        t_ns[first],
+        np.asarray(src.cat.categories, dtype=object)[tag_code[first]],
+        seq[first].astype(np.int64),
+        rx_ticks.reshape(len(firsts), c_count),
+        rxp.reshape(len(firsts), c_count),
     )
-    return table, len(rows) - len(keep)
+    return table, len(order) - len(rows)
 
 
 def _sync_table(
@@ -327,12 +402,20 @@ def _sync_table(
     )
 
 
+def _code_counts(column: pd.Series, rows: np.ndarray) -> dict[str, int]:
+    """Return, per value of ``column``, how many of the boolean ``rows`` hold it."""
+    cat = column if isinstance(column.dtype, pd.CategoricalDtype) else column.astype("category")
+    names = np.asarray(cat.cat.categories, dtype=object)
+    codes = cat.cat.codes.to_numpy()[rows]
+    out: dict[str, int] = {}
+    for name, count in zip(names, np.bincount(codes[codes >= 0], minlength=len(names))):
+        out[str(name)] = out.get(str(name), 0) + int(count)
+    return out
+
+
 def _values(column: pd.Series, rows: np.ndarray) -> set[str]:
     """Return the distinct values of ``column`` at the boolean ``rows`` (via categorical codes)."""
-    cat = column if isinstance(column.dtype, pd.CategoricalDtype) else column.astype("category")
-    codes = np.unique(cat.cat.codes.to_numpy()[rows])
-    names = np.asarray(cat.cat.categories, dtype=object)
-    return {str(names[c]) for c in codes if c >= 0}
+    return {name for name, count in _code_counts(column, rows).items() if count}
 
 
 def _present_anchors(rx: pd.DataFrame, frames: np.ndarray, survey: Survey) -> tuple[str, ...]:
@@ -419,7 +502,7 @@ def assemble_epochs(
         )
     counts = {
         "range_reports": int(is_range.sum()),
-        "range_reports_unsurveyed": int((is_range & (codes_of(rx["node"], anchors) < 0)).sum()),
+        "range_reports_unsurveyed": int((is_range & (cols.node < 0)).sum()),
         "range_reports_duplicate": dupes,
         "range_reports_nlos": int((is_range & nlos & (cols.of_row >= 0)).sum()),
         "sync_receptions_nlos": int((is_sync_rx & nlos).sum()),

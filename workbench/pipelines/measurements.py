@@ -21,7 +21,7 @@ import numpy as np
 
 from workbench.constants import TICK_M
 from workbench.pipelines.config import MeasurementParams, PairMode, Reference
-from workbench.solvers import gate_physical
+from workbench.solvers.tdoa import gate_physical
 
 
 @dataclass(frozen=True)
@@ -99,25 +99,32 @@ def _reference_pairs(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Return (pair_a, pair_b, ddiff_m, var_b_m2) (n, K-1), valid pairs first in anchor order."""
     n, k_count = t_sync.shape
-    cols = np.arange(k_count)[None, :]
-    other = np.isfinite(t_sync) & (cols != ref[:, None])
-    order = np.argsort(~other, axis=1, kind="stable")[:, : max(k_count - 1, 1)]
-    b = np.where(np.take_along_axis(other, order, axis=1), order, -1)
-    rows = np.arange(n)[:, None]
-    safe_ref = np.maximum(ref, 0)[:, None]
-    dd = (t_sync[rows, np.maximum(b, 0)] - t_sync[rows, safe_ref]) * TICK_M
-    dd = np.where(b >= 0, dd, np.nan)
-    a = np.where(b >= 0, safe_ref, -1)
-    return a, b, dd, np.where(b >= 0, v_m2[rows, np.maximum(b, 0)], 1.0)
+    p = max(k_count - 1, 1)
+    other = np.isfinite(t_sync) & (np.arange(k_count)[None, :] != ref[:, None])
+    cell = np.flatnonzero(other)  # row-major: each frame's anchors in order
+    row, col = np.divmod(cell, k_count)
+    per_row = other.sum(axis=1)
+    slot = row * p + np.arange(len(cell)) - np.repeat(np.cumsum(per_row) - per_row, per_row)
+    b = np.full(n * p, -1, dtype=np.int64)
+    b[slot] = col
+    t_flat = t_sync.reshape(-1)
+    dd = np.full(n * p, np.nan)
+    dd[slot] = (t_flat[cell] - t_flat[row * k_count + ref[row]]) * TICK_M
+    var = np.ones(n * p)
+    var[slot] = v_m2.reshape(-1)[cell]
+    b = b.reshape(n, p)
+    a = np.where(b >= 0, np.maximum(ref, 0)[:, None], -1)
+    return a, b, dd.reshape(n, p), var.reshape(n, p)
 
 
 def _reference_cov(var_b: np.ndarray, var_ref: np.ndarray, used: np.ndarray) -> np.ndarray:
     """Return (n, P, P): v_ref 1 1^T + diag(v_b) on the used block, identity on padding."""
-    both = used[:, :, None] & used[:, None, :]
-    cov = np.where(both, var_ref[:, None, None], 0.0)
-    p = used.shape[1]
-    diag = np.arange(p)
-    cov[:, diag, diag] += np.where(used, var_b, 1.0)
+    n, p = used.shape
+    cov = np.broadcast_to(var_ref[:, None, None], (n, p, p)).copy()
+    row, col = np.nonzero(~used)  # few: padding and gated measurements
+    cov[row, col, :] = 0.0
+    cov[row, :, col] = 0.0
+    cov.reshape(n, p * p)[:, :: p + 1] += np.where(used, var_b, 1.0)
     return cov
 
 

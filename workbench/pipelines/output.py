@@ -67,20 +67,73 @@ def measurement_frame(
     ``names`` (K,) the anchor of each index used in pair_a / pair_b (may repeat: clock
     columns of one anchor).
     """
-    fix, col = np.nonzero(pair_a >= 0)
+    cell = np.flatnonzero(pair_a >= 0)  # row-major (fix, pair) order, as np.nonzero gives
     unique = pd.Index(list(dict.fromkeys(names)))
     lut = unique.get_indexer(pd.Index(list(names))).astype(np.int64)
+
+    def at(values: np.ndarray) -> np.ndarray:
+        return np.asarray(values).reshape(-1)[cell]
+
+    def anchor(pair: np.ndarray) -> pd.Categorical:
+        return pd.Categorical.from_codes(lut[at(pair)], categories=unique, validate=False)
+
     return pd.DataFrame(
         {
-            "fix": fix.astype(np.int64),
-            "anchor_a": pd.Categorical.from_codes(lut[pair_a[fix, col]], categories=unique),
-            "anchor_b": pd.Categorical.from_codes(lut[pair_b[fix, col]], categories=unique),
-            "ddiff_m": ddiff_m[fix, col],
-            "sigma_m": sigma_m[fix, col],
-            "gated": gated[fix, col],
-            "residual_m": residual_m[fix, col],
+            "fix": cell // max(pair_a.shape[1], 1),
+            "anchor_a": anchor(pair_a),
+            "anchor_b": anchor(pair_b),
+            "ddiff_m": at(ddiff_m),
+            "sigma_m": at(sigma_m),
+            "gated": at(gated),
+            "residual_m": at(residual_m),
         }
     )
+
+
+def str_categorical(values: np.ndarray) -> pd.Categorical:
+    """Return ``pd.Categorical(values.astype(str))``, converting only the distinct values.
+
+    ``values`` (n,) of any dtype; they are factorized first (hash for objects, a few
+    whole-column comparisons for numpy strings), so the str conversion and the sort
+    touch the distinct values alone.
+    """
+    values = np.asarray(values)
+    if values.dtype == object:
+        # values that are equal but print apart (None and NaN, 1 and 1.0) would merge
+        plain = pd.api.types.infer_dtype(values, skipna=False) == "string"
+    else:
+        plain = values.dtype.kind in "Uiub"
+    if not len(values) or values.ndim != 1 or not plain:
+        return pd.Categorical(values.astype(str))
+    if values.dtype.kind == "U":
+        codes, uniques = _factorize_strings(values)
+    else:
+        codes, uniques = pd.factorize(values, use_na_sentinel=False)
+    names = np.asarray(uniques, dtype=object).astype(str)
+    categories, remap = np.unique(names, return_inverse=True)
+    return pd.Categorical.from_codes(remap.ravel()[codes], categories=categories, validate=False)
+
+
+def _factorize_strings(values: np.ndarray, few: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Return (codes (n,), uniques) of a numpy string column, in order of first appearance.
+
+    Status-like columns hold a handful of values, one of them nearly everywhere: each
+    distinct value costs one comparison with what is left, which shrinks fast. Past
+    ``few`` values the rest goes to pd.factorize.
+    """
+    codes = np.empty(len(values), dtype=np.int64)
+    left, rest = np.arange(len(values)), values
+    uniques: list[str] = []
+    while len(rest) and len(uniques) < few:
+        same = rest == rest[0]
+        codes[left[same]] = len(uniques)
+        uniques.append(rest[0])
+        left, rest = left[~same], rest[~same]
+    if len(rest):
+        more_codes, more = pd.factorize(rest, use_na_sentinel=False)
+        codes[left] = more_codes + len(uniques)
+        uniques.extend(np.asarray(more, dtype=object).tolist())
+    return codes, np.array(uniques, dtype=object)
 
 
 _FIX_FIELDS = ("xyz_m", "cov_m2", "residual_rms_m", "n_meas", "status")

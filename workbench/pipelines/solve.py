@@ -167,9 +167,19 @@ def solve_fixes(
 def predicted_ddiff_m(
     anchors_m: np.ndarray, dims: int, xyz_m: np.ndarray, pair_a: np.ndarray, pair_b: np.ndarray
 ) -> np.ndarray:
-    """Return (n, P) |p - b| - |p - a| at the fixes ``xyz_m`` (n, 3) (NaN: unsolved, padding)."""
-    anchors = np.asarray(anchors_m, dtype=float)[:, :dims]
-    p = xyz_m[:, None, :dims]
-    da = np.linalg.norm(p - anchors[np.maximum(pair_a, 0)], axis=2)
-    db = np.linalg.norm(p - anchors[np.maximum(pair_b, 0)], axis=2)
+    """Return (n, P) |p - b| - |p - a| at the fixes ``xyz_m`` (n, 3) (NaN: unsolved, padding).
+
+    Each fix's distances to its K anchors are computed once and looked up per pair; the
+    squares are summed x, y, z in turn on (n, K) columns (a reduction over a length-3 axis
+    costs numpy far more per element).
+    """
+    anchors = np.asarray(anchors_m, dtype=float)
+    diffs = [xyz_m[:, d, None] - anchors[None, :, d] for d in range(dims)]
+    sq_m2 = diffs[0] * diffs[0]
+    for diff in diffs[1:]:
+        sq_m2 = sq_m2 + diff * diff
+    dist_m = np.sqrt(sq_m2)
+    rows = np.arange(len(dist_m))[:, None]
+    da = dist_m[rows, np.maximum(pair_a, 0)]
+    db = dist_m[rows, np.maximum(pair_b, 0)]
     return np.where((pair_a >= 0) & (pair_b >= 0), db - da, np.nan)

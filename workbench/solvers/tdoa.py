@@ -90,7 +90,8 @@ def gate_physical(
             f"{pa.shape}, {pb.shape}, {dd.shape}"
         )
     used = (pa >= 0) & (pb >= 0) & np.isfinite(dd)
-    base = np.linalg.norm(anchors[np.where(used, pa, 0)] - anchors[np.where(used, pb, 0)], axis=-1)
+    baseline_m = np.linalg.norm(anchors[:, None, :] - anchors[None, :, :], axis=-1)  # K x K once
+    base = baseline_m[np.where(used, pa, 0), np.where(used, pb, 0)]
     with np.errstate(invalid="ignore"):
         return used & (np.abs(dd) < base + margin_m)
 

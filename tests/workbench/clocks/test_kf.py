@@ -38,6 +38,26 @@ def test_numpy_filter_equals_filterpy_filter() -> None:
     np.testing.assert_allclose(a.innov_ticks, b.innov_ticks, rtol=0, atol=1e-6)
 
 
+def test_numpy_filter_equals_filterpy_for_an_anchor_that_starts_late() -> None:
+    # anchor 1 is heard from SYNC 40 on (a late power-up): its filter starts there, and
+    # every prior (the smoother's input) and posterior after that equals filterpy's
+    s = make_clocks(5, n_sync=120, miss_prob=0.1)
+    rx = s.syncs.rx_ticks.copy()
+    rx[:40, 1] = np.nan
+    syncs = replace(s.syncs, rx_ticks=rx)
+    a = run_filter(syncs, ClockParams())
+    b = run_filter(syncs, ClockParams(backend=KfBackend.FILTERPY))
+    np.testing.assert_array_equal(a.n_meas, b.n_meas)
+    assert a.n_meas[39, 1] == 0 and a.n_meas[40, 1] == 1
+    rows = np.arange(len(rx))[:, None]
+    after = rows > np.argmax(a.n_meas > 0, axis=0)[None, :]  # past each anchor's first SYNC
+    for got, want in ((a.x_prior, b.x_prior), (a.x_post, b.x_post)):
+        np.testing.assert_allclose(got[after][:, 0], want[after][:, 0], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(got[after][:, 1], want[after][:, 1], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(a.p_prior[after], b.p_prior[after], rtol=1e-7, atol=1e-20)
+    np.testing.assert_allclose(a.p_post[after], b.p_post[after], rtol=1e-7, atol=1e-20)
+
+
 def test_kf_mapped_times_equal_between_backends() -> None:
     s = make_clocks(4, n_sync=120, miss_prob=0.1)
     a = estimate_clocks(ClockModel.KF, s.syncs, s.query_ticks, ClockParams())

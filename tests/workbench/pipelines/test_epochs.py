@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -85,6 +86,45 @@ def test_duplicate_reports_are_dropped_and_counted() -> None:
     parts, counts = assemble_epochs(rx, lg.tx, lg.survey, EpochParams())
     assert counts["range_reports_duplicate"] == 10
     assert len(parts[0].frames) == 50
+
+
+def _same_epochs(a: Epochs, b: Epochs) -> None:
+    for got, want in (
+        (a.frames.t_ns, b.frames.t_ns),
+        (a.frames.tag, b.frames.tag),
+        (a.frames.seq, b.frames.seq),
+        (a.frames.rx_ticks, b.frames.rx_ticks),
+        (a.frames.rxp_dbm, b.frames.rxp_dbm),
+        (a.syncs.t_tx_ticks, b.syncs.t_tx_ticks),
+        (a.syncs.rx_ticks, b.syncs.rx_ticks),
+        (a.column_anchor, b.column_anchor),
+    ):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_epochs_do_not_depend_on_the_row_order_of_the_log() -> None:
+    # a merged capture need not be time-ordered: frames, SYNCs and clock columns are the same
+    lg = make_log(13, duration_s=12.0, loss_prob=0.1, reboots={"C": 6.02})
+    rx = lg.rx.iloc[np.random.default_rng(2).permutation(len(lg.rx))].reset_index(drop=True)
+    tx = lg.tx.iloc[::-1].reset_index(drop=True)
+    ordered, counts = _one(lg)
+    shuffled, counts_shuffled = _one(replace(lg, rx=rx, tx=tx))
+    assert counts == counts_shuffled and counts["clock_columns"] == 4
+    _same_epochs(shuffled, ordered)
+
+
+def test_a_duplicate_report_keeps_the_earliest_copy_in_any_row_order() -> None:
+    # each copy arrives 1 ms after the original with another timestamp: dropped, not used
+    lg = make_log(14, duration_s=5.0)
+    dup = lg.rx[lg.rx["frame"] == "RANGE"].sample(12, random_state=3).copy()
+    dup["t_ns"] += 1_000_000
+    dup["ts"] += 5000
+    rx = pd.concat([lg.rx, dup], ignore_index=True)
+    rx = rx.iloc[np.random.default_rng(4).permutation(len(rx))].reset_index(drop=True)
+    clean, _ = _one(lg)
+    parts, counts = assemble_epochs(rx, lg.tx, lg.survey, EpochParams())
+    assert counts["range_reports_duplicate"] == 12
+    _same_epochs(parts[0], clean)
 
 
 def test_a_log_without_range_receptions_is_refused() -> None:

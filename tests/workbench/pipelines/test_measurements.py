@@ -8,7 +8,8 @@ import pytest
 from workbench.constants import TICK_M
 from workbench.pipelines.config import MeasurementParams, PairMode, Reference
 from workbench.pipelines.measurements import build_tdoa
-from workbench.solvers import solve_tdoa
+from workbench.pipelines.solve import predicted_ddiff_m
+from workbench.solvers import gate_physical, solve_tdoa
 
 ANCHORS = np.array([[0, 0, 0], [6, 0, 0], [6, 5, 0], [0, 5, 0]], dtype=float)
 
@@ -183,3 +184,48 @@ def test_without_clock_variance_every_arrival_has_the_stamp_variance() -> None:
     )
     v = 2.0 * TICK_M**2
     np.testing.assert_allclose(b.cov_m2[0], v * (np.eye(3) + np.ones((3, 3))))
+
+
+def test_a_gated_measurement_leaves_identity_in_its_row_and_column_of_the_covariance() -> None:
+    # the middle difference is gated (as in the physical-gate test): it drops out of the
+    # correlated block, like padding, so the solver's whitening ignores it
+    t = _times(np.array([1.0, 1.0, 0.0]))
+    t[0, 2] += 20.0 / TICK_M
+    b = build_tdoa(t, np.zeros((1, 4)), np.zeros((1, 4)), ANCHORS, 2, MeasurementParams(), 1.0, 0.0)
+    v = TICK_M**2
+    assert b.gated[0].tolist() == [False, True, False]
+    np.testing.assert_array_equal(b.cov_m2[0, 1], [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(b.cov_m2[0, :, 1], [0.0, 1.0, 0.0])
+    np.testing.assert_allclose(b.cov_m2[0][np.ix_([0, 2], [0, 2])], v * (np.eye(2) + 1.0))
+
+
+def _random_pairs(rng: np.random.Generator, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (pair_a, pair_b) (n, k - 1) over k anchors with padding (-1) mixed in."""
+    a = rng.integers(0, k, (n, k - 1))
+    b = rng.integers(0, k, (n, k - 1))
+    pad = rng.random((n, k - 1)) < 0.2
+    return np.where(pad, -1, a), np.where(pad, -1, b)
+
+
+@pytest.mark.parametrize("dims", [2, 3])
+def test_the_gate_and_the_residual_geometry_equal_the_per_pair_formulas(dims: int) -> None:
+    # The vectorised forms look distances and baselines up in per-fix / K x K tables; the
+    # same floating-point operations per pair, so equal to the last bit.
+    rng = np.random.default_rng(dims)
+    anchors = rng.uniform(-10, 10, (7, 3))
+    a, b = _random_pairs(rng, 500, 7)
+    dd = rng.normal(0, 8, a.shape)
+    dd[rng.random(a.shape) < 0.1] = np.nan
+    used = (a >= 0) & (b >= 0) & np.isfinite(dd)
+    pa, pb = np.where(used, a, 0), np.where(used, b, 0)
+    base = np.linalg.norm(anchors[pa, :dims] - anchors[pb, :dims], axis=-1)
+    with np.errstate(invalid="ignore"):
+        want = used & (np.abs(dd) < base + 0.3)
+    np.testing.assert_array_equal(gate_physical(anchors, a, b, dd, 0.3, dims=dims), want)
+    xyz = rng.uniform(-12, 12, (500, 3))
+    xyz[::17] = np.nan  # unsolved fixes
+    p = xyz[:, None, :dims]
+    da = np.linalg.norm(p - anchors[np.maximum(a, 0), :dims], axis=2)
+    db = np.linalg.norm(p - anchors[np.maximum(b, 0), :dims], axis=2)
+    want_dd = np.where((a >= 0) & (b >= 0), db - da, np.nan)
+    np.testing.assert_array_equal(predicted_ddiff_m(anchors[:, :dims], dims, xyz, a, b), want_dd)

@@ -7,7 +7,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from workbench.constants import TICK_S, TS_MASK, TS_WRAP
-from workbench.pipelines.unwrap import segment_starts, unwrap_by_node, unwrap_groups
+from workbench.pipelines.unwrap import (
+    group_time_order,
+    segment_starts,
+    stable_order,
+    unwrap_by_node,
+    unwrap_groups,
+)
 
 S = round(1 / TICK_S)  # ticks per second
 
@@ -81,3 +87,40 @@ def test_a_boot_line_marks_a_restart_even_without_a_visible_jump() -> None:
     group = np.zeros(6, dtype=np.int64)
     starts = segment_starts(ticks, t_ns, group, 0.25, np.array([t_ns[3] - 1]), np.array([0]))
     assert np.flatnonzero(starts).tolist() == [3]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    rows=st.lists(st.tuples(st.integers(0, 5), st.integers(-3, 3)), max_size=60),
+    presorted=st.booleans(),
+)
+def test_group_time_order_is_the_lexsort_by_group_then_host_time(
+    rows: list[tuple[int, int]], presorted: bool
+) -> None:
+    # few distinct times and groups: ties everywhere, which must keep row order
+    t_ns = np.array([t for t, _ in rows], dtype=np.int64)
+    group = np.array([g for _, g in rows], dtype=np.int64)
+    if presorted:
+        by_time = np.argsort(t_ns, kind="stable")
+        t_ns, group = t_ns[by_time], group[by_time]
+    np.testing.assert_array_equal(group_time_order(t_ns, group), np.lexsort((t_ns, group)))
+
+
+def test_stable_order_sorts_small_and_wide_integer_keys_like_a_stable_argsort() -> None:
+    rng = np.random.default_rng(1)
+    for high in (3, 65_535, 65_536, 2**40):  # radix sort below a 2^16 span, else numpy's
+        key = rng.integers(-7, high, 5000)
+        np.testing.assert_array_equal(stable_order(key), np.argsort(key, kind="stable"))
+
+
+def test_restarts_are_the_same_for_a_boot_whether_groups_are_contiguous_or_not() -> None:
+    t_s = np.arange(12) * 0.1
+    t_ns = np.rint(t_s * 1e9).astype(np.int64) + 1_765_000_000_000_000_000  # epoch-scale
+    group = np.repeat([0, 1], 6)
+    ticks = np.rint(t_s * S).astype(np.int64)
+    boot_t, boot_g = np.array([t_ns[8] - 1]), np.array([1])
+    sorted_rows = segment_starts(ticks, t_ns, group, 0.25, boot_t, boot_g)
+    assert np.flatnonzero(sorted_rows).tolist() == [8]
+    swap = np.r_[6:12, 0:6]  # group 1 first: still contiguous runs, not ascending codes
+    swapped = segment_starts(ticks[swap], t_ns[swap], group[swap], 0.25, boot_t, boot_g)
+    assert np.flatnonzero(swapped).tolist() == [2]
