@@ -84,6 +84,8 @@ def main() -> None:
     ap.add_argument("--tags", type=int, default=10)
     ap.add_argument("--rate", type=float, default=50.0)
     ap.add_argument("--trf-fixes", type=int, default=500, help="frames for the TRF per-fix figure")
+    ap.add_argument("--workers", type=int, default=0,
+                    help="solver processes, as uwb-replay --workers (default: one per core)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         path = args.log or args.keep or Path(tmp) / "bench.mcap"
@@ -95,12 +97,15 @@ def main() -> None:
 def run(path: Path, args: argparse.Namespace) -> None:
     """Replay ``path`` with the method and print the figures, then profile the replay alone."""
     from workbench.logformat import read_log
+    from workbench.pipelines.pool import warm
     from workbench.replay import replay
 
+    parallel = {"solver": {"workers": args.workers}}
     t0 = time.perf_counter()
+    warm(args.workers)  # as uwb-replay: the solver processes start while the log is read
     lg = read_log(path, tables={"rx", "tx", "boot", "truth"})
     t1 = time.perf_counter()
-    result = replay(lg, args.method)
+    result = replay(lg, args.method, config=parallel)
     t2 = time.perf_counter()
     events = len(lg.rx) + len(lg.tx)
     est = result.estimates
@@ -124,10 +129,14 @@ def run(path: Path, args: argparse.Namespace) -> None:
         + f", estimates+truth {other:.2f} s"
     )
     print(f"peak RSS of the replay process: {peak_mb:.0f} MB")
-    gn = result.timings_s["solve"] / len(est) * 1e6
+    serial = replay(lg, args.method, config={"solver": {"workers": 1}})
+    gn = serial.timings_s["solve"] / len(est) * 1e6
+    print(f"solve stage: {result.timings_s['solve']:.2f} s on {args.workers or 'every'} "
+          f"core(s), {serial.timings_s['solve']:.2f} s in one process")
     trf, n_trf = trf_us_per_fix(lg, est["t_ns"].to_numpy(), args.trf_fixes)
     print(
-        f"solve stage per fix: {args.method} {gn:.1f} us (batched over {len(est):,} fixes); "
+        f"solve stage per fix, one process: {args.method} {gn:.1f} us (batched over "
+        f"{len(est):,} fixes); "
         f"tdoa-kf-trf (scipy TRF, one call per fix) {trf:.0f} us over its first {n_trf:,} fixes; "
         f"ratio {trf / gn:.0f}x"
     )
@@ -137,10 +146,10 @@ def run(path: Path, args: argparse.Namespace) -> None:
         f"({events / trf_wall:,.0f} radio events/s)"
     )
     prof = cProfile.Profile()
-    prof.runcall(replay, lg, args.method)
+    prof.runcall(replay, lg, args.method, config={"solver": {"workers": 1}})
     out = io.StringIO()
     pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(12)
-    print("profile of the replay (after read_log), top 12 by own time:")
+    print("profile of the replay in one process (after read_log), top 12 by own time:")
     print("\n".join(line for line in out.getvalue().splitlines()[6:] if line.strip()))
 
 

@@ -6,6 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 
 from workbench.pipelines.config import GateParams, SolverKind, SolverParams, StartPoint
 from workbench.pipelines.measurements import TdoaBatch
@@ -90,7 +91,7 @@ def track_waves(track: Track, rows: np.ndarray) -> list[tuple[np.ndarray, np.nda
     at most 3 frames (at 50 Hz 60 ms) from the fixes of the last, largest wave. A seed more
     than ``TRACK_MAX_GAP_NS`` older than its fix is not used.
     """
-    _, key = np.unique(track.key[rows], return_inverse=True)
+    key = pd.factorize(track.key[rows])[0]  # hashing: no sort of the tag strings
     order = np.lexsort((track.t_ns[rows], key))  # by tag, then time
     first = np.r_[True, key[order][1:] != key[order][:-1]]
     start = np.maximum.accumulate(np.where(first, np.arange(len(rows)), 0))
