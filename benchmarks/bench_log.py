@@ -2,6 +2,8 @@
 
 Each phase runs in its own process so its peak resident memory is its own.
 Run: .venv/bin/python benchmarks/bench_log.py [--events 2000000]
+ or: .venv/bin/python benchmarks/bench_log.py --file LOG.mcap [--tables rx,tx,boot,truth]
+     [--repeat 5]   (read_log of an existing log, wall and CPU seconds, a fresh process each)
 """
 
 from __future__ import annotations
@@ -108,6 +110,35 @@ def phase_read(path: Path, mode: str) -> dict[str, float]:
             "peak_mb": _peak_rss_mb() - base_mb}
 
 
+def phase_read_file(path: Path, tables: str) -> dict[str, float]:
+    """Return wall and CPU seconds (all threads) of one read_log of ``path`` (tables a,b,..)."""
+    import warnings
+
+    from workbench.logformat import read_log
+
+    wanted = set(tables.split(",")) if tables else None
+    base_mb = _peak_rss_mb()
+    wall, cpu = time.perf_counter(), time.process_time()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a cut file is timed as read, warning and all
+        log = read_log(path, tables=wanted)
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    rows = sum(len(log.table(t)) for t in (wanted or ("rx",)))
+    return {"wall_s": wall, "cpu_s": cpu, "rows": rows, "peak_mb": _peak_rss_mb() - base_mb}
+
+
+def read_file(path: str, tables: str, repeat: int) -> None:
+    """Print the wall and CPU seconds of read_log on an existing file, each run a new process."""
+    runs = [_run_phase("readfile", path, tables) for _ in range(repeat)]
+    wall = sorted(r["wall_s"] for r in runs)
+    cpu = sorted(r["cpu_s"] for r in runs)
+    print(f"read_log({path}, tables={tables or 'all'}): {runs[0]['rows']:.0f} rows, "
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    print(f"wall s: min {wall[0]:.3f}  median {wall[len(wall) // 2]:.3f}  max {wall[-1]:.3f}")
+    print(f"CPU s:  min {cpu[0]:.3f}  median {cpu[len(cpu) // 2]:.3f}  max {cpu[-1]:.3f}  "
+          f"(every thread; {repeat} runs, peak memory {runs[0]['peak_mb']:.0f} MB over imports)")
+
+
 def phase_per_event_baseline(path: Path, n_msgs: int) -> dict[str, float]:
     """Return msg/s of plain mcap with one JSON message per event (the ceiling batching lifts)."""
     from mcap.reader import make_reader
@@ -142,14 +173,22 @@ def _run_phase(*args: str) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--events", type=int, default=2_000_000)
+    parser.add_argument("--file", help="time read_log of this existing log instead")
+    parser.add_argument("--tables", default="rx,tx,boot,truth",
+                        help="tables for --file, comma-separated ('' for all)")
+    parser.add_argument("--repeat", type=int, default=5, help="runs for --file")
     parser.add_argument(BASE_FLAG, nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.phase:
         name, path, *values = args.phase
         fn = {"write": lambda: phase_write(Path(path), int(values[0]), int(values[1])),
               "read": lambda: phase_read(Path(path), values[0]),
+              "readfile": lambda: phase_read_file(Path(path), values[0] if values else ""),
               "baseline": lambda: phase_per_event_baseline(Path(path), int(values[0]))}[name]
         print(json.dumps(fn()))
+        return
+    if args.file:
+        read_file(args.file, args.tables, args.repeat)
         return
     print(f"{args.events} RX events (SYNC and RANGE) from {len(ANCHORS)} gateways, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")

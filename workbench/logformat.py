@@ -9,33 +9,30 @@ caps Python at about 200k messages/s.
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import logging
-import struct
 import warnings
-import zlib
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Iterator, Mapping, NamedTuple
+from typing import IO, Any, Iterator, Mapping
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.json as pajson
-import zstandard
-from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
-from mcap.data_stream import ReadDataStream
-from mcap.opcode import Opcode
-from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from workbench import __version__
+from workbench.batchjson import CompactDecoder, Filled, Layout, Runs
 from workbench.errors import LogFormatError
 from workbench.ingest import EVENT_COLUMNS, TABLE_OF_KIND, Batch, Columns, ColumnType
 from workbench.ingest import GatewayIngest, GatewayStats
+from workbench.jsonitems import Codes as _Codes
+from workbench.mcapchunk import READ_ERRORS, PendingChunk, ReadAhead
+from workbench.mcapchunk import chunk_records as chunk_records  # public here before the split
 from workbench.survey import Survey, parse_survey
 
 log = logging.getLogger(__name__)
@@ -80,8 +77,9 @@ _DESCRIPTIONS = {
     _F: "number; null where the field was empty",
     _Y: "the piece's bytes, each byte as one code point U+0000..U+00FF (latin-1)",
 }
-#: What the mcap stream reader raises at a cut or a damaged record (CRC errors are ValueError).
-_READ_ERRORS = (McapError, struct.error, EOFError, zstandard.ZstdError, ValueError)
+#: Worker threads that decode batch groups while a read goes on (chunks have their own).
+_WORKERS = 2
+_READ_BUFFER = 4 << 20  # bytes
 
 
 def _json_type(ctype: ColumnType) -> dict[str, Any]:
@@ -561,10 +559,11 @@ class RawChunk:
 class _Stream:
     """One sequential pass over an MCAP file that stops quietly at a cut and says why."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, pool: ThreadPoolExecutor | None = None) -> None:
         self.path = Path(path)
         self.cut: str | None = None
         self.complete = False
+        self._pool = pool  # decompresses chunks; a pass without one makes its own
 
     def records(self, skip: set[int] | None = None) -> Iterator[Any]:
         """Yield every complete record up to the end of the file or the first damaged byte.
@@ -572,26 +571,37 @@ class _Stream:
         Chunks are opened here, with their CRC checked, rather than by the stream
         reader: its own CRC option also sums every byte of the file, a cost for
         nothing when the writer leaves the data section CRC at 0, as mcap's does.
+        Each chunk is decompressed on a worker thread while the records before it
+        are handed out, and its message indexes cut out the wanted messages.
         """
         with self._open() as f:
-            records = _IndexSkippingReader(f, emit_chunks=True).records
-            while True:
-                try:
-                    record = next(records)
-                    inner = (chunk_records(record, skip) if isinstance(record, Chunk)
-                             else (record,))
-                except StopIteration:
-                    self.complete = True
-                    return
-                except _READ_ERRORS as err:
-                    self.cut = f"{type(err).__name__} {err}".strip()
-                    log.debug("%s: reading stopped at byte %d: %s", self.path, f.tell(), self.cut)
-                    return
-                yield from inner
+            pool = self._pool or ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-chunk")
+            ahead = ReadAhead(f, pool)
+            try:
+                while True:
+                    try:
+                        item = ahead.next()
+                        inner = (item.records(skip) if isinstance(item, PendingChunk)
+                                 else (item,))
+                    except StopIteration:
+                        self.complete = True
+                        return
+                    except READ_ERRORS as err:
+                        self.cut = f"{type(err).__name__} {err}".strip()
+                        log.debug("%s: reading stopped at byte %d: %s", self.path,
+                                  ahead.position, self.cut)
+                        return
+                    yield from inner
+            finally:
+                ahead.close()
+                if pool is not self._pool:
+                    pool.shutdown(wait=True)
 
     def _open(self) -> IO[bytes]:
         try:
-            f = open(self.path, "rb")
+            # A large buffer serves the many small record reads from memory: each read that
+            # goes to the system releases the GIL and then queues for it behind the decoders.
+            f = open(self.path, "rb", buffering=_READ_BUFFER)
         except FileNotFoundError:
             raise LogFormatError(f"log {self.path} does not exist") from None
         except OSError as err:
@@ -612,64 +622,11 @@ class _Stream:
             )
 
 
-class _IndexSkippingReader(StreamReader):
-    """mcap's stream reader, minus the parsing of message index records, which reading
-    a whole log never uses (one per channel per chunk: a third of the reading time).
-    mcap is pinned to 1.6, whose ``_read_record`` this overrides."""
-
-    def _read_record(self, opcode: int, length: int) -> Any:
-        if opcode == Opcode.MESSAGE_INDEX:
-            self._stream.read(length)
-            return None
-        return super()._read_record(opcode, length)
-
-
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish
-
-
-def chunk_records(chunk: Chunk, skip: set[int] | None = None) -> list[Any]:
-    """Return the records of ``chunk``, its CRC checked, like mcap's ``breakup_chunk``;
-    messages of the channels in ``skip`` are left out.
-
-    Messages, nearly every record of a log, are cut out of the decompressed chunk with one
-    struct call each instead of mcap's five stream reads: reading a log with half a
-    million raw chunks spent most of its time there. Other records go through mcap.
-    """
-    if chunk.compression not in ("zstd", ""):
-        return breakup_chunk(chunk, validate_crc=True)
-    data = (zstandard.decompress(chunk.data, chunk.uncompressed_size)
-            if chunk.compression == "zstd" else chunk.data)
-    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise ValueError(f"chunk CRC mismatch at log time {chunk.message_start_time}")
-    out: list[Any] = []
-    view = memoryview(data)
-    pos, end, head = 0, len(data), _MESSAGE_HEAD.size
-    while pos < end:
-        opcode, length = data[pos], int.from_bytes(view[pos + 1:pos + 9], "little")
-        body = pos + 9
-        if opcode == Opcode.MESSAGE:
-            _, _, channel, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
-            if skip and channel in skip:
-                pos = body + length
-                continue
-            out.append(Message(channel_id=channel, log_time=log_time,
-                               data=data[pos + head:body + length],
-                               publish_time=publish_time, sequence=sequence))
-        elif opcode == Opcode.CHANNEL:
-            out.append(Channel.read(ReadDataStream(io.BytesIO(data[body:body + length]))))
-        elif opcode == Opcode.SCHEMA:
-            out.append(Schema.read(ReadDataStream(io.BytesIO(data[body:body + length]))))
-        pos = body + length
-    if pos != end:
-        raise ValueError("chunk records overrun the chunk")
-    return out
-
-
 class _LogScan:
     """Walk a uwb-workbench log: check its format record, collect attachments, yield messages."""
 
-    def __init__(self, path: str | Path) -> None:
-        self.stream = _Stream(path)
+    def __init__(self, path: str | Path, pool: ThreadPoolExecutor | None = None) -> None:
+        self.stream = _Stream(path, pool)
         self.metadata: dict[str, str] | None = None
         self.attachments: dict[str, bytes] = {}
         self.gateways: dict[str, str] = {}
@@ -728,43 +685,68 @@ def _arrow_schema(table: str) -> pa.Schema:
     return pa.schema(fields)
 
 
-class _Codes(NamedTuple):
-    """A string column as integer codes into its own list of categories."""
-
-    codes: np.ndarray
-    categories: list[str]
-
-
 class _TableDecoder:
-    """Collects the batch messages of one table and decodes them group by group into columns."""
+    """Collects the batch messages of one table and decodes them group by group into columns.
+
+    With a pool, each full group is decoded on a worker while reading goes on; its
+    future joins ``submitted``, the pass's list of groups in the order they filled up.
+    """
 
     _GROUP_BYTES = 16 << 20
 
-    def __init__(self, table: str, path: Path) -> None:
+    def __init__(self, table: str, path: Path, pool: ThreadPoolExecutor | None = None,
+                 submitted: list[Future[Any]] | None = None) -> None:
         self.table = table
         self._path = path
         self._schema = _arrow_schema(table)
+        names = {name for name, _ in _message_columns(table)}
+        layout = Layout(_message_columns(table), table in _PER_GATEWAY,
+                        frozenset(_OPTIONAL & names))
+        self._compact = CompactDecoder(layout) if layout.supported else None
+        self._pool = pool
+        self._submitted = [] if submitted is None else submitted
         self._payloads: list[bytes] = []
         self._bytes = 0
-        self._groups: list[dict[str, Any]] = []
+        self._groups: list[Future[dict[str, Any]]] = []
 
     def add(self, payload: bytes) -> None:
         """Queue one message's JSON payload."""
-        if b"\n" in payload or b"\r" in payload:
-            # Line breaks are JSON whitespace outside strings; newline-delimited parsing needs none.
-            payload = payload.replace(b"\n", b" ").replace(b"\r", b" ")
         self._payloads.append(payload)
         self._bytes += len(payload)
         if self._bytes >= self._GROUP_BYTES:
-            self._parse_group()
+            self.close_group()
 
-    def _parse_group(self) -> None:
+    def close_group(self, parts: int = 1) -> None:
+        """Start decoding the messages queued since the last group (at once, without a pool),
+        as up to ``parts`` groups that workers can decode side by side."""
         if not self._payloads:
             return
+        payloads, self._payloads, self._bytes = self._payloads, [], 0
+        step = -(-len(payloads) // max(1, parts))
+        for start in range(0, len(payloads), step):
+            group = payloads[start:start + step]
+            if self._pool is None:
+                done: Future[dict[str, Any]] = Future()
+                done.set_result(self._decode(group))  # raises here, as the caller expects
+            else:
+                done = self._pool.submit(self._decode, group)
+                self._submitted.append(done)
+            self._groups.append(done)
+
+    def _decode(self, payloads: list[bytes]) -> dict[str, Any]:
+        """Return the columns of one group: the compact decoder's, else the general path's."""
+        group = None if self._compact is None else self._compact.decode(payloads)
+        return self._parse_json(payloads) if group is None else group
+
+    def _parse_json(self, payloads: list[bytes]) -> dict[str, Any]:
+        """Return the columns of a group parsed as general JSON (any layout, any writer)."""
+        # Line breaks are JSON whitespace outside strings; newline-delimited parsing needs none.
+        payloads[:] = [p.replace(b"\n", b" ").replace(b"\r", b" ")
+                       if b"\n" in p or b"\r" in p else p for p in payloads]
         # A block must hold the longest message: pyarrow never splits a row across blocks.
-        block = max(1 << 22, 2 * max(len(p) for p in self._payloads))
-        buf = b"\n".join(self._payloads)
-        self._payloads, self._bytes = [], 0
+        block = max(1 << 22, 2 * max(len(p) for p in payloads))
+        buf = b"\n".join(payloads)
+        payloads.clear()  # the caller's list too: the messages now live in buf only
         opts = pajson.ParseOptions(explicit_schema=self._schema, unexpected_field_behavior="ignore")
         try:
             tab = pajson.read_json(pa.BufferReader(buf), parse_options=opts,
@@ -772,9 +754,10 @@ class _TableDecoder:
         except (pa.ArrowInvalid, pa.ArrowTypeError) as err:
             raise LogFormatError(f"{self._path}: a {self.table} batch is malformed: {err}") from err
         del buf
-        self._groups.append(self._columns(tab))
+        group = self._columns(tab)
         del tab
         pa.default_memory_pool().release_unused()  # the group now lives in numpy memory
+        return group
 
     def _columns(self, tab: pa.Table) -> dict[str, Any]:
         t_col = tab.column("t_ns")
@@ -811,20 +794,49 @@ class _TableDecoder:
 
     def frame(self) -> pd.DataFrame:
         """Return the decoded table, sorted by t_ns (stable)."""
-        self._parse_group()
+        self.close_group()
         groups, self._groups = self._groups, []
-        return _frame_of_groups(self.table, groups)
+        return _frame_of_groups(self.table, [g.result() for g in groups], self._pool)
 
 
-def _frame_of_groups(table: str, groups: list[dict[str, Any]]) -> pd.DataFrame:
-    """Return the table made of column groups (numpy arrays, or _Codes for strings)."""
+def _frame_of_groups(table: str, groups: list[dict[str, Any]],
+                     pool: ThreadPoolExecutor | None = None) -> pd.DataFrame:
+    """Return the table made of column groups (numpy arrays, or _Codes for strings), sorted
+    stably by t_ns; with a pool, its columns are merged and sorted in parallel."""
     if not groups:
         return empty_table(table)
-    cols = {}
-    for name, ctype in TABLES[table]:
-        parts = [g.pop(name) for g in groups]  # each group column is freed once merged
-        cols[name] = _merge_codes(parts) if ctype is ColumnType.STR else np.concatenate(parts)
-    return _sorted_frame(cols)
+    t = np.concatenate([g.pop("t_ns") for g in groups])
+    order = np.argsort(t, kind="stable") if len(t) > 1 and np.any(t[1:] < t[:-1]) else None
+
+    def column(spec: tuple[str, ColumnType]) -> Any:
+        name, ctype = spec
+        if name == "t_ns":
+            return t if order is None else t[order]
+        # Each group's column is freed once merged, so the groups shrink as columns are made.
+        return _sorted_column([g.pop(name) for g in groups], ctype, order)
+
+    specs = TABLES[table]
+    cols = list(map(column, specs) if pool is None else pool.map(column, specs))
+    return pd.DataFrame(dict(zip([name for name, _ in specs], cols)), copy=False)
+
+
+def _sorted_column(parts: list[Any], ctype: ColumnType, order: np.ndarray | None) -> Any:
+    """Return one column of the frame: its group parts joined and put in ``order``."""
+    fills = {p.value for p in parts if isinstance(p, Filled)}
+    if len(fills) == 1 and all(isinstance(p, Filled) for p in parts):
+        return np.full(sum(p.rows for p in parts), fills.pop(), dtype=np.int64)
+    if fills:
+        parts = [np.full(p.rows, p.value, dtype=np.int64) if isinstance(p, Filled) else p
+                 for p in parts]
+    if ctype is ColumnType.STR:
+        merged = _merge_codes(parts)
+        del parts[:]  # the caller's list too: each part is freed before the sorted copy
+        codes = merged.codes if order is None else merged.codes[order]
+        return pd.Categorical.from_codes(codes,
+                                         categories=pd.Index(merged.categories, dtype="str"))
+    col = np.concatenate(parts)
+    del parts[:]
+    return col if order is None else col[order]
 
 
 def _arrow_to_numpy(arr: pa.Array, ctype: ColumnType) -> Any:
@@ -842,39 +854,31 @@ def _arrow_to_numpy(arr: pa.Array, ctype: ColumnType) -> Any:
     return np.array(arr.to_numpy(zero_copy_only=False), dtype=dtype)
 
 
-def _merge_codes(parts: list[_Codes]) -> _Codes:
+def _merge_codes(parts: list[_Codes | Runs]) -> _Codes:
     """Return one code column over the sorted union of the parts' categories."""
     union = sorted(set().union(*(p.categories for p in parts)))
+    if all(isinstance(p, _Codes) and p.categories == union for p in parts):
+        return _Codes(np.concatenate([p.codes for p in parts]), union)  # nothing to remap
     index = {c: i for i, c in enumerate(union)}
     remapped = []
     for p in parts:
         lut = np.array([index[c] for c in p.categories], dtype=np.int32)
         remapped.append(lut[p.codes] if len(p.codes) else p.codes.astype(np.int32))
-    return _Codes(np.concatenate(remapped), union)
-
-
-def _sorted_frame(cols: dict[str, Any]) -> pd.DataFrame:
-    """Return a DataFrame of ``cols`` sorted stably by t_ns, building one column at a time."""
-    t = cols["t_ns"]
-    order = np.argsort(t, kind="stable") if len(t) > 1 and np.any(t[1:] < t[:-1]) else None
-    for name in list(cols):  # one column at a time: each unsorted original is freed at once
-        col = cols.pop(name)
-        if isinstance(col, _Codes):
-            codes = col.codes if order is None else col.codes[order]
-            cols[name] = pd.Categorical.from_codes(
-                codes, categories=pd.Index(col.categories, dtype="str"))
-        else:
-            cols[name] = col if order is None else col[order]
-        del col
-    return pd.DataFrame(cols, copy=False)
+    if all(isinstance(p, Runs) for p in parts):  # one string per message: expanded once
+        return _Codes(np.repeat(np.concatenate(remapped), np.concatenate([p.rows for p in parts])),
+                      union)
+    expanded = [np.repeat(codes, p.rows) if isinstance(p, Runs) else codes
+                for codes, p in zip(remapped, parts)]
+    return _Codes(np.concatenate(expanded), union)
 
 
 def empty_table(table: str) -> pd.DataFrame:
     """Return a table with no rows and the columns and dtypes of a decoded one."""
-    cols = {name: _Codes(np.empty(0, dtype=np.int32), []) if c is ColumnType.STR
-            else np.empty(0, dtype={_I: np.int64, _F: np.float64, _B: bool, _Y: object}[c])
+    cols = {name: _sorted_column([_Codes(np.empty(0, dtype=np.int32), [])], c, None)
+            if c is ColumnType.STR else
+            np.empty(0, dtype={_I: np.int64, _F: np.float64, _B: bool, _Y: object}[c])
             for name, c in TABLES[table]}
-    return _sorted_frame(cols)
+    return pd.DataFrame(cols, copy=False)
 
 
 def _compact(table: str, parts: list[Columns]) -> dict[str, Any]:
@@ -970,18 +974,27 @@ def read_log(
     unknown = wanted - set(TABLES)
     if unknown:
         raise LogFormatError(f"unknown table(s) {sorted(unknown)}; tables are {', '.join(TABLES)}")
-    scan = _LogScan(path)
-    from_batches = wanted - set(_EVENT_TABLES) if reparse else wanted
-    decoders = {t: _TableDecoder(t, scan.stream.path) for t in from_batches}
-    feeder = _Reparser(scan.gateways) if reparse and wanted & set(_EVENT_TABLES) else None
-    for topic, msg in scan.messages(raw=feeder is not None):
-        decoder = decoders.get(topic)
-        if decoder is not None:
-            decoder.add(msg.data)
-        elif feeder is not None:
-            feeder.take(topic, msg)
-    scan.stream.warn_if_cut()
-    frames = {t: d.frame() for t, d in decoders.items()}
+    # Chunks decompress on their own thread, so that they never queue behind a batch group.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="uwb-chunks") as chunks, \
+            ThreadPoolExecutor(max_workers=_WORKERS, thread_name_prefix="uwb-decode") as pool:
+        scan = _LogScan(path, chunks)
+        from_batches = wanted - set(_EVENT_TABLES) if reparse else wanted
+        submitted: list[Future[Any]] = []
+        decoders = {t: _TableDecoder(t, scan.stream.path, pool, submitted) for t in from_batches}
+        feeder = _Reparser(scan.gateways) if reparse and wanted & set(_EVENT_TABLES) else None
+        for topic, msg in scan.messages(raw=feeder is not None):
+            decoder = decoders.get(topic)
+            if decoder is not None:
+                decoder.add(msg.data)
+            elif feeder is not None:
+                feeder.take(topic, msg)
+        during_scan = list(submitted)
+        for decoder in decoders.values():  # the last groups, split to keep every worker busy
+            decoder.close_group(parts=_WORKERS)
+        for group in during_scan:  # a malformed batch read before the end fails before the
+            group.result()         # warning, as when each group was decoded where it filled
+        scan.stream.warn_if_cut()
+        frames = {t: d.frame() for t, d in decoders.items()}
     if feeder is not None:
         frames.update({t: f for t, f in feeder.frames().items() if t in wanted})
     return _make_log(scan, frames)
