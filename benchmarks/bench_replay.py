@@ -102,8 +102,8 @@ def run(path: Path, args: argparse.Namespace) -> None:
 
     parallel = {"solver": {"workers": args.workers}}
     t0 = time.perf_counter()
-    warm(args.workers)  # as uwb-replay: the solver processes start while the log is read
     lg = read_log(path, tables={"rx", "tx", "boot", "truth"})
+    warm(args.workers)  # as uwb-replay: the solver processes start during the one-core stages
     t1 = time.perf_counter()
     result = replay(lg, args.method, config=parallel)
     t2 = time.perf_counter()

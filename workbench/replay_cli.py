@@ -188,7 +188,7 @@ def _progress() -> Iterator[Callable[[str, int, int], None]]:
 
 
 #: Logs this large (about 90 s of a 10-tag, 50 Hz session) have enough fixes for the solve
-#: to go to worker processes; smaller ones never start them.
+#: to go to worker processes; smaller ones never start them (the solve would not use them).
 WARM_LOG_BYTES = 16 << 20
 
 
@@ -221,9 +221,10 @@ def run(args: argparse.Namespace) -> int:
     if args.estimates is not None:
         estimates_format(args.estimates)
     survey = None if args.survey is None else load_survey(args.survey)
-    if args.log.is_file() and args.log.stat().st_size >= WARM_LOG_BYTES:
-        warm(resolved[0][1].solver.workers)  # worker processes start while the log is read
     lg = read_log(args.log, tables={"rx", "tx", "boot", "truth", "tdoa", "ranges", "status"})
+    if args.log.stat().st_size >= WARM_LOG_BYTES:
+        # after reading (which uses both cores): the pool starts during the one-core stages
+        warm(resolved[0][1].solver.workers)
     results = []
     with _progress() as progress:
         for method, config in resolved:

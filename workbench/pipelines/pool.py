@@ -72,8 +72,8 @@ def _noop() -> None:
 def warm(requested: int) -> threading.Thread | None:
     """Start the worker processes for ``[solver] workers = requested`` in the background.
 
-    Call it before a long step (reading the log) so the solve does not wait for them;
-    returns the thread (or None when the solve will be serial).
+    Call it before a long one-core step (epoch assembly, clocks) so the solve does not
+    wait for them; returns the thread (or None when the solve will be serial).
     """
     workers = available_cores() if requested == 0 else requested
     if workers <= 1:
