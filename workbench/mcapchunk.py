@@ -1,7 +1,7 @@
 """MCAP records read a few chunks ahead, each chunk decompressed on a worker thread, CRC
 checked, and its wanted messages cut out by the chunk's message index.
 
-It opens no file: workbench.logformat, the one module that opens MCAP files, hands it
+It opens no file: workbench.logformat, the one package that opens MCAP files, hands it
 an open one. A chunk of a uwb-workbench log holds about 1300 messages, nearly all of
 them raw-channel chunks that reading the typed tables skips. Walking every record in
 Python to skip them cost more than decoding the rest, so :func:`indexed_records` reads
