@@ -41,12 +41,17 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
+def _processes(requested: int) -> int:
+    """Return the processes ``[solver] workers = requested`` asks for (0: one per core)."""
+    return available_cores() if requested == 0 else requested
+
+
 def workers_for(requested: int, n_chunks: int) -> int:
     """Return how many processes should solve ``n_chunks`` chunks (1: this one).
 
     ``requested`` is ``[solver] workers``: 0 picks one per core, 1 keeps the solve serial.
     """
-    want = available_cores() if requested == 0 else requested
+    want = _processes(requested)
     if want <= 1 or n_chunks < MIN_CHUNKS:
         return 1
     return min(want, n_chunks)
@@ -75,7 +80,7 @@ def warm(requested: int) -> threading.Thread | None:
     Call it before a long one-core step (epoch assembly, clocks) so the solve does not
     wait for them; returns the thread (or None when the solve will be serial).
     """
-    workers = available_cores() if requested == 0 else requested
+    workers = _processes(requested)
     if workers <= 1:
         return None
 

@@ -144,6 +144,7 @@ def solve_fixes(
     parts: list[FixBatch] = []
     solved: list[np.ndarray] = []
     workers = workers_for(params.workers, -(-len(todo) // params.chunk))
+    done = 0
     for wave, seed in waves:
         chunks = [(wave[i : i + params.chunk], seed[i : i + params.chunk])
                   for i in range(0, len(wave), params.chunk)]
@@ -154,8 +155,9 @@ def solve_fixes(
             xyz[idx] = np.where(fb.ok[:, None], fb.xyz_m, np.nan)
             parts.append(fb)
             solved.append(idx)
+            done += len(idx)
             if progress is not None:
-                progress("solve", sum(len(s) for s in solved), len(todo))
+                progress("solve", done, len(todo))
     if len(waves) == 1:
         return concat_fixes(parts)
     at = np.empty(n, dtype=np.int64)  # batch row -> its position in the concatenated parts

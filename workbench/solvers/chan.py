@@ -32,6 +32,7 @@ from workbench.solvers.fixes import (
     finish_batch,
     normalize_bounds,
 )
+from workbench.solvers.small import inv_spd_small
 
 _SINGULAR_RATIO = 1e-12
 
@@ -253,11 +254,7 @@ def _fisher_cov(p: np.ndarray, x: np.ndarray, vm: np.ndarray, s_i: np.ndarray,
     unit = diff / np.maximum(np.linalg.norm(diff, axis=2), _FLOOR_M)[:, :, None]
     jac = (unit[:, 1:] - unit[:, :1]) * vm[:, :, None]
     fim, _ = _normal(jac, _q_weights(s_i, s0, vm))
-    eig = np.linalg.eigvalsh(fim)
-    cov = np.full_like(fim, np.nan)
-    good = eig[:, 0] > _SINGULAR_RATIO * eig[:, -1]
-    cov[good] = np.linalg.inv(fim[good])
-    return cov
+    return inv_spd_small(fim, _SINGULAR_RATIO)[0]
 
 
 def _inputs(anchors_m: np.ndarray, toa_m: np.ndarray, dims: int, ref: int | None,

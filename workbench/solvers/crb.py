@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from workbench.solvers.fixes import SolverError, anchors_array
+from workbench.solvers.small import inv_spd_small
 
 
 def _points(p_m: np.ndarray, dims: int) -> np.ndarray:
@@ -40,10 +41,9 @@ def _units(anchors: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def _bound(fim: np.ndarray, scalar: bool) -> float | np.ndarray:
     """Return sqrt(trace(FIM^-1)) per point; inf where the information is singular."""
-    eig = np.linalg.eigvalsh(fim)
-    good = eig[:, 0] > 1e-12 * eig[:, -1]
+    inv, singular = inv_spd_small(fim, 1e-12)
     out = np.full(fim.shape[0], np.inf)
-    out[good] = np.sqrt(np.trace(np.linalg.inv(fim[good]), axis1=1, axis2=2))
+    out[~singular] = np.sqrt(np.trace(inv[~singular], axis1=1, axis2=2))
     return float(out[0]) if scalar else out
 
 

@@ -26,7 +26,6 @@ from workbench.solvers.fixes import (
     finish_batch,
 )
 from workbench.solvers.gauss_newton import solve_gn_core
-from workbench.solvers.small import inv_spd_small
 from workbench.solvers.problem import (
     Loss,
     TdoaProblem,
@@ -39,6 +38,7 @@ from workbench.solvers.problem import (
     whitened,
     without,
 )
+from workbench.solvers.small import inv_spd_small
 
 # The contract names these here too; they live in their own modules.
 __all__ = ["FixBatch", "FixStatus", "Method", "crb_tdoa", "crb_toa", "gate_physical",
