@@ -1,1 +1,2 @@
-"""analyses."""
+"""Metrics, accuracy tables and regression comparisons over replays.
+"""

@@ -18,10 +18,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from workbench.bulk import parse_buffer, parse_lines
-from workbench.codec import format_line, parse_line
-from workbench.constants import TS_MASK
-from workbench.events import Boot, Event, Frame, Heartbeat, Role, Rx, Tx
+from workbench.gateway.bulk import parse_buffer, parse_lines
+from workbench.gateway.codec import format_line, parse_line
+from workbench.model.constants import TS_MASK
+from workbench.model.events import Boot, Event, Frame, Heartbeat, Role, Rx, Tx
 
 ANCHORS = [f"A{i}" for i in range(1, 9)]
 TAGS = [f"T{i}" for i in range(1, 5)]

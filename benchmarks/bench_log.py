@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.codec import format_payload
+from workbench.gateway.codec import format_payload
 
 T0_NS = 1_700_000_000_000_000_000
 #: Chunk sizes written: a live serial read (one-line codec below 256 lines per chunk)
@@ -67,7 +67,7 @@ def make_streams(
 
 def phase_write(path: Path, n_events: int, chunk_bytes: int) -> dict[str, float]:
     """Return write figures for a log of n_events RX events fed in chunks of chunk_bytes."""
-    from workbench.logformat import LogWriter
+    from workbench.logformat.writer import LogWriter
 
     base_mb = _peak_rss_mb()
     streams = make_streams(n_events, chunk_bytes)
@@ -94,7 +94,7 @@ def phase_read(path: Path, mode: str) -> dict[str, float]:
     """Return read figures: all tables, rx only, or a reparse from the raw channels."""
     import warnings
 
-    from workbench.logformat import read_log
+    from workbench.logformat.reader import read_log
 
     base_mb = _peak_rss_mb()
     start = time.perf_counter()
@@ -114,7 +114,7 @@ def phase_read_file(path: Path, tables: str) -> dict[str, float]:
     """Return wall and CPU seconds (all threads) of one read_log of ``path`` (tables a,b,..)."""
     import warnings
 
-    from workbench.logformat import read_log
+    from workbench.logformat.reader import read_log
 
     wanted = set(tables.split(",")) if tables else None
     base_mb = _peak_rss_mb()

@@ -57,7 +57,7 @@ def trf_us_per_fix(lg: Any, frames_t_ns: np.ndarray, n_frames: int) -> tuple[flo
     """Return (solve-stage us per fix, fixes) of tdoa-kf-trf (scipy TRF) on the first frames."""
     from types import SimpleNamespace
 
-    from workbench.replay import replay
+    from workbench.replay.run import replay
 
     cut = int(frames_t_ns[min(n_frames, len(frames_t_ns) - 1)])
     rx, tx = lg.rx, lg.tx
@@ -96,9 +96,9 @@ def main() -> None:
 
 def run(path: Path, args: argparse.Namespace) -> None:
     """Replay ``path`` with the method and print the figures, then profile the replay alone."""
-    from workbench.logformat import read_log
+    from workbench.logformat.reader import read_log
     from workbench.pipelines.pool import warm
-    from workbench.replay import replay
+    from workbench.replay.run import replay
 
     parallel = {"solver": {"workers": args.workers}}
     t0 = time.perf_counter()

@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from workbench.events import Role
-from workbench.rerun_sink import MethodTrace, log_replay
-from workbench.survey import Survey, SurveyNode
+from workbench.model.events import Role
+from workbench.viewer.sink import MethodTrace, log_replay
+from workbench.model.survey import Survey, SurveyNode
 
 T0_NS = 1_735_732_800_000_000_000
 
@@ -155,8 +155,8 @@ def bench_synthetic(args: argparse.Namespace, tmp: Path) -> None:
 
 def bench_log(path: Path, method: str, thin: int, tmp: Path) -> None:
     """Print replay time, recording time and their ratio for a real log."""
-    from workbench.logformat import read_log
-    from workbench.replay import replay
+    from workbench.logformat.reader import read_log
+    from workbench.replay.run import replay
 
     log, read = _timed(lambda: read_log(path))
     result, rep = _timed(lambda: replay(log, method))

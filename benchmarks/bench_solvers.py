@@ -17,7 +17,8 @@ from typing import Callable
 
 import numpy as np
 
-from workbench.solvers import solve_tdoa, solve_tdoa_chan
+from workbench.solvers.tdoa import solve_tdoa
+from workbench.solvers.chan import solve_tdoa_chan
 
 PAPER_ROOM = np.array([[5.2, 4.3, 0.0], [0.0, 0.0, 0.0], [0.0, 4.3, 0.0]])
 ROOM_3D = np.array(

@@ -1,7 +1,4 @@
-"""Serial gateways -> MCAP: the only package that opens serial ports (``uwb-record``)."""
+"""Serial gateways -> MCAP (``uwb-record``): the only package that opens serial ports.
 
-from __future__ import annotations
-
-from recorders.session import RecordConfig, RecordResult, record
-
-__all__ = ["RecordConfig", "RecordResult", "record"]
+Imports pyserial, :mod:`workbench.model`, :mod:`workbench.gateway` and :mod:`workbench.logformat`.
+"""

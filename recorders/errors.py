@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from workbench.errors import WorkbenchError
+from workbench.model.errors import WorkbenchError
 
 
 class RecorderError(WorkbenchError):

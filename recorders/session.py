@@ -41,10 +41,10 @@ from recorders.ports import (
     describe,
     open_port,
 )
-from workbench.errors import LogFormatError
-from workbench.ingest import GatewayStats
-from workbench.logformat import LogWriter
-from workbench.survey import Survey
+from workbench.model.errors import LogFormatError
+from workbench.gateway.ingest import GatewayStats
+from workbench.logformat.writer import LogWriter
+from workbench.model.survey import Survey
 
 log = logging.getLogger(__name__)
 

@@ -29,9 +29,9 @@ if [ -z "$RRD" ]; then
     mkdir -p out
     "$PY" - "$RRD" <<'PY'
 import sys
-from workbench.logformat import read_log
-from workbench.replay import replay
-from workbench.rerun_sink import log_replay
+from workbench.logformat.reader import read_log
+from workbench.replay.run import replay
+from workbench.viewer.sink import log_replay
 
 log = read_log("data_samples/paper-tdoa-300ms.mcap")
 log_replay([replay(log, m) for m in ("tdoa", "tdoa-kf")], log, rrd_path=sys.argv[1])
@@ -40,6 +40,6 @@ fi
 
 # The viewer's own `rerun --headless --screenshot-to` fires before a larger file has
 # loaded; save_screenshot drives the headless viewer until the frame has settled.
-"$PY" -c 'import sys; from workbench.rerun_sink import save_screenshot
+"$PY" -c 'import sys; from workbench.viewer.sink import save_screenshot
 print(save_screenshot(sys.argv[1], sys.argv[2], window_size=sys.argv[3], at_fraction=0.5))' \
     "$RRD" "$PNG" "$SIZE"

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.codec import format_payload
+from workbench.gateway.codec import format_payload
 from workbench.sim.link import GatewayStream, LinkConfig, deliver
 from workbench.sim.pty import ServeReport, Transport, serve_pty
 

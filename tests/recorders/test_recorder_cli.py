@@ -16,7 +16,7 @@ import pytest
 from gateway_lines import RECORDER, node_lines
 
 from recorders.cli import main
-from workbench.logformat import iter_raw, read_log
+from workbench.logformat.reader import iter_raw, read_log
 
 
 def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:

@@ -20,8 +20,9 @@ from gateway_lines import (
     stream_of,
 )
 
-from workbench.ingest import GatewayIngest
-from workbench.logformat import iter_raw, read_log, recover
+from workbench.gateway.ingest import GatewayIngest
+from workbench.logformat.reader import iter_raw, read_log
+from workbench.logformat.recover import recover
 from workbench.sim.link import GatewayStream, LinkConfig
 from workbench.sim.pty import ServeReport, Transport, serve_pty
 

@@ -14,7 +14,7 @@ from gateway_lines import node_lines
 from recorders.errors import RecorderError
 from recorders.ports import PortSpec
 from recorders.session import RecordConfig, Recorder
-from workbench.logformat import read_log
+from workbench.logformat.reader import read_log
 
 
 def test_a_silent_gateway_is_flagged_and_still_gets_status_rows(

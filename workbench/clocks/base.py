@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from workbench.constants import TICK_S
+from workbench.model.constants import TICK_S
 
 
 class ClockStatus(enum.IntEnum):

@@ -38,7 +38,7 @@ from workbench.clocks.base import (
     process_noise_ticks,
     trace_frame,
 )
-from workbench.constants import TICK_S
+from workbench.model.constants import TICK_S
 
 
 @dataclass(frozen=True, slots=True)

@@ -29,7 +29,7 @@ from workbench.clocks.base import (
     offset_noise_ticks2,
     trace_frame,
 )
-from workbench.constants import TICK_S
+from workbench.model.constants import TICK_S
 
 
 def lps_ratios(

@@ -27,7 +27,7 @@ from workbench.clocks.base import (
     offset_noise_ticks2,
     trace_frame,
 )
-from workbench.constants import TICK_S
+from workbench.model.constants import TICK_S
 
 
 def two_sync_times(

@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from workbench.cli import guarded
+from workbench.terminal.guard import guarded
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,6 +1,6 @@
 """Import a Crazyflie uSD event log (Loco Positioning TDoA3) into a log at the TDoA layer.
 
-The file format (version 2, little endian; realdata/README.md): magic 0xBC, u16 version,
+The file format (version 2, little endian; data_samples/real/README.md): magic 0xBC, u16 version,
 u16 number of event types; per type u16 id, NUL-terminated name, u16 number of variables and
 per variable a NUL-terminated ``name(t)`` whose ``t`` is a Python struct code; then events
 (u16 id, u64 timestamp_us, the packed variables) up to the last 4 bytes, a CRC-32 (zlib) of
@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from workbench.errors import ImportFormatError
-from workbench.events import Role
-from workbench.logformat import LogWriter
-from workbench.survey import Survey, SurveyNode
+from workbench.model.errors import ImportFormatError
+from workbench.model.events import Role
+from workbench.logformat.writer import LogWriter
+from workbench.model.survey import Survey, SurveyNode
 
 log = logging.getLogger(__name__)
 

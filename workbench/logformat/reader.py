@@ -18,16 +18,16 @@ import pyarrow.json as pajson
 from mcap.records import Attachment, Channel, Header, Message, Metadata
 
 from workbench import __version__
-from workbench.batchjson import CompactDecoder, Filled, Layout, Runs
-from workbench.errors import LogFormatError
-from workbench.ingest import (
+from workbench.logformat._batchjson import CompactDecoder, Filled, Layout, Runs
+from workbench.model.errors import LogFormatError
+from workbench.gateway.ingest import (
     TABLE_OF_KIND,
     Batch,
     Columns,
     ColumnType,
     GatewayIngest,
 )
-from workbench.jsonitems import Codes as _Codes
+from workbench.logformat._jsonitems import Codes as _Codes
 from workbench.logformat.schema import (
     _B,
     _F,
@@ -47,8 +47,8 @@ from workbench.logformat.schema import (
     _message_columns,
 )
 from workbench.logformat.writer import _objects
-from workbench.mcapchunk import READ_ERRORS, PendingChunk, ReadAhead
-from workbench.survey import Survey, parse_survey
+from workbench.logformat._mcapchunk import READ_ERRORS, PendingChunk, ReadAhead
+from workbench.model.survey import Survey, parse_survey
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ from typing import Any, Iterator
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from workbench.errors import LogFormatError
+from workbench.model.errors import LogFormatError
 from workbench.logformat.reader import _Stream
 
 log = logging.getLogger(__name__)

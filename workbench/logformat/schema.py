@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from workbench.ingest import (
+from workbench.gateway.ingest import (
     EVENT_COLUMNS,
     TABLE_OF_KIND,
     ColumnType,

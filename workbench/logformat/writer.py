@@ -14,8 +14,8 @@ import pandas as pd
 from mcap.writer import CompressionType, Writer
 
 from workbench import __version__
-from workbench.errors import LogFormatError
-from workbench.ingest import (
+from workbench.model.errors import LogFormatError
+from workbench.gateway.ingest import (
     TABLE_OF_KIND,
     Batch,
     Columns,
@@ -40,7 +40,7 @@ from workbench.logformat.schema import (
     _message_columns,
     json_schema,
 )
-from workbench.survey import Survey
+from workbench.model.survey import Survey
 
 log = logging.getLogger(__name__)
 

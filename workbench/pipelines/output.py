@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from workbench.solvers import FixBatch
+from workbench.solvers.fixes import FixBatch
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-from workbench.errors import MethodError
+from workbench.model.errors import MethodError
 
 log = logging.getLogger(__name__)
 

@@ -9,8 +9,8 @@ from typing import Any, Protocol
 
 import pandas as pd
 
-from workbench.clocks import ClockModel
-from workbench.errors import MethodError
+from workbench.clocks.registry import ClockModel
+from workbench.model.errors import MethodError
 from workbench.pipelines.config import (
     GateParams,
     LossKind,
@@ -24,8 +24,8 @@ from workbench.pipelines.output import PipelineOutput
 from workbench.pipelines.solve import Progress
 from workbench.pipelines.tdoa_meas import run_measurements
 from workbench.pipelines.tdoa_raw import run_radio
-from workbench.survey import Survey
-from workbench.twr.methods import run_twr, twr_methods
+from workbench.model.survey import Survey
+from workbench.pipelines.twr import run_twr, twr_methods
 
 
 class Layer(enum.StrEnum):

@@ -7,11 +7,12 @@ import logging
 import numpy as np
 import pandas as pd
 
-from workbench.clocks import ClockEstimate, ClockStatus, estimate_clocks
-from workbench.constants import TICK_M
+from workbench.clocks.base import ClockEstimate, ClockStatus
+from workbench.clocks.registry import estimate_clocks
+from workbench.model.constants import TICK_M
 from workbench.pipelines.config import MethodConfig, PairMode, SolverKind
-from workbench.pipelines.epochs import Epochs, assemble_epochs
-from workbench.pipelines.measurements import (
+from workbench.epochs.tdoa import Epochs, assemble_epochs
+from workbench.measurements.tdoa import (
     TdoaBatch,
     anchor_variances_m2,
     build_tdoa,
@@ -24,9 +25,9 @@ from workbench.pipelines.output import (
     measurement_frame,
 )
 from workbench.pipelines.solve import Progress, Track, predicted_ddiff_m, solve_fixes
-from workbench.solvers import FixBatch
+from workbench.solvers.fixes import FixBatch
 from workbench.solvers.fixes import STATUS_DTYPE, FixStatus
-from workbench.survey import Survey
+from workbench.model.survey import Survey
 
 log = logging.getLogger(__name__)
 

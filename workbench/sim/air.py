@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from workbench.constants import SEQ_WRAP
-from workbench.events import Frame
+from workbench.model.constants import SEQ_WRAP
+from workbench.model.events import Frame
 from workbench.sim.channel import Reception
 
 

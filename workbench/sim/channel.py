@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.constants import C_AIR_M_S, TICK_S
+from workbench.model.constants import C_AIR_M_S, TICK_S
 from workbench.sim.clock import NodeClock
 from workbench.sim.nlos import crossings
 from workbench.sim.radio_config import RadioConfig, TemperatureConfig

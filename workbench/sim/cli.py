@@ -13,8 +13,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from workbench.cli import guarded
-from workbench.errors import WorkbenchError
+from workbench.terminal.guard import guarded
+from workbench.model.errors import WorkbenchError
 from workbench.sim.scenario import load_scenario
 from workbench.sim.session import deliver_world, write_log
 from workbench.sim.world import simulate

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import lfilter
 
-from workbench.constants import TICK_S
+from workbench.model.constants import TICK_S
 
 #: The slow part of the fractional frequency (random walk + flicker) is kept every this many
 #: grid steps; it only feeds the carrier-offset estimate (noise 0.03 ppm).

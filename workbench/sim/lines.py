@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.constants import TS_MASK
-from workbench.events import RX_EXTRAS, Frame
+from workbench.model.constants import TS_MASK
+from workbench.model.events import RX_EXTRAS, Frame
 
 
 def finish(payloads: list[str]) -> list[bytes]:

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from workbench.errors import ScenarioError
+from workbench.model.errors import ScenarioError
 
 _NS_PER_S = 1_000_000_000
 _NS_PER_MS = 1_000_000

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.constants import TICK_S
-from workbench.events import Frame
+from workbench.model.constants import TICK_S
+from workbench.model.events import Frame
 from workbench.sim.air import Stage
 from workbench.sim.channel import Channel
 from workbench.sim.scenario import ProtocolKind, Scenario

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from workbench.constants import NOMINAL_ANT_DELAY_TICKS
+from workbench.model.constants import NOMINAL_ANT_DELAY_TICKS
 from workbench.sim.tables import Table
 
 #: Oscillator noise presets (h0, h-1, h-2), fractional-frequency PSD coefficients.

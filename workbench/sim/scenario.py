@@ -1,7 +1,7 @@
 """The simulator's scenario file (TOML): survey, tags, protocol, radio model, link faults.
 
 The format is documented in docs/simulator.md. Every error is a
-:class:`~workbench.errors.ScenarioError` whose message names the dotted key
+:class:`~workbench.model.errors.ScenarioError` whose message names the dotted key
 (``radio.clock.h0``, ``tag[1].speed_m_s``).
 """
 
@@ -16,13 +16,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from workbench.errors import ScenarioError, SurveyError
-from workbench.events import Role
+from workbench.model.errors import ScenarioError, SurveyError
+from workbench.model.events import Role
 from workbench.sim.link import LinkConfig
 from workbench.sim.radio_config import RadioConfig, parse_radio
 from workbench.sim.tables import Table
 from workbench.sim.trajectory import Trajectory, parse_trajectory
-from workbench.survey import Survey, load_survey, parse_survey
+from workbench.model.survey import Survey, load_survey, parse_survey
 
 #: Default host-time epoch of a simulated session (world time 0).
 DEFAULT_START_UTC = "2025-01-01T12:00:00Z"

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.logformat import LogWriter
+from workbench.logformat.writer import LogWriter
 from workbench.sim.link import GatewayStream, LinkConfig, deliver
 from workbench.sim.scenario import Scenario, load_scenario
 from workbench.sim.units import RNG_LINK, stream

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from workbench.errors import ScenarioError
+from workbench.model.errors import ScenarioError
 
 _MISSING = object()
 

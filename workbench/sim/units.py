@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 
-from workbench.constants import TS_WRAP
-from workbench.events import Role
+from workbench.model.constants import TS_WRAP
+from workbench.model.events import Role
 from workbench.sim.channel import Unit, temperature_c
 from workbench.sim.clock import Life, NodeClock, time_deviation_s
 from workbench.sim.scenario import Scenario

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.constants import LSEQ_WRAP, TICK_S
-from workbench.events import RX_EXTRAS, Frame
+from workbench.model.constants import LSEQ_WRAP, TICK_S
+from workbench.model.events import RX_EXTRAS, Frame
 from workbench.sim.air import Outcome, Stage, resolve
 from workbench.sim.channel import Channel, Unit
 from workbench.sim.lines import (

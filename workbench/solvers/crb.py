@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from workbench.solvers.fixes import SolverError, anchors_array
+from workbench.model.errors import SolverError
+from workbench.solvers.fixes import anchors_array
 from workbench.solvers.small import inv_spd_small
 
 

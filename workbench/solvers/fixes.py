@@ -7,11 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.errors import WorkbenchError
-
-
-class SolverError(WorkbenchError, ValueError):
-    """Solver inputs have the wrong shape, are not finite, or name an unknown choice."""
+from workbench.model.errors import SolverError
 
 
 class FixStatus(enum.StrEnum):

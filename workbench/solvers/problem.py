@@ -18,7 +18,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from workbench.solvers.fixes import SolverError, anchors_array, normalize_bounds
+from workbench.model.errors import SolverError
+from workbench.solvers.fixes import anchors_array, normalize_bounds
 
 
 class Loss(enum.StrEnum):

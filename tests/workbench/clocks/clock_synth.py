@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.clocks import SyncTable
-from workbench.constants import TICK_S
+from workbench.clocks.base import SyncTable
+from workbench.model.constants import TICK_S
 
 
 @dataclass(frozen=True)

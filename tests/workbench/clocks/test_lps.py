@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from clock_synth import make_clocks
 
-from workbench.clocks import ClockModel, ClockParams, ClockStatus, estimate_clocks
+from workbench.clocks.registry import ClockModel, estimate_clocks
+from workbench.clocks.base import ClockParams, ClockStatus
 from workbench.clocks.lps import lps_ratios
 
 

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from clock_synth import make_clocks
 
-from workbench.clocks import ClockModel, ClockParams, ClockStatus, SyncTable, estimate_clocks
+from workbench.clocks.registry import ClockModel, estimate_clocks
+from workbench.clocks.base import ClockParams, ClockStatus, SyncTable
 from workbench.clocks.two_sync import two_sync_times
-from workbench.constants import TICK_S
+from workbench.model.constants import TICK_S
 
 
 def _table(t_tx: list[float], rx: list[float], zeta: float) -> SyncTable:

@@ -1,4 +1,4 @@
-"""Crazyflie uSD event log importer, on the real recording in shared/realdata/crazyflie-log05."""
+"""Crazyflie uSD event log importer, on the real recording in data_samples/real/crazyflie-log05."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from workbench.errors import ImportFormatError
+from workbench.model.errors import ImportFormatError
 from workbench.importers.crazyflie import (
     T0_NS,
     import_crazyflie,
@@ -18,13 +18,12 @@ from workbench.importers.crazyflie import (
     read_crazyflie,
     read_usd_log,
 )
-from workbench.logformat import read_log
-from workbench.solvers import gate_physical, solve_tdoa
+from workbench.logformat.reader import read_log
+from workbench.solvers.tdoa import gate_physical, solve_tdoa
+from tests.support.paths import REAL
 
-# The recording lives beside the checkout, in shared/realdata.
-DATA = Path(__file__).resolve().parents[4] / "shared" / "realdata" / "crazyflie-log05"
+DATA = REAL / "crazyflie-log05"
 LOG05, YAML = DATA / "log05", DATA / "anchor_positions.yaml"
-pytestmark = pytest.mark.skipif(not LOG05.exists(), reason="crazyflie-log05 is not available")
 
 
 @pytest.fixture(scope="module")

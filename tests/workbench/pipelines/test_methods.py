@@ -6,9 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from workbench.clocks import ClockModel, KfBackend
-from workbench.errors import MethodError
-from workbench.pipelines import METHODS, Layer, configure, get_method, method_label
+from workbench.clocks.registry import ClockModel
+from workbench.clocks.base import KfBackend
+from workbench.model.errors import MethodError
+from workbench.pipelines.registry import METHODS, Layer, configure, get_method, method_label
 from workbench.pipelines.config import LossKind, SolverKind
 
 

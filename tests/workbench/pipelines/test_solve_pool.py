@@ -8,10 +8,11 @@ import pandas as pd
 import pytest
 
 from workbench.pipelines import pool
-from workbench.replay import replay
-from workbench.replay_cli import main
+from workbench.replay.run import replay
+from workbench.replay.cli import main
 
-from tdoa_synth import SQUARE_ANCHORS, make_log
+from tests.support.tdoa_synth import SQUARE_ANCHORS, make_log
+from tests.support.paths import SAMPLES
 
 
 def test_worker_processes_give_the_serial_fixes() -> None:
@@ -35,6 +36,6 @@ def test_small_solves_and_one_worker_stay_in_this_process() -> None:
 
 
 def test_negative_workers_are_refused(capsys: pytest.CaptureFixture[str]) -> None:
-    lg_path = str(Path(__file__).resolve().parents[3] / "data_samples" / "paper-tdoa-100ms.mcap")
+    lg_path = str(SAMPLES / "paper-tdoa-100ms.mcap")
     assert main([lg_path, "--method", "tdoa-kf", "--no-rerun", "--workers", "-1"]) == 1
     assert capsys.readouterr().err.strip() == "error: --workers must be >= 0, got -1"

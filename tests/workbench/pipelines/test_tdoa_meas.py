@@ -7,10 +7,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 import pytest
-from tdoa_synth import START_NS, survey_of
+from tests.support.tdoa_synth import START_NS, survey_of
 
-from workbench.errors import MethodError
-from workbench.replay import replay
+from workbench.model.errors import MethodError
+from workbench.replay.run import replay
 
 #: The Loco Positioning room of the Crazyflie recording (8 anchors, two heights).
 LPS_ANCHORS = {

@@ -19,11 +19,11 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
-from tdoa_synth import START_NS, SynthLog, make_log
+from tests.support.tdoa_synth import START_NS, SynthLog, make_log
 
-from workbench.constants import C_AIR_M_S
-from workbench.replay import replay
-from workbench.solvers import crb_tdoa
+from workbench.model.constants import C_AIR_M_S
+from workbench.replay.run import replay
+from workbench.solvers.crb import crb_tdoa
 
 SIGMA_M = 150e-12 * C_AIR_M_S
 #: The generator's clocks: no oscillator noise, exact TX stamps (R = one RX stamp).

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from workbench.pipelines.solve import TRACK_MAX_GAP_NS, Track, track_waves
-from workbench.replay import replay
+from workbench.replay.run import replay
 
-from tdoa_synth import SQUARE_ANCHORS, make_log
+from tests.support.tdoa_synth import SQUARE_ANCHORS, make_log
 
 
 def _track(n_per_tag: int, tags: int, dt_ns: int) -> Track:

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.codec import parse_line
-from workbench.constants import C_AIR_M_S, TICK_S, TS_WRAP
-from workbench.events import Frame, Rx, Tx
+from workbench.gateway.codec import parse_line
+from workbench.model.constants import C_AIR_M_S, TICK_S, TS_WRAP
+from workbench.model.events import Frame, Rx, Tx
 from workbench.sim.world import World
 
 

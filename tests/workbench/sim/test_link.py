@@ -8,10 +8,10 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from workbench.codec import format_payload, parse_line
-from workbench.errors import ScenarioError
-from workbench.events import Rejected
-from workbench.framing import LineFramer
+from workbench.gateway.codec import format_payload, parse_line
+from workbench.model.errors import ScenarioError
+from workbench.model.events import Rejected
+from workbench.gateway.framing import LineFramer
 from workbench.sim.link import GatewayStream, LinkConfig, deliver
 
 START_NS = 1_700_000_000_000_000_000

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import serial
 
-from workbench.codec import format_payload
+from workbench.gateway.codec import format_payload
 from workbench.sim.link import GatewayStream, LinkConfig, deliver
 from workbench.sim.pty import ServeError, ServeReport, Transport, serve_pty
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from workbench.constants import TICK_S
+from workbench.model.constants import TICK_S
 from workbench.sim.clock import Life, NodeClock, time_deviation_s
 from workbench.sim.radio_config import CLOCK_PRESETS
 

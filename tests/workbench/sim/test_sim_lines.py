@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from simcheck import ANCHORS, paper_text
 
-from workbench.codec import format_line, parse_line
-from workbench.constants import LSEQ_WRAP, SEQ_WRAP, TICK_S
-from workbench.events import Boot, Frame, Heartbeat, Rejected, Role, Rx, Tx
+from workbench.gateway.codec import format_line, parse_line
+from workbench.model.constants import LSEQ_WRAP, SEQ_WRAP, TICK_S
+from workbench.model.events import Boot, Frame, Heartbeat, Rejected, Role, Rx, Tx
 from workbench.sim.lines import RxGroup, finish, rx_payloads
 from workbench.sim.scenario import parse_scenario
 from workbench.sim.world import simulate

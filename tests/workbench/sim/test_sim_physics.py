@@ -30,8 +30,8 @@ from simcheck import (
     unwrap,
 )
 
-from workbench.constants import C_AIR_M_S, TICK_M, TICK_S, TS_WRAP
-from workbench.events import Frame, Rx
+from workbench.model.constants import C_AIR_M_S, TICK_M, TICK_S, TS_WRAP
+from workbench.model.events import Frame, Rx
 from workbench.sim.scenario import parse_scenario
 from workbench.sim.world import simulate
 

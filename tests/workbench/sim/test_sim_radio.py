@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from simcheck import ANCHORS, TAG_POS_M, events, paper_text, twr_ranges
 
-from workbench.codec import parse_line
-from workbench.constants import TICK_M
-from workbench.events import Frame, Heartbeat, Rx, Tx
+from workbench.gateway.codec import parse_line
+from workbench.model.constants import TICK_M
+from workbench.model.events import Frame, Heartbeat, Rx, Tx
 from workbench.sim.channel import range_bias_m
 from workbench.sim.nlos import crosses_box, crosses_prism
 from workbench.sim.scenario import parse_scenario

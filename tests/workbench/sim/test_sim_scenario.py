@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from simcheck import PAPER_SURVEY, paper_text
 
-from workbench.errors import ScenarioError
+from workbench.model.errors import ScenarioError
 from workbench.sim.radio_config import CLOCK_PRESETS
 from workbench.sim.scenario import ProtocolKind, load_scenario, parse_scenario
 from workbench.sim.trajectory import CircleTrajectory, StaticTrajectory, WaypointTrajectory

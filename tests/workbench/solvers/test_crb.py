@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from solver_cases import PAPER_ROOM, ROOM_3D, points_in
 
-from workbench.solvers import SolverError, crb_tdoa, crb_toa
+from workbench.model.errors import SolverError
+from workbench.solvers.crb import crb_tdoa, crb_toa
 
 
 def test_toa_bound_with_anchors_on_the_axes() -> None:

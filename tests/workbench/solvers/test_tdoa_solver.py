@@ -13,7 +13,9 @@ from solver_cases import (
     points_in,
 )
 
-from workbench.solvers import SolverError, crb_tdoa, gate_physical, solve_tdoa
+from workbench.model.errors import SolverError
+from workbench.solvers.crb import crb_tdoa
+from workbench.solvers.tdoa import gate_physical, solve_tdoa
 
 
 def _solve(batch, **kw):

@@ -1,0 +1,48 @@
+"""The command lines' shared wrapper: errors and warnings as one line, never a traceback."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+
+from workbench.terminal.guard import guarded
+from workbench.model.errors import LogFormatError
+
+
+def test_a_known_error_is_one_line_and_the_given_status(capsys: pytest.CaptureFixture[str]) -> None:
+    def fail() -> int:
+        raise LogFormatError("x.mcap is not an MCAP file")
+
+    assert guarded(fail, error_status=2) == 2
+    assert capsys.readouterr().err == "error: x.mcap is not an MCAP file\n"
+
+
+def test_an_os_error_and_ctrl_c_are_one_line_too(capsys: pytest.CaptureFixture[str]) -> None:
+    def missing() -> int:
+        raise FileNotFoundError(2, "No such file or directory", "out/x.csv")
+
+    def interrupted() -> int:
+        raise KeyboardInterrupt
+
+    assert guarded(missing) == 1
+    assert capsys.readouterr().err == "error: [Errno 2] No such file or directory: 'out/x.csv'\n"
+    assert guarded(interrupted) == 130
+    assert capsys.readouterr().err == "error: interrupted\n"
+
+
+def test_library_warnings_print_as_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    def warn() -> int:
+        warnings.warn("log.mcap is truncated; read up to the cut", stacklevel=1)
+        return 0
+
+    assert guarded(warn) == 0
+    assert capsys.readouterr().err == "warning: log.mcap is truncated; read up to the cut\n"
+
+
+def test_an_unexpected_exception_is_not_swallowed() -> None:
+    def bug() -> int:
+        raise ZeroDivisionError
+
+    with pytest.raises(ZeroDivisionError):
+        guarded(bug)

@@ -1,0 +1,162 @@
+"""40-bit timestamp unwrap per node: modulo-2^40 differences of its time-ordered timestamps.
+
+Consecutive timestamps of one node are differenced modulo 2^40 into [-2^39, 2^39),
+so a pair reported slightly out of order stays a small negative step instead of a
+whole wrap. A gap longer than half a wrap (8.6 s, e.g. a gateway that was away) is
+resolved with the host clock: the whole number of wraps that brings the device
+difference closest to the host-time difference is added. Device clocks are within
+tens of ppm of the host, so this is safe for any gap.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from workbench.model.constants import TICK_S, TS_MASK, TS_WRAP
+
+_HALF = TS_WRAP // 2
+#: Sort keys with fewer distinct values than this are sorted as uint16 (numpy's radix sort).
+_RADIX_SPAN = 1 << 16
+
+
+def stable_order(key: np.ndarray) -> np.ndarray:
+    """Return the stable argsort of ``key`` (n,): a radix sort when integers span < 2^16."""
+    key = np.asarray(key)
+    if len(key) and np.issubdtype(key.dtype, np.integer):
+        low = int(key.min())
+        if int(key.max()) - low < _RADIX_SPAN:
+            return np.argsort((key - low).astype(np.uint16), kind="stable")
+    return np.argsort(key, kind="stable")
+
+
+def group_time_order(t_ns: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """Return the order of rows by (group, host time), ties in row order: np.lexsort((t_ns, group)).
+
+    Two stable sorts: host time first (skipped when the rows already are in host-time
+    order, as a log's tables are), then the integer group codes (radix sort when small).
+    """
+    t = np.asarray(t_ns)
+    g = np.asarray(group)
+    if bool(np.all(t[1:] >= t[:-1])):
+        return stable_order(g)
+    by_time = np.argsort(t, kind="stable")
+    return by_time[stable_order(g[by_time])]
+
+
+def group_starts(group: np.ndarray) -> np.ndarray:
+    """Return (n,) True at the first row of each run of equal ``group`` values."""
+    g = np.asarray(group)
+    start = np.ones(len(g), dtype=bool)
+    start[1:] = g[1:] != g[:-1]
+    return start
+
+
+def unwrap_groups(ts: np.ndarray, t_ns: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """Return the unwrapped int64 timestamps of rows already sorted by (group, host time).
+
+    ``ts`` (n,) raw 40-bit ticks; ``t_ns`` (n,) host times; ``group`` (n,) int node codes.
+    Each group starts at its first raw value.
+    """
+    ts = np.asarray(ts, dtype=np.int64)
+    n = len(ts)
+    if n == 0:
+        return ts.copy()
+    # In place, to spare the allocations (these run over every reception of a log):
+    # step = ((diff(ts) + HALF) & MASK) - HALF, plus the wraps
+    # max(rint((diff(t_ns) * 1e-9 / TICK_S - step) / TS_WRAP), 0) in whole TS_WRAP.
+    steps = np.empty(n, dtype=np.int64)
+    step = steps[1:]
+    np.subtract(ts[1:], ts[:-1], out=step)
+    step += _HALF
+    step &= TS_MASK
+    step -= _HALF
+    wraps = _diff_float(np.asarray(t_ns, dtype=np.int64))
+    wraps *= 1e-9 / TICK_S
+    wraps -= step
+    wraps /= TS_WRAP
+    np.rint(wraps, out=wraps)
+    np.maximum(wraps, 0, out=wraps)
+    whole = wraps.astype(np.int64)
+    whole *= TS_WRAP
+    step += whole
+    start = group_starts(group)
+    steps[start] = 0
+    total = np.cumsum(steps, out=steps)
+    first = np.flatnonzero(start)
+    out = np.repeat(ts[first] - total[first], np.diff(np.append(first, n)))
+    out += total
+    return out
+
+
+def _diff_float(values: np.ndarray) -> np.ndarray:
+    """Return np.diff(values).astype(float) in one pass and one allocation.
+
+    The difference is taken in the values' own dtype (exact for int64 host times near
+    2^61), then converted, as np.diff followed by astype does.
+    """
+    out = np.empty(max(len(values) - 1, 0))
+    return np.subtract(values[1:], values[:-1], out=out, dtype=values.dtype)
+
+
+def unwrap_by_node(ts: np.ndarray, t_ns: np.ndarray, node: np.ndarray) -> np.ndarray:
+    """Return the unwrapped timestamps (n,) of rows in any order, unwrapping each node's series."""
+    order = group_time_order(np.asarray(t_ns), np.asarray(node))
+    out = np.empty(len(order), dtype=np.int64)
+    out[order] = unwrap_groups(
+        np.asarray(ts)[order], np.asarray(t_ns)[order], np.asarray(node)[order]
+    )
+    return out
+
+
+def _boot_restarts(
+    out: np.ndarray, key: np.ndarray, g: np.ndarray, boot_t_ns: np.ndarray, boot_group: np.ndarray
+) -> None:
+    """Mark in ``out`` the first row of each boot's group after the boot (rows sorted by group)."""
+    contiguous = bool(np.all(g[1:] >= g[:-1]))
+    for b_t, b_g in zip(np.asarray(boot_t_ns), np.asarray(boot_group)):
+        if contiguous:  # the group's rows are one slice: no scan of the whole column
+            lo, hi = np.searchsorted(g, b_g, side="left"), np.searchsorted(g, b_g, side="right")
+            i = np.searchsorted(key[lo:hi], b_t, side="left")
+            if 0 < i < hi - lo:
+                out[lo + i] = True
+            continue
+        rows = np.flatnonzero(g == b_g)
+        i = np.searchsorted(key[rows], b_t, side="left")
+        if 0 < i < len(rows):
+            out[rows[i]] = True
+
+
+def segment_starts(
+    unwrapped: np.ndarray,
+    t_ns: np.ndarray,
+    group: np.ndarray,
+    jump_s: float,
+    boot_t_ns: np.ndarray | None = None,
+    boot_group: np.ndarray | None = None,
+) -> np.ndarray:
+    """Return (n,) True where a node's clock restarts, for rows sorted by (group, host time).
+
+    A restart (reboot: the counter begins again at an arbitrary value) is a step of the
+    unwrapped device time that disagrees with the host-time step by more than ``jump_s``
+    (plus 100 ppm of the step), or the first row of a group after one of its BOOT lines
+    (``boot_t_ns``, ``boot_group``). A group's first row is not a restart.
+    """
+    n = len(unwrapped)
+    out = np.zeros(n, dtype=bool)
+    if n < 2:
+        return out
+    g = np.asarray(group)
+    # |dev_s - host_s| > jump_s + 1e-4 |host_s|, evaluated in place
+    dev_s = _diff_float(np.asarray(unwrapped))
+    dev_s *= TICK_S
+    host_s = _diff_float(np.asarray(t_ns, dtype=np.int64))
+    host_s *= 1e-9
+    dev_s -= host_s
+    np.abs(dev_s, out=dev_s)
+    np.abs(host_s, out=host_s)
+    host_s *= 1e-4
+    host_s += jump_s
+    out[1:] = (g[1:] == g[:-1]) & (dev_s > host_s)
+    if boot_t_ns is not None and len(boot_t_ns):
+        _boot_restarts(out, np.asarray(t_ns, dtype=np.int64), g, boot_t_ns, np.asarray(boot_group))
+    return out

@@ -1,0 +1,185 @@
+"""``uwb-log``: summarise a uwb-workbench log (``info``) or rewrite a truncated one (``recover``).
+
+The summary is a library function (:func:`summarize`); ``main`` only parses
+arguments, calls the library and maps a WorkbenchError to ``error: ...`` and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from workbench.terminal.guard import guarded
+from workbench.model.events import Frame, Role
+from workbench.logformat.reader import Log, read_log
+from workbench.logformat.recover import recover
+
+_COUNTERS = ("lines_ok", "lseq_gaps", "lines_lost", "duplicates", "reboots", "reconnects")
+#: Frames whose reception or transmission says what the reporting node is.
+_SYNC_EVIDENCE = {("TX", Frame.SYNC.value), ("RX", Frame.REQ.value)}
+_TAG_FRAMES = {Frame.REQ.value, Frame.RANGE.value, Frame.POLL.value, Frame.FINAL.value}
+
+
+@dataclass(frozen=True, slots=True)
+class LogSummary:
+    """What ``uwb-log info`` shows about one log."""
+
+    path: Path
+    source: str
+    format_version: str
+    truncated: bool
+    duration_s: float
+    gateways: dict[str, str]  # gateway -> port
+    gateway_counters: dict[str, dict[str, int]]  # gateway -> final cumulative counters
+    nodes: dict[str, str]  # node -> role (and how it is known)
+    rows: dict[str, int]  # table -> rows
+    rx_frames: dict[str, int]
+    tx_frames: dict[str, int]
+    rejects: dict[str, int]  # reason -> count
+    truth_tags: tuple[str, ...]
+    survey_name: str | None
+
+
+def _value_counts(col: pd.Series) -> dict[str, int]:
+    counts = col.astype(str).value_counts()
+    return {str(k): int(v) for k, v in sorted(counts.items())}
+
+
+def _duration_s(log: Log) -> float:
+    times = [df["t_ns"] for df in (log.rx, log.tx, log.boot, log.hb, log.truth) if len(df)]
+    if not times:
+        return 0.0
+    t = pd.concat(times)
+    return float(t.max() - t.min()) / 1e9
+
+
+def _roles(log: Log) -> dict[str, str]:
+    """Return each node's role: from its BOOT line, else the survey, else its traffic."""
+    roles: dict[str, str] = {}
+    for node, role in zip(log.boot["node"].astype(str), log.boot["role"].astype(str)):
+        roles[node] = f"{role} (BOOT)"
+    reporting = set(log.rx["node"].astype(str)) | set(log.tx["node"].astype(str))
+    reporting |= set(log.hb["node"].astype(str))
+    heard = {src for src, frame in zip(log.rx["src"].astype(str), log.rx["frame"].astype(str))
+             if frame in _TAG_FRAMES} - reporting
+    for node in sorted(reporting | heard):
+        if node in roles:
+            continue
+        if log.survey is not None and log.survey.has(node):
+            roles[node] = f"{log.survey.node(node).role.value} (survey)"
+        elif node in heard:
+            roles[node] = f"{Role.TAG.value} (heard only)"
+        else:
+            roles[node] = f"{_traffic_role(log, node)} (traffic)"
+    return dict(sorted(roles.items()))
+
+
+def _traffic_role(log: Log, node: str) -> str:
+    tx = log.tx[log.tx["node"] == node]["frame"].astype(str)
+    rx = log.rx[log.rx["node"] == node]["frame"].astype(str)
+    seen = {("TX", f) for f in set(tx)} | {("RX", f) for f in set(rx)}
+    return Role.SYNC.value if seen & _SYNC_EVIDENCE else Role.ANCHOR.value
+
+
+def summarize(log: Log) -> LogSummary:
+    """Return the summary of a decoded log."""
+    last = log.status.groupby("gateway", observed=True).tail(1)
+    counters = {str(row["gateway"]): {c: int(row[c]) for c in _COUNTERS}
+                for _, row in last.iterrows()}
+    return LogSummary(
+        path=log.path,
+        source=log.metadata.get("source", ""),
+        format_version=log.metadata.get("format_version", ""),
+        truncated=log.truncated,
+        duration_s=_duration_s(log),
+        gateways=dict(log.gateways),
+        gateway_counters=counters,
+        nodes=_roles(log),
+        rows={name: len(log.table(name)) for name in
+              ("rx", "tx", "boot", "hb", "truth", "ranges", "tdoa", "status", "rejects")},
+        rx_frames=_value_counts(log.rx["frame"]),
+        tx_frames=_value_counts(log.tx["frame"]),
+        rejects=_value_counts(log.rejects["reason"]),
+        truth_tags=tuple(sorted(set(log.truth["tag"].astype(str)))),
+        survey_name=None if log.survey is None else log.survey.name,
+    )
+
+
+def _pairs(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items()) or "none"
+
+
+def format_summary(s: LogSummary) -> str:
+    """Return the summary as the text ``uwb-log info`` prints."""
+    lines = [
+        f"log        {s.path}" + ("  (TRUNCATED: read up to the cut)" if s.truncated else ""),
+        f"format     uwb-workbench {s.format_version}, source {s.source or '?'}",
+        f"duration   {s.duration_s:.3f} s",
+        f"survey     {s.survey_name if s.survey_name is not None else 'none'}",
+        f"gateways   {len(s.gateways)}",
+    ]
+    for gw, port in s.gateways.items():
+        c = s.gateway_counters.get(gw)
+        counts = ", ".join(f"{k} {c[k]}" for k in _COUNTERS) if c else "no status row"
+        lines.append(f"  {gw:<10} {port}  {counts}")
+    lines.append(f"nodes      {len(s.nodes)}")
+    lines += [f"  {node:<10} {role}" for node, role in s.nodes.items()]
+    lines += [
+        "rows       " + _pairs({k: v for k, v in s.rows.items() if v}),
+        f"rx frames  {_pairs(s.rx_frames)}",
+        f"tx frames  {_pairs(s.tx_frames)}",
+        f"rejects    {_pairs(s.rejects)}",
+        "truth      " + (f"{s.rows['truth']} rows, tags {', '.join(s.truth_tags)}"
+                         if s.truth_tags else "none"),
+    ]
+    return "\n".join(lines)
+
+
+def _info(path: str) -> None:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        log = read_log(path)
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+    print(format_summary(summarize(log)))
+
+
+def _recover(src: str, dst: str) -> None:
+    r = recover(src, dst)
+    state = f"cut ({r.detail})" if r.truncated else "complete"
+    print(f"{r.dst}: {r.messages} messages on {r.channels} channels, {r.metadata} metadata, "
+          f"{r.attachments} attachments; the source was {state}")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="uwb-log", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    info = sub.add_parser("info", help="summarise a log")
+    info.add_argument("log")
+    rec = sub.add_parser("recover", help="rewrite a truncated log as a complete indexed file")
+    rec.add_argument("broken")
+    rec.add_argument("fixed")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Return the exit status of ``uwb-log`` with ``argv`` (default: the command line)."""
+    args = _parser().parse_args(argv)
+
+    def run() -> int:
+        if args.command == "info":
+            _info(args.log)
+        else:
+            _recover(args.broken, args.fixed)
+        return 0
+
+    return guarded(run, error_status=2)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,251 @@
+"""``uwb-replay``: run a method over a log, print a summary, write the estimates.
+
+    uwb-replay LOG --method NAME[,NAME...] [--config VARIANT.toml]
+               [--estimates OUT.parquet|OUT.csv] [--tag ID] [--survey site.toml]
+               [--rrd OUT.rrd | --connect [URL] | --spawn | --no-rerun]
+    uwb-replay --list-methods
+
+The summary goes to stdout, progress to stderr; an error is one line ``error: ...``
+and exit status 1. Outputs are sinks (:data:`SINKS`): each adds its options and is
+called with the ReplayResult, so another output is one more entry.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from analyses.metrics.accuracy import summarize
+from workbench.terminal.guard import guarded
+from workbench.model.errors import WorkbenchError
+from workbench.pipelines.registry import METHODS
+from workbench.pipelines.config import MethodConfig
+from workbench.pipelines.pool import warm
+from workbench.replay.run import ReplayResult, estimates_format, replay, resolve, write_estimates
+from workbench.viewer.sink import add_rerun_arguments, default_rrd_path, run_sinks
+from workbench.model.survey import load_survey
+
+#: Show a progress bar once a log has at least this many fixes to solve.
+PROGRESS_MIN_FIXES = 5000
+
+
+@dataclass(frozen=True)
+class Sink:
+    """An output of the CLI: its options, whether the command line asks for it, and the writer."""
+
+    name: str
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    wanted: Callable[[argparse.Namespace], bool]
+    write: Callable[[list[ReplayResult], argparse.Namespace], str]  # returns "what went where"
+
+
+def _estimates_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--estimates",
+        type=Path,
+        metavar="OUT.parquet|OUT.csv",
+        help="write the estimates table (one row per fix)",
+    )
+
+
+def _write_estimates(results: list[ReplayResult], args: argparse.Namespace) -> str:
+    table = results[0].estimates
+    if len(results) > 1:  # several methods: one table, told apart by its method column
+        table = pd.concat([r.estimates for r in results], ignore_index=True)
+        table["method"] = table["method"].astype("category")
+    write_estimates(table, args.estimates)
+    return f"estimates -> {args.estimates}"
+
+
+#: The outputs, in order.
+SINKS: list[Sink] = [
+    Sink("estimates", _estimates_args, lambda a: a.estimates is not None, _write_estimates),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser (sinks add their own options)."""
+    p = argparse.ArgumentParser(prog="uwb-replay", description="Replay a UWB log with a method.")
+    p.add_argument("log", nargs="?", type=Path, metavar="LOG", help="a uwb-workbench log (.mcap)")
+    p.add_argument("--method", metavar="NAME", help="method to run (see --list-methods)")
+    p.add_argument("--config", type=Path, metavar="VARIANT.toml", help="parameter overrides")
+    p.add_argument("--tag", metavar="ID", help="replay this tag only")
+    p.add_argument(
+        "--survey", type=Path, metavar="site.toml", help="use this survey, not the log's"
+    )
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="processes for the solve stage (default: one per core; 1: none)")
+    p.add_argument("--list-methods", action="store_true", help="print the methods and exit")
+    for sink in SINKS:
+        sink.add_arguments(p)
+    add_rerun_arguments(p)
+    return p
+
+
+def list_methods() -> str:
+    """Return one line per registered method."""
+    width = max(len(n) for n in METHODS)
+    return "\n".join(f"{m.name:<{width}}  {m.summary}" for m in METHODS.values())
+
+
+def summary_text(result: ReplayResult) -> str:
+    """Return the replay summary: fixes, update rate, and accuracy where the log has truth."""
+    est = result.estimates
+    ok = (est["status"] == "ok").to_numpy()
+    t = est["t_ns"].to_numpy()
+    span_s = (t.max() - t.min()) * 1e-9 if len(t) > 1 else float("nan")
+    tags = est["tag"].nunique()
+    rate = ok.sum() / span_s / max(tags, 1) if span_s > 0 else float("nan")
+    lines = [
+        f"method        {result.method}",
+        f"fixes         {ok.sum()} ok of {len(est)}{_rejections(est)}",
+        f"update rate   {rate:.1f} Hz per tag ({tags} tag{'s' if tags != 1 else ''})",
+    ]
+    gated = _gated(result.counts)
+    if gated:
+        lines.append(f"gated         {gated}")
+    if result.has_truth:
+        s = summarize(np.where(ok, est["err_m"].to_numpy(), np.nan))
+        lines += [
+            f"RMSE          {s.rmse_m:.3f} m",
+            f"CEP50         {s.cep50_m:.3f} m",
+            f"CEP95         {s.cep95_m:.3f} m",
+            f"within 10 cm  {s.pct_within_10cm:.1f} %",
+            f"within 20 cm  {s.pct_within_20cm:.1f} %",
+        ]
+        lines += _split_3d(est, ok)
+    return "\n".join(lines)
+
+
+def _split_3d(est: pd.DataFrame, ok: np.ndarray) -> list[str]:
+    """Return horizontal and vertical RMSE lines for a 3-D log (none in 2-D)."""
+    if "cov_zz_m2" not in est.columns or not ok.any():
+        return []
+    d = est.loc[ok, ["x_m", "y_m", "z_m"]].to_numpy() - est.loc[
+        ok, ["truth_x_m", "truth_y_m", "truth_z_m"]].to_numpy()
+    horizontal = float(np.sqrt(np.nanmean(d[:, 0] ** 2 + d[:, 1] ** 2)))
+    vertical = float(np.sqrt(np.nanmean(d[:, 2] ** 2)))
+    return [f"RMSE x-y      {horizontal:.3f} m", f"RMSE z        {vertical:.3f} m"]
+
+
+#: Rejection counters of the pipelines and how the summary names them.
+_GATED = (
+    ("samples_gated_physical", "samples by the physical gate"),
+    ("samples_gated_residual", "samples by the residual gate"),
+    ("measurements_gated_physical", "TDoAs by the physical gate"),
+    ("range_reports_nlos", "NLOS RANGE receptions"),
+    ("sync_receptions_nlos", "NLOS SYNC receptions"),
+)
+
+
+def _gated(counts: dict[str, int]) -> str:
+    return ", ".join(f"{counts[k]} {what}" for k, what in _GATED if counts.get(k))
+
+
+def _rejections(est: pd.DataFrame) -> str:
+    counts = est["status"].value_counts()
+    bad = {str(k): int(v) for k, v in counts.items() if k != "ok" and v}
+    return f" (rejected: {', '.join(f'{k} {v}' for k, v in bad.items())})" if bad else ""
+
+
+@contextmanager
+def _progress() -> Iterator[Callable[[str, int, int], None]]:
+    """Yield a progress callback drawing a rich bar on stderr for long logs."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
+
+    bar = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    )
+    tasks: dict[str, TaskID] = {}
+
+    def update(stage: str, done: int, total: int) -> None:
+        if total < PROGRESS_MIN_FIXES:
+            return
+        if stage not in tasks:
+            bar.start()
+            tasks[stage] = bar.add_task(stage, total=total)
+        bar.update(tasks[stage], completed=done)
+
+    try:
+        yield update
+    finally:
+        if tasks:
+            bar.stop()
+
+
+#: Logs this large (about 90 s of a 10-tag, 50 Hz session) have enough fixes for the solve
+#: to go to worker processes; smaller ones never start them (the solve would not use them).
+WARM_LOG_BYTES = 16 << 20
+
+
+def _with_workers(resolved: tuple[Any, MethodConfig], workers: int | None
+                  ) -> tuple[Any, MethodConfig]:
+    """Return (method, config) solving on ``workers`` processes: --workers N if given, else
+    the variant's ``[solver] workers`` if it sets one other than 1, else one per core."""
+    method, config = resolved
+    if workers is None:
+        workers = config.solver.workers if config.solver.workers != 1 else 0
+    if workers < 0:
+        raise WorkbenchError(f"--workers must be >= 0, got {workers}")
+    return method, replace(config, solver=replace(config.solver, workers=workers))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the command of parsed ``args``; returns the exit status."""
+    if args.list_methods:
+        print(list_methods())
+        return 0
+    if args.log is None or args.method is None:
+        raise WorkbenchError("give a LOG and --method NAME (or --list-methods)")
+    from workbench.logformat.reader import read_log
+
+    names = [n.strip() for n in args.method.split(",") if n.strip()]
+    if not names:
+        raise WorkbenchError("--method needs at least one method name")
+    # bad inputs fail before a long run
+    resolved = [_with_workers(resolve(name, args.config), args.workers) for name in names]
+    if args.estimates is not None:
+        estimates_format(args.estimates)
+    survey = None if args.survey is None else load_survey(args.survey)
+    lg = read_log(args.log, tables={"rx", "tx", "boot", "truth", "tdoa", "ranges", "status"})
+    if args.log.stat().st_size >= WARM_LOG_BYTES:
+        # after reading (which uses both cores): the pool starts during the one-core stages
+        warm(resolved[0][1].solver.workers)
+    results = []
+    with _progress() as progress:
+        for method, config in resolved:
+            results.append(replay(lg, method, config=config, tag=args.tag, survey=survey,
+                                  progress=progress))
+    print("\n\n".join(summary_text(r) for r in results))
+    for sink in SINKS:
+        if sink.wanted(args):
+            print(sink.write(results, args))
+    default = default_rrd_path(args.log, [r.method for r in results], args.estimates)
+    rrd = run_sinks(args, results, lg, default)
+    if rrd is not None:
+        print(f"rerun -> {rrd}  (open it with: rerun {rrd})")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point: parse, run, map known errors to one line and exit status 1."""
+    args = build_parser().parse_args(argv)
+    return guarded(lambda: run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

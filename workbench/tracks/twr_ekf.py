@@ -1,0 +1,216 @@
+"""twr-ekf: a constant-velocity extended Kalman filter over single ranges.
+
+State [p (d), v (d), b] of one tag: position, velocity and the tag's range bias b, the
+offset every range of this tag carries whatever the anchor (its antenna delay error, about
++-30 ticks each way per unit: RADIO.md). The anchors' own offsets are per-anchor calibration
+(the survey's range_bias_m, from ``uwb-calibrate``); the tag's is estimated online, as a
+GNSS receiver estimates its clock bias, and is observable from three or more anchors around
+the tag. ``range_bias_sigma_m = 0`` drops b from the state.
+
+Between ranges the tag moves at constant velocity, disturbed by white acceleration of
+spectral density q (m^2/s^3), and b walks slowly (temperature: 2.15 mm/degC):
+
+    F = [[I, dt I, 0], [0, I, 0], [0, 0, 1]],
+    Q = [[q dt^3/3 I, q dt^2/2 I, 0], [q dt^2/2 I, q dt I, 0], [0, 0, w^2 dt]]
+
+Each range r to anchor a updates with h(x) = |p - a| + b and H = [u^T, 0, 1], u the unit
+vector from a to p. A range whose normalized innovation z = |y| / sqrt(S) exceeds
+``gate_sigma`` is rejected; one past ``huber_k`` is taken with Huber's weight k / z (its
+variance inflated so the gain shrinks by that factor), so an NLOS range that passes the
+gate pulls the track by a bounded amount. After ``reset_after`` rejections in a row the
+position covariance is reopened (the tag was lost) and the next ``reset_after`` ranges are
+taken ungated at full weight while the track reacquires.
+The filter is per event by nature; the matrices are at most 7 x 7, so plain numpy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
+from workbench.model.errors import TwrError
+
+
+@dataclass(frozen=True, slots=True)
+class EkfConfig:
+    """Tuning of :func:`run_ekf`; every value in SI units as named (0 turns an option off)."""
+
+    accel_psd_m2_s3: float = 0.5
+    gate_sigma: float = 4.0
+    reset_after: int = 8
+    init_pos_sigma_m: float = 0.5
+    init_vel_sigma_m_s: float = 0.5
+    max_dt_s: float = 2.0
+    #: When the track is lost, the position's 1-sigma is reopened to this.
+    reopen_pos_sigma_m: float = 2.0
+    #: Prior 1-sigma of the tag's range bias; 0 leaves the bias out of the state.
+    range_bias_sigma_m: float = 0.2
+    #: Random walk of the range bias, m per root second.
+    range_bias_walk_m_sqrt_s: float = 0.001
+    #: Huber's constant on the normalized innovation (1.345: 95 % efficiency on Gaussian
+    #: noise); 0 takes every ungated range at full weight.
+    huber_k: float = 1.345
+
+    def __post_init__(self) -> None:
+        for name in ("accel_psd_m2_s3", "gate_sigma", "init_pos_sigma_m", "init_vel_sigma_m_s",
+                     "max_dt_s", "reopen_pos_sigma_m"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise TwrError(f"twr-ekf: {name} must be a positive number, got {value!r}")
+        for name in ("range_bias_sigma_m", "range_bias_walk_m_sqrt_s", "huber_k"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value < 0:
+                raise TwrError(f"twr-ekf: {name} must be a number >= 0, got {value!r}")
+        if self.reset_after < 1:
+            raise TwrError(f"twr-ekf: reset_after must be >= 1, got {self.reset_after!r}")
+
+    @property
+    def has_bias(self) -> bool:
+        """Return whether the state carries the tag's range bias."""
+        return self.range_bias_sigma_m > 0
+
+
+@dataclass(frozen=True, slots=True)
+class EkfTrack:
+    """The filter's output: one fix per range, and the range-bias estimate after each."""
+
+    fixes: FixBatch
+    #: (n,) the tag's range bias after each range, metres (0 without the bias state).
+    range_bias_m: np.ndarray
+    #: (n,) its 1-sigma, metres (0 without the bias state).
+    range_bias_sigma_m: np.ndarray
+
+
+def _transition(dt_s: float, d: int, cfg: EkfConfig) -> tuple[np.ndarray, np.ndarray]:
+    n = 2 * d + cfg.has_bias
+    f, qm = np.eye(n), np.zeros((n, n))
+    q = cfg.accel_psd_m2_s3
+    for i in range(d):
+        f[i, d + i] = dt_s
+        qm[i, i], qm[d + i, d + i] = q * dt_s**3 / 3, q * dt_s
+        qm[i, d + i] = qm[d + i, i] = q * dt_s**2 / 2
+    if cfg.has_bias:
+        qm[-1, -1] = cfg.range_bias_walk_m_sqrt_s**2 * dt_s
+    return f, qm
+
+
+def _initial_cov(d: int, cfg: EkfConfig) -> np.ndarray:
+    bias = [cfg.range_bias_sigma_m**2] if cfg.has_bias else []
+    return np.diag([cfg.init_pos_sigma_m**2] * d + [cfg.init_vel_sigma_m_s**2] * d + bias)
+
+
+def _reopened(p: np.ndarray, d: int, cfg: EkfConfig) -> np.ndarray:
+    """Return the covariance of a lost track: the position reopened to ``reopen_pos_sigma_m``
+    and decorrelated; velocity and bias keep theirs (the tag's bias did not change)."""
+    p = p.copy()
+    pos = slice(0, d)
+    p[pos, :] = p[:, pos] = 0.0
+    p[pos, pos] = np.eye(d) * max(cfg.reopen_pos_sigma_m, cfg.init_pos_sigma_m) ** 2
+    return p
+
+
+def _predict(x: np.ndarray, p: np.ndarray, dt_s: float, d: int, cfg: EkfConfig
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Return the state and covariance dt_s later; a gap over max_dt_s restarts the velocity."""
+    if dt_s > cfg.max_dt_s:
+        x, p = x.copy(), p.copy()
+        v = slice(d, 2 * d)
+        x[v] = 0.0
+        p[v, :] = p[:, v] = 0.0
+        p[v, v] = np.eye(d) * cfg.init_vel_sigma_m_s**2
+    if dt_s <= 0:
+        return x, p
+    f, qm = _transition(min(dt_s, cfg.max_dt_s), d, cfg)
+    return f @ x, f @ p @ f.T + qm
+
+
+def _update(x: np.ndarray, p: np.ndarray, h: np.ndarray, y: float, var_m2: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Return the state and covariance after a scalar measurement (Joseph form)."""
+    k = (p @ h) / (float(h @ p @ h) + var_m2)
+    ikh = np.eye(len(x)) - np.outer(k, h)
+    return x + k * y, ikh @ p @ ikh.T + var_m2 * np.outer(k, k)
+
+
+def _huber_var(var_m2: float, s_m2: float, z: float, k: float) -> float:
+    """Return the measurement variance that gives a range of normalized innovation z the
+    Huber weight k / z: the innovation variance grows from S to S z / k."""
+    if k <= 0 or z <= k:
+        return var_m2
+    return var_m2 + s_m2 * (z / k - 1.0)
+
+
+def run_ekf(
+    anchors_m: np.ndarray,
+    t_ns: np.ndarray,
+    anchor_idx: np.ndarray,
+    range_m: np.ndarray,
+    var_m2: np.ndarray,
+    x0_m: np.ndarray,
+    *,
+    dims: int = 2,
+    cfg: EkfConfig | None = None,
+) -> EkfTrack:
+    """Return the track of one tag: a fix per range, the filter's state after that range.
+
+    anchors_m (K, 3); t_ns (n,) int64 ascending; anchor_idx (n,) column into anchors_m;
+    range_m, var_m2 (n,); x0_m (3,) the starting position (the filter starts at rest, with
+    zero range bias, at t_ns[0]). A rejected range gives status "residual_gate" and no
+    position; after a gap over ``max_dt_s`` the velocity is reset to rest.
+    """
+    cfg = cfg or EkfConfig()
+    a = np.asarray(anchors_m, dtype=np.float64)[:, :dims]
+    n, nx = len(t_ns), 2 * dims + cfg.has_bias
+    x = np.zeros(nx)
+    x[:dims] = np.asarray(x0_m, dtype=np.float64)[:dims]
+    if not np.isfinite(x).all():
+        raise TwrError(f"twr-ekf: start position {x0_m!r} is not finite")
+    p = _initial_cov(dims, cfg)
+    xyz, cov = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
+    innov, bias, bias_sd = np.full(n, np.nan), np.zeros(n), np.zeros(n)
+    status = np.full(n, FixStatus.OK.value, dtype=STATUS_DTYPE)
+    gated_run = reacquire = 0
+    t = np.asarray(t_ns, dtype=np.int64)
+    h = np.zeros(nx)
+    if cfg.has_bias:
+        h[-1] = 1.0
+    for i in range(n):
+        x, p = _predict(x, p, (int(t[i]) - int(t[i - 1])) * 1e-9 if i else 0.0, dims, cfg)
+        diff = x[:dims] - a[anchor_idx[i]]
+        dist = max(float(np.sqrt(diff @ diff)), 1e-9)
+        h[:dims] = diff / dist
+        y = float(range_m[i]) - dist - (x[-1] if cfg.has_bias else 0.0)
+        s = float(h @ p @ h) + float(var_m2[i])
+        innov[i] = abs(y)
+        if gated_run >= cfg.reset_after:  # lost: reopen the position, reacquire
+            p = _reopened(p, dims, cfg)
+            s = float(h @ p @ h) + float(var_m2[i])
+            reacquire = cfg.reset_after
+        if reacquire:  # the next reset_after ranges are taken ungated, at full weight
+            reacquire -= 1
+            z = 0.0
+        elif y * y > cfg.gate_sigma**2 * s:
+            gated_run += 1
+            status[i] = FixStatus.RESIDUAL_GATE.value
+            bias[i], bias_sd[i] = _bias_of(x, p, cfg)
+            continue
+        else:
+            z = abs(y) / np.sqrt(s)
+        gated_run = 0
+        var = _huber_var(float(var_m2[i]), s, z, cfg.huber_k)
+        x, p = _update(x, p, h, y, var)
+        xyz[i, :dims] = x[:dims]
+        cov[i, :dims, :dims] = p[:dims, :dims]
+        bias[i], bias_sd[i] = _bias_of(x, p, cfg)
+    n_meas = (status == FixStatus.OK.value).astype(np.int64)
+    fixes = FixBatch(xyz, cov, np.where(n_meas == 1, innov, np.nan), n_meas, status)
+    return EkfTrack(fixes, bias, bias_sd)
+
+
+def _bias_of(x: np.ndarray, p: np.ndarray, cfg: EkfConfig) -> tuple[float, float]:
+    """Return (range bias, its 1-sigma) of a state, metres; zeros without the bias state."""
+    if not cfg.has_bias:
+        return 0.0, 0.0
+    return float(x[-1]), float(np.sqrt(p[-1, -1]))
