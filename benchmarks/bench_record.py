@@ -28,8 +28,8 @@ from typing import Any
 
 import psutil
 
-from workbench.model.events import Reject
 from workbench.logformat.reader import iter_raw, read_log
+from workbench.model.events import Reject
 from workbench.sim.scenario import load_scenario
 from workbench.sim.session import deliver_world
 from workbench.sim.world import simulate

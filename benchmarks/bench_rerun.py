@@ -25,8 +25,8 @@ import numpy as np
 import pandas as pd
 
 from workbench.model.events import Role
-from workbench.viewer.sink import MethodTrace, log_replay
 from workbench.model.survey import Survey, SurveyNode
+from workbench.viewer.sink import MethodTrace, log_replay
 
 T0_NS = 1_735_732_800_000_000_000
 

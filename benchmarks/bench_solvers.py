@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
-from workbench.solvers.tdoa import solve_tdoa
 from workbench.solvers.chan import solve_tdoa_chan
+from workbench.solvers.tdoa import solve_tdoa
 
 PAPER_ROOM = np.array([[5.2, 4.3, 0.0], [0.0, 0.0, 0.0], [0.0, 4.3, 0.0]])
 ROOM_3D = np.array(

@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.logformat.reader import read_log
-from workbench.replay.run import estimates_frame, truth_at
 from workbench.calibration.cli import calibrate
-from workbench.tracks.twr_ekf import run_ekf
+from workbench.logformat.reader import read_log
 from workbench.pipelines.twr import run_twr, twr_methods
 from workbench.pipelines.twr_params import TwrParams, TwrSolver
+from workbench.replay.run import estimates_frame, truth_at
 from workbench.solvers.twr import Solver, solve, solve_batched, solve_closed_form
+from workbench.tracks.twr_ekf import run_ekf
 
 ROOM = np.array([[5.2, 4.3, 0.0], [0.0, 0.0, 0.0], [0.0, 4.3, 0.0]])
 PAPER = {  # Table I: (anchors, method) -> (time per fix s, % <= 10 cm, % <= 15 cm)

@@ -41,9 +41,9 @@ from recorders.ports import (
     describe,
     open_port,
 )
-from workbench.model.errors import LogFormatError
 from workbench.gateway.ingest import GatewayStats
 from workbench.logformat.writer import LogWriter
+from workbench.model.errors import LogFormatError
 from workbench.model.survey import Survey
 
 log = logging.getLogger(__name__)

@@ -9,8 +9,8 @@ from rich.table import Table
 from rich.text import Text
 
 from recorders.session import GatewayView, RecordResult, Snapshot
-from workbench.model.events import Reject
 from workbench.gateway.ingest import GatewayStats
+from workbench.model.events import Reject
 
 _TEXT_COLUMNS = {"gateway", "state", "bad lines", "port", "note"}
 _STATE_STYLE = {

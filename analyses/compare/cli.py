@@ -22,13 +22,14 @@ from analyses.compare.baseline import (
     Comparison,
     Tolerance,
     Verdict,
-    comparison_markdown,
     compare_to_baseline,
+    comparison_markdown,
     load_baseline,
     save_baseline,
     summary_line,
     write_comparison,
 )
+from analyses.compare.parallel import check_scheduler, progress_bar
 from analyses.compare.run import (
     TRACK_COLUMNS,
     CompareError,
@@ -39,7 +40,6 @@ from analyses.compare.run import (
     format_text,
     write_outputs,
 )
-from analyses.compare.parallel import check_scheduler, progress_bar
 from workbench.terminal.guard import guarded
 
 

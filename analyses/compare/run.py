@@ -36,13 +36,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from analyses.metrics.accuracy import cep_m, max_m, median_m, position_errors_m, rmse_m, summarize
 from analyses.compare.parallel import OnDone, run_parallel
+from analyses.metrics.accuracy import cep_m, max_m, median_m, position_errors_m, rmse_m, summarize
 from workbench import __version__
 from workbench.model.errors import WorkbenchError
-from workbench.pipelines.config import MethodConfig
+from workbench.pipelines.config import MethodConfig, as_dict, read_variant
 from workbench.pipelines.registry import configure, get_method, method_label
-from workbench.pipelines.config import as_dict, read_variant
 
 log = logging.getLogger(__name__)
 

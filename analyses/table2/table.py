@@ -36,8 +36,8 @@ from analyses.metrics.accuracy import summarize
 from workbench.clocks.base import ClockParams, process_noise_ticks
 from workbench.model.constants import TICK_M, TICK_S
 from workbench.model.errors import WorkbenchError
-from workbench.pipelines.registry import configure, get_method
 from workbench.pipelines.config import SolverKind
+from workbench.pipelines.registry import configure, get_method
 from workbench.replay.run import replay
 from workbench.solvers.crb import crb_tdoa
 

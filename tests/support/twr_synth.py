@@ -14,11 +14,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-
-from typing import TYPE_CHECKING
 
 from workbench.model.constants import C_AIR_M_S, TICK_S, TS_MASK, TS_WRAP
 
@@ -180,8 +179,8 @@ def as_log(tables: TwrTables, survey: Survey | None, ranges: pd.DataFrame | None
 def write_log(path: Path, tables: TwrTables, survey: Survey, *, truth: bool = True) -> None:
     """Write the tables as the gateways' lines (through the real codec and ingest) to a log."""
     from workbench.gateway.codec import format_line
-    from workbench.model.events import Frame, Rx, Tx
     from workbench.logformat.writer import LogWriter
+    from workbench.model.events import Frame, Rx, Tx
 
     rows: list[tuple[int, str, object]] = []
     for r in tables.rx.itertuples(index=False):

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from workbench.model.survey import Survey
 from workbench.model.errors import CalibrationError
+from workbench.model.survey import Survey
 
 log = logging.getLogger(__name__)
 

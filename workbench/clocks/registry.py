@@ -13,10 +13,7 @@ import numpy as np
 from workbench.clocks.base import (
     ClockEstimate,
     ClockParams,
-    ClockStatus,
-    KfBackend,
     SyncTable,
-    process_noise_ticks,
 )
 from workbench.clocks.kf import kalman
 from workbench.clocks.lps import lps

@@ -16,8 +16,8 @@ import logging
 import numpy as np
 import pandas as pd
 
-from workbench.model.errors import TwrError
 from workbench.measurements.ranging import Scheme, twr_range_m
+from workbench.model.errors import TwrError
 
 log = logging.getLogger(__name__)
 

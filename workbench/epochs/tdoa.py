@@ -23,10 +23,6 @@ import numpy as np
 import pandas as pd
 
 from workbench.clocks.base import SyncTable
-from workbench.model.constants import C_AIR_M_S, TICK_S
-from workbench.model.errors import MethodError
-from workbench.model.events import Frame
-from workbench.pipelines.config import EpochParams
 from workbench.epochs.corrections import power_bias_ticks
 from workbench.epochs.unwrap import (
     group_starts,
@@ -34,7 +30,11 @@ from workbench.epochs.unwrap import (
     segment_starts,
     unwrap_groups,
 )
+from workbench.model.constants import C_AIR_M_S, TICK_S
+from workbench.model.errors import MethodError
+from workbench.model.events import Frame
 from workbench.model.survey import Survey
+from workbench.pipelines.config import EpochParams
 
 _RANGE, _SYNC = 0, 1  # codes of codes_of(rx["frame"], [RANGE, SYNC])
 

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from workbench.gateway.codec import parse_line
+from workbench.gateway.framing import LineFramer
 from workbench.model.constants import MAX_LINE_BYTES
 from workbench.model.events import (
     RX_EXTRAS,
@@ -42,7 +43,6 @@ from workbench.model.events import (
     Rx,
     Tx,
 )
-from workbench.gateway.framing import LineFramer
 
 if TYPE_CHECKING:
     import pandas as pd

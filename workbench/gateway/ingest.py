@@ -26,16 +26,16 @@ from __future__ import annotations
 
 import enum
 from collections import deque
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Mapping, Sequence
 
 import numpy as np
 
 from workbench.gateway.bulk import KIND_CODES, REJECTED, Parsed, parse_lines
 from workbench.gateway.codec import parse_line
+from workbench.gateway.framing import LineFramer
 from workbench.model.constants import LSEQ_WRAP
 from workbench.model.events import Event, Kind, Reject, Rejected
-from workbench.gateway.framing import LineFramer
 
 #: How many recent lines per node a repeated line is compared against.
 DUPLICATE_WINDOW = 64

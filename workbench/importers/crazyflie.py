@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from workbench.logformat.writer import LogWriter
 from workbench.model.errors import ImportFormatError
 from workbench.model.events import Role
-from workbench.logformat.writer import LogWriter
 from workbench.model.survey import Survey, SurveyNode
 
 log = logging.getLogger(__name__)

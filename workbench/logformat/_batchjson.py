@@ -25,10 +25,19 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from workbench.model.errors import LogFormatError
 from workbench.gateway.ingest import ColumnType
-from workbench.logformat._jsonitems import PAD, TYPES, Codes, fixed_width, holds, parse_joined
-from workbench.logformat._jsonitems import plain_string, short_floats, short_strings
+from workbench.logformat._jsonitems import (
+    PAD,
+    TYPES,
+    Codes,
+    fixed_width,
+    holds,
+    parse_joined,
+    plain_string,
+    short_floats,
+    short_strings,
+)
+from workbench.model.errors import LogFormatError
 
 _WIDE = 10  # items of at least this many digits, all of one width, are parsed 8 digits at once
 _MAX_DIGITS = 19

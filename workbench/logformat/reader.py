@@ -5,10 +5,11 @@ from __future__ import annotations
 import json
 import logging
 import warnings
+from collections.abc import Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Iterator, Mapping
+from typing import IO, Any
 
 import numpy as np
 import pandas as pd
@@ -18,8 +19,6 @@ import pyarrow.json as pajson
 from mcap.records import Attachment, Channel, Header, Message, Metadata
 
 from workbench import __version__
-from workbench.logformat._batchjson import CompactDecoder, Filled, Layout, Runs
-from workbench.model.errors import LogFormatError
 from workbench.gateway.ingest import (
     TABLE_OF_KIND,
     Batch,
@@ -27,7 +26,9 @@ from workbench.gateway.ingest import (
     ColumnType,
     GatewayIngest,
 )
+from workbench.logformat._batchjson import CompactDecoder, Filled, Layout, Runs
 from workbench.logformat._jsonitems import Codes as _Codes
+from workbench.logformat._mcapchunk import READ_ERRORS, PendingChunk, ReadAhead
 from workbench.logformat.schema import (
     _B,
     _F,
@@ -47,7 +48,7 @@ from workbench.logformat.schema import (
     _message_columns,
 )
 from workbench.logformat.writer import _objects
-from workbench.logformat._mcapchunk import READ_ERRORS, PendingChunk, ReadAhead
+from workbench.model.errors import LogFormatError
 from workbench.model.survey import Survey, parse_survey
 
 log = logging.getLogger(__name__)

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from workbench.model.errors import LogFormatError
 from workbench.logformat.reader import _Stream
+from workbench.model.errors import LogFormatError
 
 log = logging.getLogger(__name__)
 

@@ -5,16 +5,16 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Iterator
+from typing import IO, Any
 
 import numpy as np
 import pandas as pd
 from mcap.writer import CompressionType, Writer
 
 from workbench import __version__
-from workbench.model.errors import LogFormatError
 from workbench.gateway.ingest import (
     TABLE_OF_KIND,
     Batch,
@@ -40,6 +40,7 @@ from workbench.logformat.schema import (
     _message_columns,
     json_schema,
 )
+from workbench.model.errors import LogFormatError
 from workbench.model.survey import Survey
 
 log = logging.getLogger(__name__)

@@ -23,11 +23,11 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from workbench.clocks.registry import ClockModel
 from workbench.clocks.base import ClockParams
+from workbench.clocks.registry import ClockModel
 from workbench.model.errors import MethodError
-from workbench.solvers.chan import ChanVariant
 from workbench.pipelines.twr_params import TwrParams, apply_twr_overrides
+from workbench.solvers.chan import ChanVariant
 
 
 class PairMode(enum.StrEnum):

@@ -11,6 +11,7 @@ import pandas as pd
 
 from workbench.clocks.registry import ClockModel
 from workbench.model.errors import MethodError
+from workbench.model.survey import Survey
 from workbench.pipelines.config import (
     GateParams,
     LossKind,
@@ -24,7 +25,6 @@ from workbench.pipelines.output import PipelineOutput
 from workbench.pipelines.solve import Progress
 from workbench.pipelines.tdoa_meas import run_measurements
 from workbench.pipelines.tdoa_raw import run_radio
-from workbench.model.survey import Survey
 from workbench.pipelines.twr import run_twr, twr_methods
 
 

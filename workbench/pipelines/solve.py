@@ -8,13 +8,13 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from workbench.pipelines.config import GateParams, SolverKind, SolverParams, StartPoint
 from workbench.measurements.tdoa import TdoaBatch
+from workbench.pipelines.config import GateParams, SolverKind, SolverParams, StartPoint
 from workbench.pipelines.output import concat_fixes
 from workbench.pipelines.pool import map_ordered, workers_for
+from workbench.solvers.chan import solve_tdoa_chan
 from workbench.solvers.fixes import FixBatch
 from workbench.solvers.tdoa import solve_tdoa
-from workbench.solvers.chan import solve_tdoa_chan
 
 #: progress(stage, done, total)
 Progress = Callable[[str, int, int], None]

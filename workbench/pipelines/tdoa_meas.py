@@ -13,14 +13,14 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from workbench.model.errors import MethodError
-from workbench.pipelines.config import MethodConfig, WindowParams
 from workbench.epochs.tdoa import codes_of
 from workbench.measurements.tdoa import TdoaBatch, distinct_anchors
+from workbench.model.errors import MethodError
+from workbench.model.survey import Survey
+from workbench.pipelines.config import MethodConfig, WindowParams
 from workbench.pipelines.output import PipelineOutput, StageTimer, measurement_frame
 from workbench.pipelines.solve import Progress, predicted_ddiff_m, solve_fixes
 from workbench.solvers.tdoa import gate_physical
-from workbench.model.survey import Survey
 
 
 def window_index(t_ns: np.ndarray, params: WindowParams) -> tuple[np.ndarray, np.ndarray]:

@@ -9,8 +9,6 @@ import pandas as pd
 
 from workbench.clocks.base import ClockEstimate, ClockStatus
 from workbench.clocks.registry import estimate_clocks
-from workbench.model.constants import TICK_M
-from workbench.pipelines.config import MethodConfig, PairMode, SolverKind
 from workbench.epochs.tdoa import Epochs, assemble_epochs
 from workbench.measurements.tdoa import (
     TdoaBatch,
@@ -18,6 +16,9 @@ from workbench.measurements.tdoa import (
     build_tdoa,
     distinct_anchors,
 )
+from workbench.model.constants import TICK_M
+from workbench.model.survey import Survey
+from workbench.pipelines.config import MethodConfig, PairMode, SolverKind
 from workbench.pipelines.output import (
     PipelineOutput,
     StageTimer,
@@ -25,9 +26,7 @@ from workbench.pipelines.output import (
     measurement_frame,
 )
 from workbench.pipelines.solve import Progress, Track, predicted_ddiff_m, solve_fixes
-from workbench.solvers.fixes import FixBatch
-from workbench.solvers.fixes import STATUS_DTYPE, FixStatus
-from workbench.model.survey import Survey
+from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 
 log = logging.getLogger(__name__)
 

@@ -25,16 +25,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from workbench.model.errors import MethodError
-from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
-from workbench.model.survey import Survey
 from workbench.calibration.fit import correct_ranges
-from workbench.tracks.twr_ekf import EkfConfig, run_ekf
-from workbench.epochs.twr import Epochs, build_epochs
 from workbench.epochs.exchanges import assemble_exchanges, exchange_ranges
+from workbench.epochs.twr import Epochs, build_epochs
+from workbench.model.errors import MethodError
+from workbench.model.survey import Survey
 from workbench.pipelines.twr_params import RangeSource, TwrParams, TwrSolver
-from workbench.solvers.twr import Bounds, Solver, range_residuals_m, solve, solve_batched
+from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 from workbench.solvers.twoanchor import HistoryConfig, solve_with_history
+from workbench.solvers.twr import Bounds, Solver, range_residuals_m, solve, solve_batched
+from workbench.tracks.twr_ekf import EkfConfig, run_ekf
 
 if TYPE_CHECKING:
     from workbench.pipelines.output import PipelineOutput

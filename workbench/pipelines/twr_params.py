@@ -20,8 +20,8 @@ import math
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
-from workbench.model.errors import MethodError
 from workbench.measurements.ranging import Scheme
+from workbench.model.errors import MethodError
 
 
 class RangeSource(enum.StrEnum):

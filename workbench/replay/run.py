@@ -15,12 +15,18 @@ import numpy as np
 import pandas as pd
 
 from workbench.model.errors import MethodError, WorkbenchError
-from workbench.pipelines.registry import Method, configure, get_method, method_label, run_method
+from workbench.model.survey import Survey, load_survey
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.output import PipelineOutput, str_categorical
-from workbench.pipelines.registry import LogTables
+from workbench.pipelines.registry import (
+    LogTables,
+    Method,
+    configure,
+    get_method,
+    method_label,
+    run_method,
+)
 from workbench.pipelines.solve import Progress
-from workbench.model.survey import Survey, load_survey
 
 logger = logging.getLogger(__name__)
 

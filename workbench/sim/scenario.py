@@ -18,11 +18,11 @@ from typing import Any
 
 from workbench.model.errors import ScenarioError, SurveyError
 from workbench.model.events import Role
+from workbench.model.survey import Survey, load_survey, parse_survey
 from workbench.sim.link import LinkConfig
 from workbench.sim.radio_config import RadioConfig, parse_radio
 from workbench.sim.tables import Table
 from workbench.sim.trajectory import Trajectory, parse_trajectory
-from workbench.model.survey import Survey, load_survey, parse_survey
 
 #: Default host-time epoch of a simulated session (world time 0).
 DEFAULT_START_UTC = "2025-01-01T12:00:00Z"

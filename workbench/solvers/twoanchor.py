@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.solvers.fixes import STATUS_DTYPE, FixStatus
 from workbench.model.errors import GeometryError
+from workbench.solvers.fixes import STATUS_DTYPE, FixStatus
 from workbench.solvers.twr import (
     AMBIGUOUS_MIRROR,
     OUT_OF_BOUNDS,

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares, minimize
 
-from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 from workbench.model.errors import GeometryError
+from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 
 Bounds = tuple[np.ndarray, np.ndarray]
 _EPS_M = 1e-9

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 from workbench.model.errors import TwrError
+from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,11 +18,15 @@ import pandas as pd
 import pyarrow as pa
 import rerun as rr
 
+from workbench.model.survey import Survey
 from workbench.viewer import blueprint as bp
 from workbench.viewer.geometry import (
-    Strips, ellipse_axes, hyperbola_branches, hyperbola_step, range_circles,
+    Strips,
+    ellipse_axes,
+    hyperbola_branches,
+    hyperbola_step,
+    range_circles,
 )
-from workbench.model.survey import Survey
 
 log = logging.getLogger(__name__)
 

@@ -29,12 +29,18 @@ import numpy as np
 import pandas as pd
 import rerun as rr
 
-from workbench.viewer import blueprint as bp
 from workbench.model.errors import WorkbenchError
-from workbench.viewer.entities import (
-    Item, MethodTrace, gateway_items, method_items, survey_items, sync_map, trace_of,
-)
 from workbench.model.survey import Survey
+from workbench.viewer import blueprint as bp
+from workbench.viewer.entities import (
+    Item,
+    MethodTrace,
+    gateway_items,
+    method_items,
+    survey_items,
+    sync_map,
+    trace_of,
+)
 
 __all__ = ["DEFAULT_CONNECT_URL", "DEFAULT_THIN_HYPERBOLAE_MAX", "MethodTrace", "RerunSinkError",
            "SinkReport", "add_rerun_arguments", "default_rrd_path", "log_replay",

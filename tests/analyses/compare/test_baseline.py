@@ -22,12 +22,12 @@ from analyses.compare.baseline import (
     load_baseline,
     save_baseline,
 )
-from analyses.compare.run import Failure, LogResult, MethodRun, Run, assemble
 from analyses.compare.cli import main
+from analyses.compare.run import Failure, LogResult, MethodRun, Run, assemble
 from analyses.metrics.accuracy import mean_m
+from tests.support.paths import SAMPLES
 from workbench import __version__
 from workbench.pipelines.registry import get_method
-from tests.support.paths import SAMPLES
 
 SAMPLES = SAMPLES
 PAPER = SAMPLES / "paper-tdoa-100ms.mcap"

@@ -11,6 +11,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from analyses.compare.cli import main, tables_text
+from analyses.compare.report import write_report
 from analyses.compare.run import (
     POOLED,
     CompareError,
@@ -26,13 +28,11 @@ from analyses.compare.run import (
     track_table,
     window_log,
 )
-from analyses.compare.cli import main, tables_text
 from analyses.metrics.accuracy import summarize
-from analyses.compare.report import write_report
-from workbench.model.errors import MethodError
-from workbench.logformat.reader import read_log
-from workbench.replay.run import replay
 from tests.support.paths import SAMPLES
+from workbench.logformat.reader import read_log
+from workbench.model.errors import MethodError
+from workbench.replay.run import replay
 
 SAMPLES = SAMPLES
 PAPER = SAMPLES / "paper-tdoa-100ms.mcap"

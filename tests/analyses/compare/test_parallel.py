@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import pandas as pd
 import pytest
 
-from analyses.compare.run import TIMING_COLUMNS, CompareResult, Window, build_runs, compare
 from analyses.compare.cli import main
 from analyses.compare.parallel import ParallelError, check_scheduler, run_parallel
+from analyses.compare.run import TIMING_COLUMNS, CompareResult, Window, build_runs, compare
 from tests.support.paths import SAMPLES
 
 SAMPLES = SAMPLES

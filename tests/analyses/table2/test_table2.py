@@ -18,11 +18,10 @@ from analyses.table2.table import (
     main,
     table2,
 )
+from tests.support.paths import SAMPLES
 from workbench.clocks.base import ClockParams
 from workbench.model.constants import C_AIR_M_S, TICK_S
 from workbench.replay.run import replay
-from tests.support.paths import SAMPLES
-
 
 
 def test_causal_sigma_is_the_range_stamp_alone_for_ideal_clocks() -> None:

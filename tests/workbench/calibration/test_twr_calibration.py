@@ -8,10 +8,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from tests.support.twr_synth import TwrWorld, as_log, generate, survey_of, write_log
 
-from workbench.logformat.reader import read_log
-from workbench.model.survey import load_survey
+from tests.support.twr_synth import TwrWorld, as_log, generate, survey_of, write_log
 from workbench.calibration.cli import calibrate, log_start_ns, main
 from workbench.calibration.fit import (
     correct_ranges,
@@ -19,7 +17,9 @@ from workbench.calibration.fit import (
     positions_from_stations,
     read_stations,
 )
+from workbench.logformat.reader import read_log
 from workbench.model.errors import CalibrationError
+from workbench.model.survey import load_survey
 
 ROOM = {"A1": (5.2, 4.3, 0.0), "A2": (0.0, 0.0, 0.0), "A3": (0.0, 4.3, 0.0)}
 BIAS = {"A1": 0.12, "A2": -0.05, "A3": 0.30}

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from clock_synth import make_clocks
 
-from workbench.clocks.registry import ClockModel, estimate_clocks
 from workbench.clocks.base import ClockParams, ClockStatus
 from workbench.clocks.lps import lps_ratios
+from workbench.clocks.registry import ClockModel, estimate_clocks
 
 
 def test_lps_ratio_sequence_by_hand() -> None:

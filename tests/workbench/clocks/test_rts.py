@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from clock_synth import make_clocks
 
-from workbench.clocks.registry import ClockModel, estimate_clocks
 from workbench.clocks.base import ClockParams, ClockStatus, KfBackend
 from workbench.clocks.kf import run_filter
+from workbench.clocks.registry import ClockModel, estimate_clocks
 from workbench.clocks.rts import smooth
 
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from clock_synth import make_clocks
 
-from workbench.clocks.registry import ClockModel, estimate_clocks
 from workbench.clocks.base import ClockParams, ClockStatus, SyncTable
+from workbench.clocks.registry import ClockModel, estimate_clocks
 from workbench.clocks.two_sync import two_sync_times
 from workbench.model.constants import TICK_S
 

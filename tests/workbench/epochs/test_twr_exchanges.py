@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
-from tests.support.twr_synth import TwrWorld, generate, static
 
+from tests.support.twr_synth import TwrWorld, generate, static
+from workbench.epochs.exchanges import assemble_exchanges, exchange_ranges
 from workbench.model.constants import TICK_M
 from workbench.model.errors import TwrError
-from workbench.epochs.exchanges import assemble_exchanges, exchange_ranges
 
 ROOM = {"A1": (5.2, 4.3, 0.0), "A2": (0.0, 0.0, 0.0), "A3": (0.0, 4.3, 0.0)}
 SKEWS = {"T1": 14.0, "A1": -9.0, "A2": 3.5, "A3": -17.0}

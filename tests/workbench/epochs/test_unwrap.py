@@ -6,7 +6,6 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from workbench.model.constants import TICK_S, TS_MASK, TS_WRAP
 from workbench.epochs.unwrap import (
     group_time_order,
     segment_starts,
@@ -14,6 +13,7 @@ from workbench.epochs.unwrap import (
     unwrap_by_node,
     unwrap_groups,
 )
+from workbench.model.constants import TICK_S, TS_MASK, TS_WRAP
 
 S = round(1 / TICK_S)  # ticks per second
 

@@ -12,8 +12,16 @@ from hypothesis import strategies as st
 from test_codec import PROTOCOL_EXAMPLES, events, with_crc
 
 from workbench.gateway import bulk
-from workbench.gateway.bulk import KIND_CODES, REJECTED, Parsed, parse_buffer, parse_lines, to_frames
+from workbench.gateway.bulk import (
+    KIND_CODES,
+    REJECTED,
+    Parsed,
+    parse_buffer,
+    parse_lines,
+    to_frames,
+)
 from workbench.gateway.codec import format_line, parse_line
+from workbench.gateway.framing import LineFramer
 from workbench.model.constants import TS_MASK
 from workbench.model.events import (
     RX_EXTRAS,
@@ -27,7 +35,6 @@ from workbench.model.events import (
     Rx,
     Tx,
 )
-from workbench.gateway.framing import LineFramer
 
 #: The table layouts of docs/architecture.md (without t_ns and gateway), plus ``index``.
 LAYOUT = {

@@ -7,9 +7,9 @@ from hypothesis import strategies as st
 from test_codec import PROTOCOL_EXAMPLES
 
 from workbench.gateway.codec import parse_line
+from workbench.gateway.framing import LineFramer
 from workbench.model.constants import MAX_LINE_BYTES
 from workbench.model.events import Reject, Rejected
-from workbench.gateway.framing import LineFramer
 
 WHITESPACE = b" \t\n\r\x0b\x0c"  # what bytes.strip() removes
 

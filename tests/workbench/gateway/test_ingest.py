@@ -7,8 +7,19 @@ import numpy as np
 import pytest
 
 from workbench.gateway.codec import format_line, format_payload, parse_line
-from workbench.model.events import Boot, Event, Frame, Heartbeat, Kind, Reject, Rejected, Role, Rx, Tx
 from workbench.gateway.ingest import BULK_MIN_PIECES, EVENT_COLUMNS, Batch, GatewayIngest
+from workbench.model.events import (
+    Boot,
+    Event,
+    Frame,
+    Heartbeat,
+    Kind,
+    Reject,
+    Rejected,
+    Role,
+    Rx,
+    Tx,
+)
 
 T0_NS = 1_700_000_000_000_000_000
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from workbench.model.errors import ImportFormatError
+from tests.support.paths import REAL
 from workbench.importers.crazyflie import (
     T0_NS,
     import_crazyflie,
@@ -19,8 +19,8 @@ from workbench.importers.crazyflie import (
     read_usd_log,
 )
 from workbench.logformat.reader import read_log
+from workbench.model.errors import ImportFormatError
 from workbench.solvers.tdoa import gate_physical, solve_tdoa
-from tests.support.paths import REAL
 
 DATA = REAL / "crazyflie-log05"
 LOG05, YAML = DATA / "log05", DATA / "anchor_positions.yaml"

@@ -15,19 +15,23 @@ import numpy as np
 import pandas as pd
 import pytest
 from mcap.writer import Writer
+from test_ingest import random_events  # same directory: pytest puts it on sys.path
 
+from workbench.gateway.codec import format_line
+from workbench.gateway.ingest import ColumnType
 from workbench.logformat import _batchjson as batchjson
 from workbench.logformat._batchjson import CompactDecoder, Layout
 from workbench.logformat._jsonitems import PAD, fixed_width
-from workbench.gateway.codec import format_line
-from workbench.model.errors import LogFormatError
-from workbench.gateway.ingest import ColumnType
-from workbench.logformat.schema import FORMAT_NAME, FORMAT_VERSION, TABLES, json_schema
-from workbench.logformat.writer import LogWriter
-from workbench.logformat.schema import _message_columns
 from workbench.logformat.reader import read_log
-
-from test_ingest import random_events  # same directory: pytest puts it on sys.path
+from workbench.logformat.schema import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    TABLES,
+    _message_columns,
+    json_schema,
+)
+from workbench.logformat.writer import LogWriter
+from workbench.model.errors import LogFormatError
 
 T0_NS = 1_700_000_000_000_000_000
 MS = 1_000_000

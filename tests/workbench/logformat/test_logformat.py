@@ -15,20 +15,19 @@ import pandas as pd
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
+from test_ingest import random_events  # same directory: pytest puts it on sys.path
 
+from tests.support.paths import DOCS, ROOT
 from workbench.gateway.codec import format_line, parse_line
-from workbench.model.errors import LogFormatError
-from workbench.model.events import Boot, Event, Kind, Rejected, Role
 from workbench.gateway.ingest import EVENT_COLUMNS, TABLE_OF_KIND
-from workbench.logformat.schema import FORMAT_NAME, TABLES
-from workbench.logformat.writer import LogWriter
+from workbench.logformat.cli import main as log_main
 from workbench.logformat.reader import empty_table, iter_raw, read_log
 from workbench.logformat.recover import recover
-from workbench.logformat.cli import main as log_main
+from workbench.logformat.schema import FORMAT_NAME, TABLES
+from workbench.logformat.writer import LogWriter
+from workbench.model.errors import LogFormatError
+from workbench.model.events import Boot, Event, Kind, Rejected, Role
 from workbench.model.survey import parse_survey
-
-from test_ingest import random_events  # same directory: pytest puts it on sys.path
-from tests.support.paths import DOCS, ROOT
 
 T0_NS = 1_700_000_000_000_000_000
 MS = 1_000_000

@@ -16,16 +16,20 @@ import pytest
 from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
+from test_ingest import random_events  # same directory: pytest puts it on sys.path
 
-from workbench.logformat import _mcapchunk as mcapchunk
+from tests.support.paths import SAMPLES
 from workbench.gateway.codec import format_line
+from workbench.logformat import _mcapchunk as mcapchunk
+from workbench.logformat._mcapchunk import (
+    MessageIndexBody,
+    chunk_data,
+    indexed_records,
+    walk_records,
+)
+from workbench.logformat.reader import iter_raw, read_log
 from workbench.logformat.schema import TABLES
 from workbench.logformat.writer import LogWriter
-from workbench.logformat.reader import iter_raw, read_log
-from workbench.logformat._mcapchunk import MessageIndexBody, chunk_data, indexed_records, walk_records
-
-from test_ingest import random_events  # same directory: pytest puts it on sys.path
-from tests.support.paths import SAMPLES
 
 T0_NS = 1_700_000_000_000_000_000
 SAMPLES = sorted(glob.glob(str(SAMPLES / "*.mcap")))

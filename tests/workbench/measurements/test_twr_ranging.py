@@ -7,8 +7,6 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from workbench.model.constants import C_AIR_M_S, TICK_M, TS_MASK, TS_WRAP
-from workbench.model.errors import TwrError
 from workbench.measurements.ranging import (
     Intervals,
     Scheme,
@@ -19,6 +17,8 @@ from workbench.measurements.ranging import (
     ts_diff_ticks,
     twr_range_m,
 )
+from workbench.model.constants import C_AIR_M_S, TICK_M, TS_MASK, TS_WRAP
+from workbench.model.errors import TwrError
 
 EPS = np.finfo(float).eps
 

@@ -6,11 +6,11 @@ from pathlib import Path
 
 import pytest
 
-from workbench.clocks.registry import ClockModel
 from workbench.clocks.base import KfBackend
+from workbench.clocks.registry import ClockModel
 from workbench.model.errors import MethodError
-from workbench.pipelines.registry import METHODS, Layer, configure, get_method, method_label
 from workbench.pipelines.config import LossKind, SolverKind
+from workbench.pipelines.registry import METHODS, Layer, configure, get_method, method_label
 
 
 def test_the_required_methods_are_registered_with_a_summary() -> None:

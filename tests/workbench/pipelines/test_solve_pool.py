@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pandas as pd
 import pytest
 
-from workbench.pipelines import pool
-from workbench.replay.run import replay
-from workbench.replay.cli import main
-
-from tests.support.tdoa_synth import SQUARE_ANCHORS, make_log
 from tests.support.paths import SAMPLES
+from tests.support.tdoa_synth import SQUARE_ANCHORS, make_log
+from workbench.pipelines import pool
+from workbench.replay.cli import main
+from workbench.replay.run import replay
 
 
 def test_worker_processes_give_the_serial_fixes() -> None:

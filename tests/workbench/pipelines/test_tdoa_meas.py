@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 import pytest
-from tests.support.tdoa_synth import START_NS, survey_of
 
+from tests.support.tdoa_synth import START_NS, survey_of
 from workbench.model.errors import MethodError
 from workbench.replay.run import replay
 

@@ -19,8 +19,8 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
-from tests.support.tdoa_synth import START_NS, SynthLog, make_log
 
+from tests.support.tdoa_synth import START_NS, SynthLog, make_log
 from workbench.model.constants import C_AIR_M_S
 from workbench.replay.run import replay
 from workbench.solvers.crb import crb_tdoa

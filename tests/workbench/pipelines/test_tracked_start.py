@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from tests.support.tdoa_synth import SQUARE_ANCHORS, make_log
 from workbench.pipelines.solve import TRACK_MAX_GAP_NS, Track, track_waves
 from workbench.replay.run import replay
-
-from tests.support.tdoa_synth import SQUARE_ANCHORS, make_log
 
 
 def _track(n_per_tag: int, tags: int, dt_ns: int) -> Track:

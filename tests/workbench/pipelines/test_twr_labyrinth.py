@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from workbench.model.errors import ImportFormatError
+from tests.support.paths import REAL
+from workbench.calibration.cli import calibrate, log_start_ns
 from workbench.importers.labyrinth import import_labyrinth, read_labyrinth
 from workbench.logformat.reader import read_log
-from workbench.replay.run import estimates_frame
-from workbench.calibration.cli import calibrate, log_start_ns
+from workbench.model.errors import ImportFormatError
 from workbench.pipelines.twr import run_twr, twr_methods
-from tests.support.paths import REAL
+from workbench.replay.run import estimates_frame
 
 DATA = REAL / "labyrinth-twr"
 EKF = next(s for s in twr_methods() if s.name == "twr-ekf").params

@@ -8,15 +8,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from tests.support.twr_synth import TwrWorld, as_log, generate, static, survey_of, write_log
 
-from workbench.model.errors import MethodError
-from workbench.logformat.reader import empty_table, read_log
-from workbench.replay.run import estimates_frame
+from tests.support.twr_synth import TwrWorld, as_log, generate, static, survey_of, write_log
 from workbench.calibration.fit import calibrated_survey, fit_line
 from workbench.epochs.exchanges import assemble_exchanges, exchange_ranges
+from workbench.logformat.reader import empty_table, read_log
+from workbench.model.errors import MethodError
 from workbench.pipelines.twr import run_twr, twr_methods
 from workbench.pipelines.twr_params import TwrParams, TwrSolver, apply_twr_overrides
+from workbench.replay.run import estimates_frame
 
 ROOM = {"A1": (5.2, 4.3, 0.0), "A2": (0.0, 0.0, 0.0), "A3": (0.0, 4.3, 0.0)}
 TAG_XY = (2.0, 2.0)

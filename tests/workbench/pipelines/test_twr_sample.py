@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-from workbench.logformat.reader import read_log
-from workbench.replay.run import truth_at
+from tests.support.paths import SAMPLES
 from workbench.calibration.cli import calibrate
+from workbench.logformat.reader import read_log
 from workbench.pipelines.twr import run_twr
 from workbench.pipelines.twr_params import TwrParams, TwrSolver
-from tests.support.paths import SAMPLES
+from workbench.replay.run import truth_at
 
 SAMPLE = SAMPLES / "paper-twr-calibration.mcap"
 WINDOW_MS = 350.0  # one round over the three anchors takes 300 ms at 10 exchanges/s

@@ -20,9 +20,11 @@ import pandas as pd
 import pytest
 
 from analyses.table2.table import causal_sigma_m, experiment_of
+from tests.support.paths import REAL, SAMPLES
 from workbench.clocks.base import ClockParams
-from workbench.model.errors import MethodError
 from workbench.logformat.reader import Log, read_log
+from workbench.model.errors import MethodError
+from workbench.replay.cli import main
 from workbench.replay.run import (
     BASE_COLUMNS,
     COV_Z_COLUMNS,
@@ -33,9 +35,7 @@ from workbench.replay.run import (
     truth_at,
     write_estimates,
 )
-from workbench.replay.cli import main
 from workbench.solvers.crb import crb_tdoa
-from tests.support.paths import REAL, SAMPLES
 
 CRAZYFLIE = REAL / "crazyflie-log05"
 FAST = {"solver": {"kind": "gn"}}

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from workbench.gateway.codec import format_payload, parse_line
+from workbench.gateway.framing import LineFramer
 from workbench.model.errors import ScenarioError
 from workbench.model.events import Rejected
-from workbench.gateway.framing import LineFramer
 from workbench.sim.link import GatewayStream, LinkConfig, deliver
 
 START_NS = 1_700_000_000_000_000_000

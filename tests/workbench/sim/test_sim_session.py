@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from simcheck import ANCHORS, paper_text
 
+from tests.support.paths import SAMPLES
 from workbench.logformat.reader import read_log
 from workbench.sim.cli import main
 from workbench.sim.samples import scenario_files
 from workbench.sim.scenario import load_scenario, parse_scenario
 from workbench.sim.session import deliver_world
 from workbench.sim.world import simulate
-from tests.support.paths import SAMPLES
 
 SAMPLES = SAMPLES
 FAULTY = paper_text(

@@ -15,9 +15,9 @@ from solver_cases import (
 )
 
 from workbench.model.errors import SolverError
+from workbench.solvers.chan import solve_tdoa_chan
 from workbench.solvers.crb import crb_tdoa
 from workbench.solvers.tdoa import solve_tdoa
-from workbench.solvers.chan import solve_tdoa_chan
 
 PAPER_BOX = (np.array([-0.5, -0.5, -1.0]), np.array([8.0, 8.0, 1.0]))
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from workbench.model.errors import GeometryError
-from workbench.solvers.twr import Solver
 from workbench.solvers.twoanchor import HistoryConfig, mirror_point_m, solve_with_history
+from workbench.solvers.twr import Solver
 
 A1, A2, A3 = (5.2, 4.3, 0.0), (0.0, 0.0, 0.0), (0.0, 4.3, 0.0)
 BOX = (np.array([-0.5, -0.5, -1.0]), np.array([5.7, 4.8, 1.0]))  # the paper room + 0.5 m

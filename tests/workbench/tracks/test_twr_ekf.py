@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from workbench.tracks.twr_ekf import EkfConfig, run_ekf
 from workbench.model.errors import TwrError
+from workbench.tracks.twr_ekf import EkfConfig, run_ekf
 
 ANCHORS = np.array([[5.2, 4.3, 0.0], [0.0, 0.0, 0.0], [0.0, 4.3, 0.0], [5.2, 0.0, 0.0]])
 SIGMA = 0.05

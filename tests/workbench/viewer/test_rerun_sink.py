@@ -19,18 +19,28 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
-from workbench.viewer import blueprint as bp
-from workbench.model.events import Role
-from workbench.viewer.geometry import (
-    CHI2_95_2DOF, ellipse_axes, hyperbola_branches, hyperbola_step, range_circles,
-)
-from workbench.viewer.entities import sync_map, unwrap_seq, update_rate_hz
-from workbench.viewer.sink import (
-    MethodTrace, RerunSinkError, add_rerun_arguments, default_rrd_path, log_replay,
-    recording_id_for, rerun_binary, run_sinks,
-)
-from workbench.model.survey import Survey, SurveyNode
 from tests.support.paths import SAMPLES
+from workbench.model.events import Role
+from workbench.model.survey import Survey, SurveyNode
+from workbench.viewer import blueprint as bp
+from workbench.viewer.entities import sync_map, unwrap_seq, update_rate_hz
+from workbench.viewer.geometry import (
+    CHI2_95_2DOF,
+    ellipse_axes,
+    hyperbola_branches,
+    hyperbola_step,
+    range_circles,
+)
+from workbench.viewer.sink import (
+    MethodTrace,
+    RerunSinkError,
+    add_rerun_arguments,
+    default_rrd_path,
+    log_replay,
+    recording_id_for,
+    rerun_binary,
+    run_sinks,
+)
 
 T0_NS = 1_735_732_800_000_000_000
 ANCHORS = {"A1": (0.0, 0.0), "A2": (6.0, 0.0), "A3": (6.0, 5.0), "A4": (0.0, 5.0)}
