@@ -18,17 +18,32 @@ reason and detail exactly. Valid traffic stays almost entirely on the fast path.
 from __future__ import annotations
 
 import logging
-from binascii import crc_hqx
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 from workbench.gateway.codec import parse_line
 from workbench.gateway.framing import LineFramer
+from workbench.gateway.swar import (
+    HEX_DIGITS,
+    HIGH,
+    NODE_CHARS,
+    U64,
+    UPPER_HEX_DIGITS,
+    byte_ranges,
+    covers,
+    crc16_lines,
+    decimal,
+    digits,
+    first_comma,
+    hex_value,
+    low_bytes_mask,
+    pack,
+    rep,
+    strings,
+)
 from workbench.model.constants import MAX_LINE_BYTES
 from workbench.model.events import (
     RX_EXTRAS,
@@ -147,157 +162,14 @@ def _record(kind: Kind, row: dict[str, Any]) -> Event:
 # --- byte-parallel (SWAR) helpers on uint64 words; byte 0 is the first character ----------
 # numpy defines a shift by 64 or more as 0, which the masks below rely on.
 
-_U = np.uint64
-_ONE = _U(1)
-_ONES = _U(0x0101010101010101)
-_HIGH = _U(0x8080808080808080)
 
-
-@cache
-def _rep(byte: int) -> np.uint64:
-    """Return ``byte`` repeated in all eight bytes of a word."""
-    return _U(byte * 0x0101010101010101)
-
-
-def _pack(text: bytes) -> np.uint64:
-    """Return ``text`` (at most 8 bytes) as a word."""
-    return _U(int.from_bytes(text, "little"))
-
-
-def _first_comma(x: np.ndarray) -> np.ndarray:
-    """Return the index (int64, 0..7) of the first ``,`` in each word, 8 when there is none."""
-    t = x ^ _rep(0x2C)
-    flags = t - _ONES
-    flags &= ~t
-    flags &= _HIGH  # exact at the lowest flagged byte, which is all that is used
-    below = flags - _ONE
-    below &= ~flags
-    return (np.bitwise_count(below) >> 3).astype(np.int64)
-
-
-def _ranges(x: np.ndarray, *spans: tuple[int, int, bool]) -> np.ndarray:
-    """Return words with 0x80 set in the ASCII bytes of ``x`` inside any of ``spans``.
-
-    A span is (lo, hi, fold): ``fold`` tests ``x | 0x20`` (letters of either case).
-    A non-ASCII byte can only disturb the bytes after it, and is itself never flagged.
-    """
-    hit = None
-    for lo, hi, fold in spans:
-        y = x | _rep(0x20) if fold else x
-        span = (y + _rep(0x80 - lo)) & ~(y + _rep(0x7F - hi))
-        hit = span if hit is None else hit | span
-    assert hit is not None
-    hit &= ~x
-    hit &= _HIGH
-    return hit
-
-
-def _mask(n: np.ndarray) -> np.ndarray:
-    """Return words whose first ``n`` (int64) bytes are 0xFF: all of them when n >= 8 or < 0."""
-    m = _ONE << (n.view(_U) << _U(3))
-    m -= _ONE
-    return m
-
-
-def _covers(flags: np.ndarray, mask: np.ndarray | np.uint64) -> np.ndarray:
-    """Return whether every byte selected by ``mask`` is flagged."""
-    return (flags & mask) == (_HIGH & mask)
-
-
-def _decimal(digits: np.ndarray) -> np.ndarray:
-    """Return the int64 value of right-aligned digit values (0..9 per byte, leading bytes 0)."""
-    v = digits * _U(10)
-    v += digits >> _U(8)
-    lo = (v & _U(0x000000FF000000FF)) * _U(100 + (1000000 << 32))
-    lo += ((v >> _U(16)) & _U(0x000000FF000000FF)) * _U(1 + (10000 << 32))
-    return (lo >> _U(32)).view(np.int64)
-
-
-def _digits(x: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return (valid, value) of the ``n`` (0..8) decimal digits at the start of ``x``."""
-    mask = _mask(n)
-    valid = _covers(_ranges(x, (0x30, 0x39, False)), mask)
-    shift = ((8 - n) << 3).view(_U)
-    return valid, _decimal(((x & mask) - (_rep(0x30) & mask)) << shift)
-
-
-def _hex(x: np.ndarray, n: int) -> np.ndarray:
-    """Return the value (int64) of the ``n`` (1..8) hex digits (any case) at the start of ``x``."""
-    v = (x & _U((1 << 8 * n) - 1)) << _U(8 * (8 - n))
-    v = (v & _rep(0x0F)) + ((v >> _U(6)) & _ONES) * _U(9)
-    v = ((v & _U(0x00FF00FF00FF00FF)) << _U(4)) | ((v >> _U(8)) & _U(0x00FF00FF00FF00FF))
-    v = ((v & _U(0x0000FFFF0000FFFF)) << _U(8)) | ((v >> _U(16)) & _U(0x0000FFFF0000FFFF))
-    return (((v & _U(0xFFFFFFFF)) << _U(16)) | (v >> _U(32))).view(np.int64)
-
-
-_HEX = ((0x30, 0x39, False), (0x61, 0x66, True))
-_UPPER_HEX = ((0x30, 0x39, False), (0x41, 0x46, False))
-_NODE = ((0x30, 0x39, False), (0x61, 0x7A, True), (0x5F, 0x5F, False), (0x2D, 0x2D, False))
-
-
-def _strings(words: np.ndarray) -> np.ndarray:
-    """Return NUL-padded ASCII words as a numpy str array (U8)."""
-    chars = words.astype("<u8", copy=False).view(np.uint8).reshape(-1, 8)
-    return chars.astype(np.uint32).view("U8").reshape(-1)
-
-
-_FRAME_WORDS = [(_pack(f.value.encode()), len(f.value)) for f in _FRAMES]
-_KIND_WORDS = {Kind.RX: _pack(b"RX,"), Kind.TX: _pack(b"TX,"), Kind.HB: _pack(b"HB,")}
-_PREFIX = _pack(b"$UWB,1,")
+_FRAME_WORDS = [(pack(f.value.encode()), len(f.value)) for f in _FRAMES]
+_KIND_WORDS = {Kind.RX: pack(b"RX,"), Kind.TX: pack(b"TX,"), Kind.HB: pack(b"HB,")}
+_PREFIX = pack(b"$UWB,1,")
 _NO_EXTRAS = [i for i, f in enumerate(_FRAMES) if not RX_EXTRAS[f]]
 
 
 # --- CRC, many lines at once ------------------------------------------------------------------
-
-
-@cache
-def _crc_tables() -> tuple[np.ndarray, np.ndarray]:
-    """Return (step, zeros): ``step[c]`` is the CRC state after two zero bytes from state c;
-    ``zeros[odd, k]`` the CRC of k zero bytes from 0xFFFF (odd=0), or from the state that
-    reading ``$`` turns into 0xFFFF (odd=1: an odd-length payload is read from its ``$``).
-
-    The CRC is affine: the CRC of a message from an initial state is its CRC from state 0
-    (which leading zero bytes leave alone) xor the CRC of as many zero bytes from that
-    initial state. Two bytes at a time, the register goes to ``step[state ^ word]``.
-    """
-    byte_table = np.array([crc_hqx(b"\0", i << 8) for i in range(256)], dtype=np.uint32)
-    state = np.arange(1 << 16, dtype=np.uint32)
-    for _ in range(2):
-        state = ((state << 8) & 0xFFFF) ^ byte_table[state >> 8]
-    before_dollar = next(s for s in range(1 << 16) if crc_hqx(b"$", s) == 0xFFFF)
-    zeros = [[crc_hqx(bytes(k), init) for k in range(MAX_LINE_BYTES + 1)]
-             for init in (0xFFFF, before_dollar)]
-    return state.astype(np.uint16), np.array(zeros, dtype=np.uint16)
-
-
-def _crc(raw: np.ndarray, first: np.ndarray, end: np.ndarray) -> np.ndarray:
-    """Return the CRC (uint16) of ``raw[first:end]`` for every row; ``raw[first - 1]`` is ``$``.
-
-    All rows advance together two bytes per step. Each message is right-aligned in a common
-    window and the rows are sorted longest first, so the rows a step must update (those
-    whose message has begun) are a prefix. An odd-length message is taken from its ``$``.
-    """
-    step, zeros = _crc_tables()
-    odd = (end - first) & 1
-    length = end - first + odd
-    crc = np.empty(len(first), dtype=np.uint16)
-    for band in (length <= 128, length > 128):  # keeps the window small for usual lines
-        rows = np.flatnonzero(band)
-        if len(rows) == 0:
-            continue
-        rows = rows[np.argsort((-length[rows]).astype(np.int16), kind="stable")]
-        half = length[rows] // 2
-        width = 2 * int(half[0])
-        window = sliding_window_view(raw, width)[end[rows] - width]
-        words = np.ascontiguousarray(window.view(">u2").T, dtype=np.uint16)
-        begun = np.searchsorted(-half, np.arange(-width // 2, 0), side="right")
-        state = np.zeros(len(rows), dtype=np.uint16)
-        mixed = np.empty_like(state)
-        for word, n in zip(words, begun.tolist()):
-            np.bitwise_xor(state[:n], word[:n], out=mixed[:n])
-            np.take(step, mixed[:n], out=state[:n], mode="clip")
-        crc[rows] = state ^ zeros[odd[rows], length[rows]]
-    return crc
 
 
 # --- the fast path --------------------------------------------------------------------------
@@ -329,9 +201,9 @@ class _Cursor:
         unless ``both``): three aligned words, shifted into place."""
         at = self.p + offset if offset else self.p
         q = at >> 3
-        shift = (at & 7).view(_U)
-        shift <<= _U(3)
-        back = _U(64) - shift
+        shift = (at & 7).view(U64)
+        shift <<= U64(3)
+        back = U64(64) - shift
         lo, mid = self.words[q], self.words[q + 1]
         lo >>= shift
         lo |= mid << back
@@ -348,7 +220,7 @@ class _Cursor:
         than ``max_len`` the line is dropped.
         """
         x = self.load()
-        n = _first_comma(x)
+        n = first_comma(x)
         if max_len == 8:
             n += (n == 8) & (self.raw[self.p + 8] != 0x2C)
         if last is not False:
@@ -361,10 +233,10 @@ class _Cursor:
     def node(self, allow_star: bool = False) -> np.ndarray:
         """Return the node id field as NUL-padded words."""
         x, n = self.field(8)
-        mask = _mask(n)
-        good = _covers(_ranges(x, *_NODE), mask) & (n >= 1)
+        mask = low_bytes_mask(n)
+        good = covers(byte_ranges(x, *NODE_CHARS), mask) & (n >= 1)
         if allow_star:
-            good |= (n == 1) & ((x & _U(0xFF)) == _U(0x2A))
+            good |= (n == 1) & ((x & U64(0xFF)) == U64(0x2A))
         self.ok &= good
         return x & mask
 
@@ -372,7 +244,7 @@ class _Cursor:
              last: bool = False) -> np.ndarray:
         """Return a decimal field (int64, -1 when empty and ``optional``)."""
         x, n = self.field(max_digits, last)
-        good, value = _digits(x, n)
+        good, value = digits(x, n)
         if not optional:
             good &= n >= 1
         if limit:
@@ -385,17 +257,17 @@ class _Cursor:
     def fixed(self, frac: int, last: np.ndarray | bool = False) -> np.ndarray:
         """Return an optional ``-?[0-9]{1,3}\\.[0-9]{frac}`` field (float64, NaN when empty)."""
         x, n = self.field(5 + frac, last)
-        neg = (x & _U(0xFF)) == _U(0x2D)
+        neg = (x & U64(0xFF)) == U64(0x2D)
         n_int = n - neg - (frac + 1)
-        y = x << ((8 - n) << 3).view(_U)  # right-aligned: the dot is at byte 7 - frac
-        dot = ((y >> _U(8 * (7 - frac))) & _U(0xFF)) == _U(0x2E)
-        keep = _U((1 << 8 * (7 - frac)) - 1)  # the bytes before the dot
-        fraction = _U((1 << 64) - (1 << 8 * (8 - frac)))
-        y = ((y & keep) << _U(8)) | (y & fraction)  # drops the dot: digits end at byte 7
-        span = ~_mask(8 - n_int - frac)
+        y = x << ((8 - n) << 3).view(U64)  # right-aligned: the dot is at byte 7 - frac
+        dot = ((y >> U64(8 * (7 - frac))) & U64(0xFF)) == U64(0x2E)
+        keep = U64((1 << 8 * (7 - frac)) - 1)  # the bytes before the dot
+        fraction = U64((1 << 64) - (1 << 8 * (8 - frac)))
+        y = ((y & keep) << U64(8)) | (y & fraction)  # drops the dot: digits end at byte 7
+        span = ~low_bytes_mask(8 - n_int - frac)
         self.ok &= (n == 0) | (dot & (n_int >= 1) & (n_int <= 3)
-                               & _covers(_ranges(y, (0x30, 0x39, False)), span))
-        value = _decimal((y & span) - (_rep(0x30) & span)) / 10.0**frac
+                               & covers(byte_ranges(y, (0x30, 0x39, False)), span))
+        value = decimal((y & span) - (rep(0x30) & span)) / 10.0**frac
         value[neg] *= -1.0
         value[n == 0] = np.nan
         return value
@@ -406,12 +278,14 @@ class _Cursor:
         if last:
             empty, closed = self.pe == self.p, self.pe == self.p + 10
         else:
-            empty = (x0 & _U(0xFF)) == _U(0x2C)
-            closed = ((x1 >> _U(16)) & _U(0xFF)) == _U(0x2C)
-        good = (_ranges(x0, *_HEX) == _HIGH) & _covers(_ranges(x1, *_HEX), _U(0xFFFF)) & closed
+            empty = (x0 & U64(0xFF)) == U64(0x2C)
+            closed = ((x1 >> U64(16)) & U64(0xFF)) == U64(0x2C)
+        good = ((byte_ranges(x0, *HEX_DIGITS) == HIGH)
+                & covers(byte_ranges(x1, *HEX_DIGITS), U64(0xFFFF)) & closed)
         self.ok &= (good | (empty & optional)) if optional else good
-        low = (x1 & _U(0x0F0F)) + ((x1 >> _U(6)) & _U(0x0101)) * _U(9)  # the last two digits
-        value = (_hex(x0, 8) << 8) | (((low & _U(0x0F)) << _U(4)) | (low >> _U(8))).view(np.int64)
+        low = (x1 & U64(0x0F0F)) + ((x1 >> U64(6)) & U64(0x0101)) * U64(9)  # the last two digits
+        last_two = ((low & U64(0x0F)) << U64(4)) | (low >> U64(8))
+        value = (hex_value(x0, 8) << 8) | last_two.view(np.int64)
         self.p += np.where(empty, 1, 11)
         if optional:
             value[empty] = -1
@@ -420,7 +294,7 @@ class _Cursor:
     def frame(self) -> np.ndarray:
         """Return the frame field as an index into ``Frame`` (int8)."""
         x, n = self.field(5)
-        x &= _mask(n)
+        x &= low_bytes_mask(n)
         code = np.full(len(x), -1, dtype=np.int8)
         for i, (word, size) in enumerate(_FRAME_WORDS):
             code[(x == word) & (n == size)] = i  # the length tells "REQ" from "REQ\0"
@@ -492,12 +366,12 @@ def _framed(words: np.ndarray, raw: np.ndarray, starts: np.ndarray,
     head = cur.load()
     cur.p = cur.pe
     tail = cur.load()
-    good = ((head & _U(0x00FFFFFFFFFFFFFF)) == _PREFIX) & ((tail & _U(0xFF)) == _U(0x2A))
-    good &= _covers(_ranges(tail, *_UPPER_HEX), _U(0x000000FFFFFFFF00))
+    good = ((head & U64(0x00FFFFFFFFFFFFFF)) == _PREFIX) & ((tail & U64(0xFF)) == U64(0x2A))
+    good &= covers(byte_ranges(tail, *UPPER_HEX_DIGITS), U64(0x000000FFFFFFFF00))
     keep = np.flatnonzero(good)
     rows, cur = rows[keep], cur.subset(keep)
-    wire = _hex(tail[keep] >> _U(8), 4)
-    cur.ok = _crc(raw, cur.pe - (text[rows] - 6), cur.pe) == wire
+    wire = hex_value(tail[keep] >> U64(8), 4)
+    cur.ok = crc16_lines(raw, cur.pe - (text[rows] - 6), cur.pe) == wire
     cur.p = cur.pe - (text[rows] - 12)
     return rows, cur
 
@@ -507,7 +381,7 @@ def _fast_chunk(pieces: Sequence[bytes], base: int) -> dict[Kind, dict[str, np.n
     words, raw, starts, lengths = _chunk_buffer(pieces)
     rows, cur = _framed(words, raw, starts, lengths)
     node, lseq = cur.node(), cur.uint(5, 65536)
-    kind_word = cur.load() & _U(0xFFFFFF)
+    kind_word = cur.load() & U64(0xFFFFFF)
     cur.p += 3
     tables = {}
     for kind, parse in _FAST_KINDS.items():
@@ -532,7 +406,7 @@ def _typed(kind: Kind, cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         if name == "frame":
             col = _FRAME_NAMES[col]
         elif name in ("node", "src", "dst"):
-            col = _strings(col)
+            col = strings(col)
         out[name] = np.asarray(col, dtype=_DTYPES[name])
     return out
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from workbench.epochs.tdoa import codes_of
+from workbench.epochs.tables import codes_of
 from workbench.measurements.tdoa import TdoaBatch, distinct_anchors
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
