@@ -13,9 +13,6 @@ from typing import IO, Any
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.json as pajson
 from mcap.records import Attachment, Channel, Header, Message, Metadata
 
 from workbench import __version__
@@ -26,18 +23,9 @@ from workbench.gateway.ingest import (
     ColumnType,
     GatewayIngest,
 )
-from workbench.logformat._batchjson import CompactDecoder, Filled, Layout, Runs
-from workbench.logformat._jsonitems import Codes as _Codes
 from workbench.logformat._mcapchunk import READ_ERRORS, PendingChunk, ReadAhead
 from workbench.logformat.schema import (
-    _B,
-    _F,
-    _I,
     _MAGIC,
-    _OPTIONAL,
-    _PER_GATEWAY,
-    _S,
-    _Y,
     FORMAT_NAME,
     FORMAT_VERSION,
     LINK_TOPIC,
@@ -45,8 +33,8 @@ from workbench.logformat.schema import (
     SCENARIO_ATTACHMENT,
     SURVEY_ATTACHMENT,
     TABLES,
-    _message_columns,
 )
+from workbench.logformat.tables import Rows, TableDecoder, empty_table
 from workbench.logformat.writer import _objects
 from workbench.model.errors import LogFormatError
 from workbench.model.survey import Survey, parse_survey
@@ -188,258 +176,6 @@ class _LogScan:
         self.metadata = dict(record.metadata)
 
 
-def _arrow_type(ctype: ColumnType) -> pa.DataType:
-    return {_S: pa.string(), _I: pa.int64(), _F: pa.float64(), _B: pa.bool_(),
-            _Y: pa.string()}[ctype]
-
-
-def _arrow_schema(table: str) -> pa.Schema:
-    fields = [pa.field("gateway", pa.string())] if table in _PER_GATEWAY else []
-    fields += [pa.field(n, pa.list_(_arrow_type(c))) for n, c in _message_columns(table)]
-    return pa.schema(fields)
-
-
-class _TableDecoder:
-    """Collects the batch messages of one table and decodes them group by group into columns.
-
-    With a pool, each full group is decoded on a worker while reading goes on; its
-    future joins ``submitted``, the pass's list of groups in the order they filled up.
-    """
-
-    _GROUP_BYTES = 16 << 20
-
-    def __init__(self, table: str, path: Path, pool: ThreadPoolExecutor | None = None,
-                 submitted: list[Future[Any]] | None = None) -> None:
-        self.table = table
-        self._path = path
-        self._schema = _arrow_schema(table)
-        names = {name for name, _ in _message_columns(table)}
-        layout = Layout(_message_columns(table), table in _PER_GATEWAY,
-                        frozenset(_OPTIONAL & names))
-        self._compact = CompactDecoder(layout) if layout.supported else None
-        self._pool = pool
-        self._submitted = [] if submitted is None else submitted
-        self._payloads: list[bytes] = []
-        self._bytes = 0
-        self._groups: list[Future[dict[str, Any]]] = []
-
-    def add(self, payload: bytes) -> None:
-        """Queue one message's JSON payload."""
-        self._payloads.append(payload)
-        self._bytes += len(payload)
-        if self._bytes >= self._GROUP_BYTES:
-            self.close_group()
-
-    def close_group(self, parts: int = 1) -> None:
-        """Start decoding the messages queued since the last group (at once, without a pool),
-        as up to ``parts`` groups that workers can decode side by side."""
-        if not self._payloads:
-            return
-        payloads, self._payloads, self._bytes = self._payloads, [], 0
-        step = -(-len(payloads) // max(1, parts))
-        for start in range(0, len(payloads), step):
-            group = payloads[start:start + step]
-            if self._pool is None:
-                done: Future[dict[str, Any]] = Future()
-                done.set_result(self._decode(group))  # raises here, as the caller expects
-            else:
-                done = self._pool.submit(self._decode, group)
-                self._submitted.append(done)
-            self._groups.append(done)
-
-    def _decode(self, payloads: list[bytes]) -> dict[str, Any]:
-        """Return the columns of one group: the compact decoder's, else the general path's."""
-        group = None if self._compact is None else self._compact.decode(payloads)
-        return self._parse_json(payloads) if group is None else group
-
-    def _parse_json(self, payloads: list[bytes]) -> dict[str, Any]:
-        """Return the columns of a group parsed as general JSON (any layout, any writer)."""
-        # Line breaks are JSON whitespace outside strings; newline-delimited parsing needs none.
-        payloads[:] = [p.replace(b"\n", b" ").replace(b"\r", b" ")
-                       if b"\n" in p or b"\r" in p else p for p in payloads]
-        # A block must hold the longest message: pyarrow never splits a row across blocks.
-        block = max(1 << 22, 2 * max(len(p) for p in payloads))
-        buf = b"\n".join(payloads)
-        payloads.clear()  # the caller's list too: the messages now live in buf only
-        opts = pajson.ParseOptions(explicit_schema=self._schema, unexpected_field_behavior="ignore")
-        try:
-            tab = pajson.read_json(pa.BufferReader(buf), parse_options=opts,
-                                   read_options=pajson.ReadOptions(block_size=block))
-        except (pa.ArrowInvalid, pa.ArrowTypeError) as err:
-            raise LogFormatError(f"{self._path}: a {self.table} batch is malformed: {err}") from err
-        del buf
-        group = self._columns(tab)
-        del tab
-        pa.default_memory_pool().release_unused()  # the group now lives in numpy memory
-        return group
-
-    def _columns(self, tab: pa.Table) -> dict[str, Any]:
-        t_col = tab.column("t_ns")
-        if t_col.null_count:
-            raise LogFormatError(f"{self._path}: a {self.table} batch has no t_ns array")
-        lengths = pc.list_value_length(t_col).to_numpy().astype(np.int64)
-        cols: dict[str, Any] = {}
-        for name, ctype in TABLES[self.table]:
-            if name == "gateway" and self.table in _PER_GATEWAY:
-                enc = tab.column(name).combine_chunks().dictionary_encode()
-                codes = np.repeat(enc.indices.to_numpy(zero_copy_only=False).astype(np.int32),
-                                  lengths)
-                cols[name] = _Codes(codes, enc.dictionary.to_pylist())
-            else:
-                cols[name] = self._flatten(name, ctype, tab.column(name), lengths)
-        return cols
-
-    def _flatten(self, name: str, ctype: ColumnType, col: pa.ChunkedArray,
-                 lengths: np.ndarray) -> Any:
-        col_lengths = pc.fill_null(pc.list_value_length(col), -1).to_numpy()
-        valid = col_lengths >= 0
-        if not valid.all() and name not in _OPTIONAL:
-            raise LogFormatError(f"{self._path}: a {self.table} batch lacks its {name} array")
-        if np.any(col_lengths[valid] != lengths[valid]):
-            raise LogFormatError(
-                f"{self._path}: a {self.table} batch has a {name} array of another length"
-            )
-        values = _arrow_to_numpy(pc.list_flatten(col).combine_chunks(), ctype)
-        if valid.all():
-            return values
-        out = np.full(int(lengths.sum()), -1, dtype=np.int64)
-        out[np.repeat(valid, lengths)] = values
-        return out
-
-    def frame(self) -> pd.DataFrame:
-        """Return the decoded table, sorted by t_ns (stable)."""
-        self.close_group()
-        groups, self._groups = self._groups, []
-        return _frame_of_groups(self.table, [g.result() for g in groups], self._pool)
-
-
-def _frame_of_groups(table: str, groups: list[dict[str, Any]],
-                     pool: ThreadPoolExecutor | None = None) -> pd.DataFrame:
-    """Return the table made of column groups (numpy arrays, or _Codes for strings), sorted
-    stably by t_ns; with a pool, its columns are merged and sorted in parallel."""
-    if not groups:
-        return empty_table(table)
-    t = np.concatenate([g.pop("t_ns") for g in groups])
-    order = np.argsort(t, kind="stable") if len(t) > 1 and np.any(t[1:] < t[:-1]) else None
-
-    def column(spec: tuple[str, ColumnType]) -> Any:
-        name, ctype = spec
-        if name == "t_ns":
-            return t if order is None else t[order]
-        # Each group's column is freed once merged, so the groups shrink as columns are made.
-        return _sorted_column([g.pop(name) for g in groups], ctype, order)
-
-    specs = TABLES[table]
-    cols = list(map(column, specs) if pool is None else pool.map(column, specs))
-    return pd.DataFrame(dict(zip([name for name, _ in specs], cols)), copy=False)
-
-
-def _sorted_column(parts: list[Any], ctype: ColumnType, order: np.ndarray | None) -> Any:
-    """Return one column of the frame: its group parts joined and put in ``order``."""
-    fills = {p.value for p in parts if isinstance(p, Filled)}
-    if len(fills) == 1 and all(isinstance(p, Filled) for p in parts):
-        return np.full(sum(p.rows for p in parts), fills.pop(), dtype=np.int64)
-    if fills:
-        parts = [np.full(p.rows, p.value, dtype=np.int64) if isinstance(p, Filled) else p
-                 for p in parts]
-    if ctype is ColumnType.STR:
-        merged = _merge_codes(parts)
-        del parts[:]  # the caller's list too: each part is freed before the sorted copy
-        codes = merged.codes if order is None else merged.codes[order]
-        return pd.Categorical.from_codes(codes,
-                                         categories=pd.Index(merged.categories, dtype="str"))
-    col = np.concatenate(parts)
-    del parts[:]
-    return col if order is None else col[order]
-
-
-def _arrow_to_numpy(arr: pa.Array, ctype: ColumnType) -> Any:
-    """Return one flattened Arrow column as numpy (strings as codes into categories)."""
-    # np.array(...) copies out of Arrow's pool, which can then return the parse buffers.
-    if ctype is ColumnType.STR:
-        enc = arr.dictionary_encode()
-        return _Codes(np.array(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int32),
-                      enc.dictionary.to_pylist())
-    if ctype is ColumnType.BYTES:
-        return _objects([s.encode("latin-1") for s in arr.to_pylist()])
-    if ctype is ColumnType.INT:
-        arr = pc.fill_null(arr, -1)
-    dtype = {_I: np.int64, _F: np.float64, _B: bool}[ctype]
-    return np.array(arr.to_numpy(zero_copy_only=False), dtype=dtype)
-
-
-def _merge_codes(parts: list[_Codes | Runs]) -> _Codes:
-    """Return one code column over the sorted union of the parts' categories."""
-    union = sorted(set().union(*(p.categories for p in parts)))
-    if all(isinstance(p, _Codes) and p.categories == union for p in parts):
-        return _Codes(np.concatenate([p.codes for p in parts]), union)  # nothing to remap
-    index = {c: i for i, c in enumerate(union)}
-    remapped = []
-    for p in parts:
-        lut = np.array([index[c] for c in p.categories], dtype=np.int32)
-        remapped.append(lut[p.codes] if len(p.codes) else p.codes.astype(np.int32))
-    if all(isinstance(p, Runs) for p in parts):  # one string per message: expanded once
-        return _Codes(np.repeat(np.concatenate(remapped), np.concatenate([p.rows for p in parts])),
-                      union)
-    expanded = [np.repeat(codes, p.rows) if isinstance(p, Runs) else codes
-                for codes, p in zip(remapped, parts)]
-    return _Codes(np.concatenate(expanded), union)
-
-
-def empty_table(table: str) -> pd.DataFrame:
-    """Return a table with no rows and the columns and dtypes of a decoded one."""
-    cols = {name: _sorted_column([_Codes(np.empty(0, dtype=np.int32), [])], c, None)
-            if c is ColumnType.STR else
-            np.empty(0, dtype={_I: np.int64, _F: np.float64, _B: bool, _Y: object}[c])
-            for name, c in TABLES[table]}
-    return pd.DataFrame(cols, copy=False)
-
-
-def _compact(table: str, parts: list[Columns]) -> dict[str, Any]:
-    """Return in-memory column parts (the reparse path) as one group of compact columns."""
-    group: dict[str, Any] = {}
-    for name, ctype in TABLES[table]:
-        values = np.concatenate([p[name] for p in parts])
-        if ctype is ColumnType.STR:
-            cats, codes = np.unique(values.astype(str), return_inverse=True)
-            group[name] = _Codes(codes.astype(np.int32), cats.tolist())
-        elif ctype is ColumnType.BYTES:
-            group[name] = _objects(list(values))
-        else:
-            group[name] = values.astype({_I: np.int64, _F: np.float64, _B: bool}[ctype])
-    return group
-
-
-class _Rows:
-    """Rows of one table arriving in small parts, compacted into groups as they pile up."""
-
-    _GROUP_ROWS = 1 << 16
-
-    def __init__(self, table: str) -> None:
-        self.table = table
-        self._parts: list[Columns] = []
-        self._rows = 0
-        self._groups: list[dict[str, Any]] = []
-
-    def add(self, cols: Columns) -> None:
-        """Append one part (the table's columns, equal lengths)."""
-        self._parts.append(cols)
-        self._rows += len(cols["t_ns"])
-        if self._rows >= self._GROUP_ROWS:
-            self._close_group()
-
-    def _close_group(self) -> None:
-        if self._parts:
-            self._groups.append(_compact(self.table, self._parts))
-        self._parts, self._rows = [], 0
-
-    def frame(self) -> pd.DataFrame:
-        """Return the table of every row added."""
-        self._close_group()
-        groups, self._groups = self._groups, []
-        return _frame_of_groups(self.table, groups)
-
-
 _EVENT_TABLES = (*TABLE_OF_KIND.values(), "rejects", "status")
 
 
@@ -494,7 +230,7 @@ def read_log(
         scan = _LogScan(path, chunks)
         from_batches = wanted - set(_EVENT_TABLES) if reparse else wanted
         submitted: list[Future[Any]] = []
-        decoders = {t: _TableDecoder(t, scan.stream.path, pool, submitted) for t in from_batches}
+        decoders = {t: TableDecoder(t, scan.stream.path, pool, submitted) for t in from_batches}
         feeder = _Reparser(scan.gateways) if reparse and wanted & set(_EVENT_TABLES) else None
         for topic, msg in scan.messages(raw=feeder is not None):
             decoder = decoders.get(topic)
@@ -550,7 +286,7 @@ class _Reparser:
     def __init__(self, ports: Mapping[str, str]) -> None:
         self._ingests: dict[str, GatewayIngest] = {}
         self._ports = ports  # filled by the scan as raw channel records arrive
-        self._rows = {t: _Rows(t) for t in _EVENT_TABLES}
+        self._rows = {t: Rows(t) for t in _EVENT_TABLES}
         self._next_status_ns: int | None = None
         self._last_t_ns: int | None = None
 

@@ -6,51 +6,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.support.events import random_events
 from workbench.gateway.codec import format_line, format_payload, parse_line
 from workbench.gateway.ingest import BULK_MIN_PIECES, EVENT_COLUMNS, Batch, GatewayIngest
 from workbench.model.events import (
     Boot,
     Event,
-    Frame,
-    Heartbeat,
     Kind,
     Reject,
     Rejected,
     Role,
-    Rx,
-    Tx,
 )
 
 T0_NS = 1_700_000_000_000_000_000
 
-
-def random_events(rng: np.random.Generator, node: str, n: int, lseq0: int = 0) -> list[Event]:
-    """Return n events of every kind and frame from ``node``, lseq counting up from lseq0."""
-    out: list[Event] = []
-    for i in range(n):
-        lseq = (lseq0 + i) % 65536
-        ts = int(rng.integers(0, 2**40))
-        pick = int(rng.integers(0, 10))
-        power = None if rng.random() < 0.1 else round(float(rng.uniform(-95, -60)), 1)
-        cfo = None if rng.random() < 0.3 else round(float(rng.normal(0, 8)), 3)
-        if pick == 0:
-            out.append(Heartbeat(node, lseq, int(rng.integers(0, 10**7)),
-                                 None if rng.random() < 0.2 else 31.5, 5123, None))
-        elif pick == 1:
-            out.append(Tx(node, lseq, Frame.SYNC, "*", int(rng.integers(0, 256)), ts))
-        elif pick == 2:
-            out.append(Tx(node, lseq, Frame.RESP, "T1", int(rng.integers(0, 256)), ts))
-        else:
-            frame = [Frame.SYNC, Frame.RANGE, Frame.REQ, Frame.POLL, Frame.FINAL,
-                     Frame.RANGE, Frame.SYNC][pick - 3]
-            extras: dict[str, int | None] = {}
-            if frame is Frame.SYNC:
-                extras["sync_tx_ts"] = int(rng.integers(0, 2**40))
-            if frame is Frame.FINAL:
-                extras.update(poll_tx_ts=ts ^ 1, resp_rx_ts=None, final_tx_ts=ts ^ 7)
-            out.append(Rx(node, lseq, frame, "T2", int(rng.integers(0, 256)), ts, power,
-                          None if power is None else power - 1.2, cfo, **extras))
-    return out
 
 
 def feed_in_pieces(ing: GatewayIngest, data: bytes, rng: np.random.Generator) -> list[Batch]:

@@ -15,8 +15,8 @@ import numpy as np
 import pandas as pd
 import pytest
 from mcap.writer import Writer
-from test_ingest import random_events  # same directory: pytest puts it on sys.path
 
+from tests.support.events import random_events
 from workbench.gateway.codec import format_line
 from workbench.gateway.ingest import ColumnType
 from workbench.logformat import _batchjson as batchjson

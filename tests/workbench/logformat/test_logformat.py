@@ -15,15 +15,15 @@ import pandas as pd
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
-from test_ingest import random_events  # same directory: pytest puts it on sys.path
 
+from tests.support.events import random_events
 from tests.support.paths import DOCS, ROOT
 from workbench.gateway.codec import format_line, parse_line
 from workbench.gateway.ingest import EVENT_COLUMNS, TABLE_OF_KIND
 from workbench.logformat.cli import main as log_main
-from workbench.logformat.reader import empty_table, iter_raw, read_log
 from workbench.logformat.recover import recover
 from workbench.logformat.schema import FORMAT_NAME, TABLES
+from workbench.logformat.tables import empty_table, iter_raw, read_log
 from workbench.logformat.writer import LogWriter
 from workbench.model.errors import LogFormatError
 from workbench.model.events import Boot, Event, Kind, Rejected, Role

@@ -16,8 +16,8 @@ import pytest
 from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
-from test_ingest import random_events  # same directory: pytest puts it on sys.path
 
+from tests.support.events import random_events
 from tests.support.paths import SAMPLES
 from workbench.gateway.codec import format_line
 from workbench.logformat import _mcapchunk as mcapchunk
