@@ -21,9 +21,10 @@ from tests.support.paths import DOCS, ROOT
 from workbench.gateway.codec import format_line, parse_line
 from workbench.gateway.ingest import EVENT_COLUMNS, TABLE_OF_KIND
 from workbench.logformat.cli import main as log_main
+from workbench.logformat.reader import iter_raw, read_log
 from workbench.logformat.recover import recover
 from workbench.logformat.schema import FORMAT_NAME, TABLES
-from workbench.logformat.tables import empty_table, iter_raw, read_log
+from workbench.logformat.tables import empty_table
 from workbench.logformat.writer import LogWriter
 from workbench.model.errors import LogFormatError
 from workbench.model.events import Boot, Event, Kind, Rejected, Role
