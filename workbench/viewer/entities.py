@@ -9,17 +9,15 @@ never shows a stale ellipse or hyperbola.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import pandas as pd
-import pyarrow as pa
 import rerun as rr
 
 from workbench.model.survey import Survey
 from workbench.viewer import blueprint as bp
+from workbench.viewer.columns import Item, scalar_item, sender, strip_column, text_column
 from workbench.viewer.geometry import (
     Strips,
     ellipse_axes,
@@ -27,146 +25,19 @@ from workbench.viewer.geometry import (
     hyperbola_step,
     range_circles,
 )
+from workbench.viewer.series import clock_items
+from workbench.viewer.trace import MethodTrace, SyncMap, sync_map
 
 log = logging.getLogger(__name__)
 
 UPDATE_RATE_WINDOW_NS = 1_000_000_000
-_STRIP = rr.LineStrips2D.descriptor_strips()
-_STRIP_TYPE = rr.components.LineStrip2DBatch._ARROW_DATATYPE
 _FLIP_Y = rr.Transform3D(scale=[1.0, -1.0, 1.0])
-
-Sender = Callable[[rr.RecordingStream], None]
-SyncMap = Callable[[np.ndarray], np.ndarray]
-
-
-@dataclass(frozen=True, slots=True)
-class MethodTrace:
-    """What the sink needs from one replay, in the sink's own column names.
-
-    ``estimates``: one row per fix (docs/methods.md, "Estimates table").
-    ``clock``: one row per anchor per SYNC: t_ns, anchor, and any of t_sync_s,
-    skew_ppm, sigma_skew_ppm, offset_resid_ns, sigma_offset_ns, innovation_ns.
-    ``tdoa``: fix (row position in ``estimates``), anchor_a, anchor_b, ddiff_m
-    (= |p - b| - |p - a|), optionally gated. ``ranges``: fix, anchor, range_m (TWR).
-    ``survey``: the survey the replay used (None: the log's).
-    """
-
-    method: str
-    estimates: pd.DataFrame
-    clock: pd.DataFrame | None = None
-    tdoa: pd.DataFrame | None = None
-    ranges: pd.DataFrame | None = None
-    survey: Survey | None = None
-
-
-def trace_of(result: Any) -> MethodTrace:
-    """Return the MethodTrace of a :class:`workbench.replay.run.ReplayResult` (or a MethodTrace).
-
-    The one place that knows the ReplayResult's attributes: ``method``, ``estimates``,
-    ``clock_traces`` and ``measurements`` (TDoA rows carry ddiff_m, TWR rows range_m).
-    """
-    if isinstance(result, MethodTrace):
-        return result
-    meas = getattr(result, "measurements", None)
-    has_rows = meas is not None and len(meas) > 0
-    return MethodTrace(
-        method=str(result.method),
-        estimates=result.estimates,
-        clock=getattr(result, "clock_traces", None),
-        tdoa=meas if has_rows and "ddiff_m" in meas else None,
-        ranges=meas if has_rows and "range_m" in meas else None,
-        survey=getattr(result, "survey", None),
-    )
-
-
-@dataclass(frozen=True, slots=True)
-class Item:
-    """One entity to send: its path, the panel it belongs to, and how to send it."""
-
-    path: str
-    panel: str | None
-    send: Sender
-    accumulate: bool = False
 
 
 # --------------------------------------------------------------------------- columns
 
 
-class _ArrowBatch:
-    """A ready-made arrow array as a component batch (skips per-element Python conversion)."""
-
-    def __init__(self, array: pa.Array) -> None:
-        self._array = array
-
-    def as_arrow_array(self) -> pa.Array:
-        """Return the wrapped array."""
-        return self._array
-
-
-def _text_column(descriptor: Any, text: np.ndarray, per_row: np.ndarray) -> rr.ComponentColumn:
-    """Return a string column (one string per instance, ``per_row`` instances per row)."""
-    array = pa.array(text.astype(object), type=pa.string())
-    return rr.ComponentColumn(descriptor, _ArrowBatch(array), lengths=per_row)
-
-
-def _strip_column(strips: Strips, per_row: np.ndarray) -> rr.ComponentColumn:
-    """Return a LineStrips2D strips column: ``per_row[i]`` strips in row i, in order."""
-    offsets = np.zeros(len(strips.lengths) + 1, dtype=np.int32)
-    np.cumsum(strips.lengths, out=offsets[1:])
-    flat = pa.array(strips.points.astype(np.float32).reshape(-1), type=pa.float32())
-    inner = pa.FixedSizeListArray.from_arrays(flat, type=_STRIP_TYPE.value_type)
-    array = pa.ListArray.from_arrays(pa.array(offsets), inner, type=_STRIP_TYPE)
-    return rr.ComponentColumn(_STRIP, _ArrowBatch(array), lengths=per_row)
-
-
-def _send(path: str, times: bp.Times, columns: Any, static: Any = None) -> Sender:
-    """Return a sender of one entity: optional static styling, then all rows in one call."""
-
-    def run(rec: rr.RecordingStream) -> None:
-        if static is not None:
-            rec.log(path, static, static=True)
-        rec.send_columns(path, indexes=times.columns(), columns=columns)
-
-    return run
-
-
-def _scalar_item(path: str, panel: str, times: bp.Times, values: np.ndarray,
-                 names: list[str], rgbs: list[tuple[int, int, int]]) -> Item | None:
-    """Return a time series: values (n,) or (n, k) with k names; NaN rows (first column) dropped."""
-    v = values.reshape(len(values), -1)
-    keep = np.isfinite(v[:, 0])
-    if not keep.any():
-        return None
-    colors = np.array([bp.rgba(c) for c in rgbs], dtype=np.uint32)
-    style = rr.SeriesLines(names=names, colors=colors, widths=[1.5] + [0.75] * (len(names) - 1))
-    cols = rr.Scalars.columns(scalars=v[keep] if v.shape[1] > 1 else v[keep, 0])
-    return Item(path, panel, _send(path, times.take(keep), cols, style))
-
-
 # --------------------------------------------------------------------------- timelines
-
-
-def sync_map(clock: pd.DataFrame | None) -> SyncMap | None:
-    """Return host time (int ns) -> sync-node time (int ns since the first SYNC), or None.
-
-    Built from the clock trace's (t_ns, t_sync_s) pairs, one per SYNC: linear between
-    SYNCs, slope 1 beyond the first and last (a display timeline, not a clock model).
-    """
-    if clock is None or "t_sync_s" not in clock or not len(clock):
-        return None
-    pairs = clock[["t_ns", "t_sync_s"]].drop_duplicates("t_ns").sort_values("t_ns")
-    x0 = int(pairs["t_ns"].iloc[0])
-    xs = (pairs["t_ns"].to_numpy(np.int64) - x0).astype(float)
-    ys = pairs["t_sync_s"].to_numpy(float) * 1e9
-
-    def to_sync_ns(t_ns: np.ndarray) -> np.ndarray:
-        rel = (np.asarray(t_ns, dtype=np.int64) - x0).astype(float)
-        out = np.interp(rel, xs, ys)
-        out = np.where(rel < xs[0], ys[0] + rel - xs[0], out)
-        out = np.where(rel > xs[-1], ys[-1] + rel - xs[-1], out)
-        return np.round(out).astype(np.int64)
-
-    return to_sync_ns
 
 
 def unwrap_seq(seq: np.ndarray, wrap: int = 256) -> np.ndarray:
@@ -238,9 +109,9 @@ def _fix_item(g: _Group) -> Item:
     path = bp.plan_path(g.method, g.tag, "fix")
     per_row = has.astype(np.int32)
     cols = [*rr.Points2D.columns(positions=xy[has], colors=colors).partition(per_row),
-            _text_column(rr.Points2D.descriptor_labels(), labels, per_row)]
+            text_column(rr.Points2D.descriptor_labels(), labels, per_row)]
     style = rr.Points2D.from_fields(radii=0.07, draw_order=30.0)
-    return Item(path, None, _send(path, g.times, cols, style))
+    return Item(path, None, sender(path, g.times, cols, style))
 
 
 def _track_item(g: _Group) -> Item | None:
@@ -252,8 +123,8 @@ def _track_item(g: _Group) -> Item | None:
     strips = Strips(seg.reshape(-1, 2), np.full(len(seg), 2), np.arange(len(seg)))
     path = bp.plan_path(g.method, g.tag, "track")
     style = rr.LineStrips2D.from_fields(colors=bp.color(g.rgb, 160), radii=0.015, draw_order=10.0)
-    col = _strip_column(strips, np.ones(len(seg), dtype=np.int32))
-    return Item(path, None, _send(path, g.times.take(idx[1:]), [col], style), accumulate=True)
+    col = strip_column(strips, np.ones(len(seg), dtype=np.int32))
+    return Item(path, None, sender(path, g.times.take(idx[1:]), [col], style), accumulate=True)
 
 
 def _ellipse_item(g: _Group, est: pd.DataFrame) -> Item | None:
@@ -303,8 +174,8 @@ def _truth_items(g: _Group, est: pd.DataFrame) -> list[Item]:
     e_style = rr.Arrows2D.from_fields(colors=bp.color(bp.ERROR_RGB, 230), radii=0.01,
                                       draw_order=28.0)
     e_cols = rr.Arrows2D.columns(origins=truth[both], vectors=g.xy_m[both] - truth[both])
-    return [Item(t_path, None, _send(t_path, g.times, t_cols, t_style)),
-            Item(e_path, None, _send(e_path, g.times, e_cols.partition(both.astype(np.int32)),
+    return [Item(t_path, None, sender(t_path, g.times, t_cols, t_style)),
+            Item(e_path, None, sender(e_path, g.times, e_cols.partition(both.astype(np.int32)),
                                      e_style))]
 
 
@@ -317,7 +188,7 @@ def _rejection_item(g: _Group) -> Item | None:
     text = [f"{g.method} {g.tag} frame {f}: {s}" for f, s in zip(frames.tolist(), g.status[bad])]
     path = bp.rejections_path(g.method, g.tag)
     cols = rr.TextLog.columns(text=text, level=["WARN"] * len(text))
-    return Item(path, bp.REJECTIONS, _send(path, g.times.take(bad), cols))
+    return Item(path, bp.REJECTIONS, sender(path, g.times.take(bad), cols))
 
 
 def _fix_series(g: _Group, est: pd.DataFrame) -> list[Item]:
@@ -328,10 +199,10 @@ def _fix_series(g: _Group, est: pd.DataFrame) -> list[Item]:
                        ("n_anchors", bp.ANCHORS_USED)):
         if col in est:
             v = est[col].to_numpy(float)[g.rows]
-            items.append(_scalar_item(bp.series_path(g.method, g.tag, col), panel, g.times, v,
+            items.append(scalar_item(bp.series_path(g.method, g.tag, col), panel, g.times, v,
                                       [name], [g.rgb]))
     ok_times = g.times.take(g.ok)
-    items.append(_scalar_item(bp.series_path(g.method, g.tag, "update_rate_hz"), bp.RATE,
+    items.append(scalar_item(bp.series_path(g.method, g.tag, "update_rate_hz"), bp.RATE,
                               ok_times, update_rate_hz(ok_times.t_ns), [name], [g.rgb]))
     return [i for i in items if i is not None]
 
@@ -423,91 +294,18 @@ def _geometry_items(tr: MethodTrace, groups: list[_Group], survey: Survey,
                      strips.owner[s0:s1])
         per_row = np.bincount(pos[row[s0:s1]], minlength=len(g.rows)).astype(np.int32)
         rgba = np.where(gated[s0:s1], bp.rgba(bp.REJECTED_RGB, 150), bp.rgba(g.rgb, 110))
-        cols = [_strip_column(sub, per_row),
-                _text_column(rr.LineStrips2D.descriptor_labels(), labels[s0:s1], per_row),
+        cols = [strip_column(sub, per_row),
+                text_column(rr.LineStrips2D.descriptor_labels(), labels[s0:s1], per_row),
                 rr.ComponentColumn(rr.LineStrips2D.descriptor_colors(),
                                    rr.components.ColorBatch(rgba.astype(np.uint32)),
                                    lengths=per_row)]
         path = bp.plan_path(g.method, g.tag, what)
         style = rr.LineStrips2D.from_fields(radii=0.01, draw_order=5.0)
-        items.append(Item(path, None, _send(path, g.times, cols, style)))
+        items.append(Item(path, None, sender(path, g.times, cols, style)))
     return items
 
 
 # --------------------------------------------------------------------------- series
-
-
-#: Clock-trace series: (column, its 1-sigma column or None, panel).
-_CLOCK_SERIES = (
-    ("skew_ppm", "sigma_skew_ppm", bp.SKEW),
-    ("offset_resid_ns", "sigma_offset_ns", bp.OFFSET),
-    ("innovation_ns", None, bp.INNOVATION),
-)
-
-
-def _band(values: np.ndarray, sigma: np.ndarray | None, name: str,
-          rgb: tuple[int, int, int]) -> tuple[np.ndarray, list[str], list[tuple[int, int, int]]]:
-    """Return (values (n,) or (n, 3) with +-1 sigma, series names, colours)."""
-    if sigma is None or not np.isfinite(sigma).any():
-        return values, [name], [rgb]
-    faint = bp.shade(rgb, 2)
-    return (np.stack([values, values + sigma, values - sigma], axis=1),
-            [name, f"{name} +1σ", f"{name} -1σ"], [rgb, faint, faint])
-
-
-def _clock_items(tr: MethodTrace, k_method: int) -> list[Item]:
-    """Return each anchor's clock skew and offset residual (with +-1 sigma) and KF innovations."""
-    clock = tr.clock
-    if clock is None or not len(clock):
-        return []
-    items: list[Item | None] = []
-    anchors = clock["anchor"].astype(str).to_numpy()
-    t_ns = clock["t_ns"].to_numpy(np.int64)
-    sync_ns = (np.round(clock["t_sync_s"].to_numpy(float) * 1e9).astype(np.int64)
-               if "t_sync_s" in clock else None)
-    for i, anchor in enumerate(sorted(set(anchors))):
-        sel = np.nonzero(anchors == anchor)[0]
-        sel = sel[np.argsort(t_ns[sel], kind="stable")]
-        times = bp.Times(t_ns[sel], None if sync_ns is None else sync_ns[sel])
-        rgb = bp.shade(bp.ANCHOR_RGB[i % len(bp.ANCHOR_RGB)], k_method)
-        for col, sigma_col, panel in _CLOCK_SERIES:
-            if col not in clock:
-                continue
-            sigma = clock[sigma_col].to_numpy(float)[sel] if sigma_col in clock else None
-            v, names, rgbs = _band(clock[col].to_numpy(float)[sel], sigma,
-                                   f"{tr.method} {anchor}", rgb)
-            items.append(_scalar_item(bp.clock_path(tr.method, anchor, col), panel, times, v,
-                                      names, rgbs))
-    return [i for i in items if i is not None]
-
-
-_BAD_LINE_COLUMNS = ("bad_crc", "bad_syntax", "unknown_kind", "bad_version", "too_long",
-                     "bad_field")
-_HEALTH_SERIES = (("lseq_gaps", "lseq gaps"), ("lines_lost", "lines lost"),
-                  ("reboots", "reboots"), ("reconnects", "reconnects"), ("connected", "connected"))
-
-
-def gateway_items(status: pd.DataFrame | None, sync: SyncMap | None) -> list[Item]:
-    """Return each gateway's cumulative health counters: bad lines, gaps, lost lines, reboots."""
-    if status is None or not len(status) or "gateway" not in status:
-        return []
-    items: list[Item | None] = []
-    gateways = status["gateway"].astype(str).to_numpy()
-    t_ns = status["t_ns"].to_numpy(np.int64)
-    bad_cols = [c for c in _BAD_LINE_COLUMNS if c in status]
-    for i, gw in enumerate(sorted(set(gateways))):
-        sel = np.nonzero(gateways == gw)[0]
-        sel = sel[np.argsort(t_ns[sel], kind="stable")]
-        times = bp.Times(t_ns[sel], None if sync is None else sync(t_ns[sel]))
-        rgb = bp.ANCHOR_RGB[i % len(bp.ANCHOR_RGB)]
-        series = [("bad_lines", "bad lines", status[bad_cols].to_numpy(float)[sel].sum(axis=1))
-                  ] if bad_cols else []
-        series += [(c, name, status[c].to_numpy(float)[sel]) for c, name in _HEALTH_SERIES
-                   if c in status]
-        for k, (what, name, values) in enumerate(series):
-            items.append(_scalar_item(bp.gateway_path(gw, what), bp.HEALTH, times, values,
-                                      [f"{gw} {name}"], [bp.shade(rgb, k)]))
-    return [i for i in items if i is not None]
 
 
 # --------------------------------------------------------------------------- the whole
@@ -549,5 +347,5 @@ def method_items(tr: MethodTrace, k: int, survey: Survey,
         items += [_fix_item(g), _track_item(g), _ellipse_item(g, tr.estimates),
                   *_truth_items(g, tr.estimates), _rejection_item(g),
                   *_fix_series(g, tr.estimates)]
-    items += _clock_items(tr, k)
+    items += clock_items(tr, k)
     return [i for i in items if i is not None], step

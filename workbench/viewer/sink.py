@@ -32,15 +32,10 @@ import rerun as rr
 from workbench.model.errors import WorkbenchError
 from workbench.model.survey import Survey
 from workbench.viewer import blueprint as bp
-from workbench.viewer.entities import (
-    Item,
-    MethodTrace,
-    gateway_items,
-    method_items,
-    survey_items,
-    sync_map,
-    trace_of,
-)
+from workbench.viewer.columns import Item
+from workbench.viewer.entities import method_items, survey_items
+from workbench.viewer.series import gateway_items
+from workbench.viewer.trace import MethodTrace, sync_map, trace_of
 
 __all__ = ["DEFAULT_CONNECT_URL", "DEFAULT_THIN_HYPERBOLAE_MAX", "MethodTrace", "RerunSinkError",
            "SinkReport", "add_rerun_arguments", "default_rrd_path", "log_replay",

@@ -23,7 +23,7 @@ from tests.support.paths import SAMPLES
 from workbench.model.events import Role
 from workbench.model.survey import Survey, SurveyNode
 from workbench.viewer import blueprint as bp
-from workbench.viewer.entities import sync_map, unwrap_seq, update_rate_hz
+from workbench.viewer.entities import unwrap_seq, update_rate_hz
 from workbench.viewer.geometry import (
     CHI2_95_2DOF,
     ellipse_axes,
@@ -41,6 +41,7 @@ from workbench.viewer.sink import (
     rerun_binary,
     run_sinks,
 )
+from workbench.viewer.trace import sync_map
 
 T0_NS = 1_735_732_800_000_000_000
 ANCHORS = {"A1": (0.0, 0.0), "A2": (6.0, 0.0), "A3": (6.0, 5.0), "A4": (0.0, 5.0)}
