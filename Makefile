@@ -32,7 +32,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest
 
 samples: $(STAMP)
-	$(BIN)/python -m workbench.sim.samples data_samples
+	$(BIN)/python -m workbench.cli.samples data_samples
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_codec.py

@@ -15,14 +15,12 @@ Percentages follow analyses.metrics.accuracy: over all RANGE frames, a frame wit
 as outside (the paper's "points out of 1000"); the ``*_of_fixes`` columns are over solved
 fixes only.
 
-    python -m analyses.table2.table [--samples data_samples] [--methods tdoa,tdoa-kf,...] [--fast]
+    uwb-table2 [--samples data_samples] [--methods tdoa,tdoa-kf,...] [--fast]
 """
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -238,34 +236,3 @@ def format_table(df: pd.DataFrame) -> str:
             f"{r.rmse_over_causal:11.2f}"
         )
     return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Print Table II for the samples; one-line error and status 1 on failure."""
-    ap = argparse.ArgumentParser(
-        prog="python -m analyses.table2.table", description=__doc__.splitlines()[0]
-    )
-    ap.add_argument("--samples", type=Path, default=Path("data_samples"), help="sample directory")
-    ap.add_argument("--methods", default=",".join(DEFAULT_METHODS), help="comma-separated methods")
-    ap.add_argument(
-        "--fast",
-        action="store_true",
-        help="solve TRF methods with the batched Gauss-Newton solver (same fixes to 1 mm)",
-    )
-    args = ap.parse_args(argv)
-    try:
-        df = table2(
-            args.samples,
-            [m for m in args.methods.split(",") if m],
-            args.fast,
-            progress=lambda msg: print(msg, file=sys.stderr),
-        )
-    except WorkbenchError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    print(format_table(df))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -21,7 +21,7 @@ from workbench.sim.link import GatewayStream, LinkConfig, deliver
 from workbench.sim.pty import ServeReport, Transport, serve_pty
 
 START_NS = 1_700_000_000_000_000_000
-RECORDER = [sys.executable, "-m", "recorders.cli"]
+RECORDER = [sys.executable, "-m", "workbench.cli.record"]
 
 #: Lines a node emits that its gateway must reject, by the class they must be counted in.
 FOREIGN = {

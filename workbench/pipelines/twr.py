@@ -25,9 +25,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from workbench.calibration.fit import correct_ranges
 from workbench.epochs.exchanges import assemble_exchanges, exchange_ranges
 from workbench.epochs.twr import Epochs, build_epochs
+from workbench.measurements.calibration import correct_ranges
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
 from workbench.pipelines.twr_params import RangeSource, TwrParams, TwrSolver

@@ -22,11 +22,11 @@ from analyses.compare.baseline import (
     load_baseline,
     save_baseline,
 )
-from analyses.compare.cli import main
 from analyses.compare.run import Failure, LogResult, MethodRun, Run, assemble
 from analyses.metrics.accuracy import mean_m
 from tests.support.paths import SAMPLES
 from workbench import __version__
+from workbench.cli.compare import main
 from workbench.pipelines.registry import get_method
 
 SAMPLES = SAMPLES

@@ -11,7 +11,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from analyses.compare.cli import main, tables_text
 from analyses.compare.report import write_report
 from analyses.compare.run import (
     POOLED,
@@ -30,6 +29,7 @@ from analyses.compare.run import (
 )
 from analyses.metrics.accuracy import summarize
 from tests.support.paths import SAMPLES
+from workbench.cli.compare import main, tables_text
 from workbench.logformat.reader import read_log
 from workbench.model.errors import MethodError
 from workbench.replay.run import replay

@@ -7,10 +7,10 @@ import math
 import pandas as pd
 import pytest
 
-from analyses.compare.cli import main
 from analyses.compare.parallel import ParallelError, check_scheduler, run_parallel
 from analyses.compare.run import TIMING_COLUMNS, CompareResult, Window, build_runs, compare
 from tests.support.paths import SAMPLES
+from workbench.cli.compare import main
 
 SAMPLES = SAMPLES
 LOGS = [SAMPLES / "paper-tdoa-100ms.mcap", SAMPLES / "paper-tdoa-300ms.mcap",

@@ -15,10 +15,10 @@ from analyses.table2.table import (
     causal_sigma_m,
     experiment_of,
     format_table,
-    main,
     table2,
 )
 from tests.support.paths import SAMPLES
+from workbench.cli.table2 import main
 from workbench.clocks.base import ClockParams
 from workbench.model.constants import C_AIR_M_S, TICK_S
 from workbench.replay.run import replay

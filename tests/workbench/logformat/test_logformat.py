@@ -18,9 +18,9 @@ from mcap.writer import Writer
 
 from tests.support.events import random_events
 from tests.support.paths import DOCS, ROOT
+from workbench.cli.log import main as log_main
 from workbench.gateway.codec import format_line, parse_line
 from workbench.gateway.ingest import EVENT_COLUMNS, TABLE_OF_KIND
-from workbench.logformat.cli import main as log_main
 from workbench.logformat.reader import iter_raw, read_log
 from workbench.logformat.recover import recover
 from workbench.logformat.schema import FORMAT_NAME, TABLES

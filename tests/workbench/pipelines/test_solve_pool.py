@@ -7,8 +7,8 @@ import pytest
 
 from tests.support.paths import SAMPLES
 from tests.support.tdoa_synth import SQUARE_ANCHORS, make_log
+from workbench.cli.replay import main
 from workbench.pipelines import pool
-from workbench.replay.cli import main
 from workbench.replay.run import replay
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from tests.support.paths import REAL
-from workbench.calibration.cli import calibrate, log_start_ns
+from workbench.cli.calibrate import calibrate, log_start_ns
 from workbench.importers.labyrinth import import_labyrinth, read_labyrinth
 from workbench.logformat.reader import read_log
 from workbench.model.errors import ImportFormatError

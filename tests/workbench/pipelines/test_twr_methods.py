@@ -10,10 +10,10 @@ import pandas as pd
 import pytest
 
 from tests.support.twr_synth import TwrWorld, as_log, generate, static, survey_of, write_log
-from workbench.calibration.fit import calibrated_survey, fit_line
 from workbench.epochs.exchanges import assemble_exchanges, exchange_ranges
 from workbench.logformat.reader import read_log
 from workbench.logformat.tables import empty_table
+from workbench.measurements.calibration import calibrated_survey, fit_line
 from workbench.model.errors import MethodError
 from workbench.pipelines.twr import run_twr, twr_methods
 from workbench.pipelines.twr_params import TwrParams, TwrSolver, apply_twr_overrides

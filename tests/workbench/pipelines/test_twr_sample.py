@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tests.support.paths import SAMPLES
-from workbench.calibration.cli import calibrate
+from workbench.cli.calibrate import calibrate
 from workbench.logformat.reader import read_log
 from workbench.pipelines.twr import run_twr
 from workbench.pipelines.twr_params import TwrParams, TwrSolver

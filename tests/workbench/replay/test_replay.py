@@ -21,10 +21,10 @@ import pytest
 
 from analyses.table2.table import causal_sigma_m, experiment_of
 from tests.support.paths import REAL, SAMPLES
+from workbench.cli.replay import main
 from workbench.clocks.base import ClockParams
 from workbench.logformat.reader import Log, read_log
 from workbench.model.errors import MethodError
-from workbench.replay.cli import main
 from workbench.replay.run import (
     BASE_COLUMNS,
     COV_Z_COLUMNS,
@@ -266,7 +266,7 @@ def test_cli_missing_log_and_missing_arguments(
 
 
 def test_summary_splits_a_3d_error_into_horizontal_and_vertical() -> None:
-    from workbench.replay.cli import summary_text
+    from workbench.cli.replay import summary_text
 
     result = replay(_read("drone-flight.mcap"), "tdoa-kf")
     text = summary_text(result)

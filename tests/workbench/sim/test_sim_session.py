@@ -9,9 +9,9 @@ import pytest
 from simcheck import ANCHORS, paper_text
 
 from tests.support.paths import SAMPLES
+from workbench.cli.samples import scenario_files
+from workbench.cli.sim import main
 from workbench.logformat.reader import read_log
-from workbench.sim.cli import main
-from workbench.sim.samples import scenario_files
 from workbench.sim.scenario import load_scenario, parse_scenario
 from workbench.sim.session import deliver_world
 from workbench.sim.world import simulate

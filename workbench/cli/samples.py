@@ -1,6 +1,6 @@
 """Regenerate the bundled sample logs: each ``<name>.toml`` in a folder -> ``<name>.mcap``.
 
-    python -m workbench.sim.samples data_samples
+    python -m workbench.cli.samples data_samples
 
 Deterministic: the same scenario files give byte-identical logs.
 """
@@ -30,7 +30,7 @@ def regenerate(folder: str | Path) -> list[SessionSummary]:
 
 def main(argv: list[str] | None = None) -> int:
     """Regenerate the samples of the folder given on the command line; returns the exit status."""
-    ap = argparse.ArgumentParser(prog="python -m workbench.sim.samples", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m workbench.cli.samples", description=__doc__)
     ap.add_argument("folder", type=Path, help="folder holding the sample scenario files")
     args = ap.parse_args(argv)
     try:

@@ -28,10 +28,10 @@ from rich.live import Live
 from recorders.ports import parse_port_args
 from recorders.session import RecordConfig, RecordResult, Snapshot, record
 from recorders.status import RateMeter, live_table, summary_table
+from workbench.cli.guard import guarded
 from workbench.logformat.recover import recover
 from workbench.model.errors import WorkbenchError
 from workbench.model.survey import load_survey
-from workbench.terminal.guard import guarded
 
 
 class _ConsoleHandler(logging.Handler):

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pandas as pd
 
+from workbench.cli.guard import guarded
 from workbench.logformat.reader import Log, read_log
 from workbench.logformat.recover import recover
 from workbench.model.events import Frame, Role
-from workbench.terminal.guard import guarded
 
 _COUNTERS = ("lines_ok", "lseq_gaps", "lines_lost", "duplicates", "reboots", "reconnects")
 #: Frames whose reception or transmission says what the reporting node is.

@@ -24,13 +24,13 @@ import numpy as np
 import pandas as pd
 
 from analyses.metrics.accuracy import summarize
+from workbench.cli.guard import guarded
 from workbench.model.errors import WorkbenchError
 from workbench.model.survey import load_survey
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.pool import warm
 from workbench.pipelines.registry import METHODS
 from workbench.replay.run import ReplayResult, estimates_format, replay, resolve, write_estimates
-from workbench.terminal.guard import guarded
 from workbench.viewer.sink import add_rerun_arguments, default_rrd_path, run_sinks
 
 #: Show a progress bar once a log has at least this many fixes to solve.

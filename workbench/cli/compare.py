@@ -40,7 +40,7 @@ from analyses.compare.run import (
     format_text,
     write_outputs,
 )
-from workbench.terminal.guard import guarded
+from workbench.cli.guard import guarded
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from workbench.terminal.guard import guarded
+from workbench.cli.guard import guarded
 
 
 def build_parser() -> argparse.ArgumentParser:

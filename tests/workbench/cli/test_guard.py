@@ -6,8 +6,8 @@ import warnings
 
 import pytest
 
+from workbench.cli.guard import guarded
 from workbench.model.errors import LogFormatError
-from workbench.terminal.guard import guarded
 
 
 def test_a_known_error_is_one_line_and_the_given_status(capsys: pytest.CaptureFixture[str]) -> None:

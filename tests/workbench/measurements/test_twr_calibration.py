@@ -10,14 +10,14 @@ import pandas as pd
 import pytest
 
 from tests.support.twr_synth import TwrWorld, as_log, generate, survey_of, write_log
-from workbench.calibration.cli import calibrate, log_start_ns, main
-from workbench.calibration.fit import (
+from workbench.cli.calibrate import calibrate, log_start_ns, main
+from workbench.logformat.reader import read_log
+from workbench.measurements.calibration import (
     correct_ranges,
     fit_line,
     positions_from_stations,
     read_stations,
 )
-from workbench.logformat.reader import read_log
 from workbench.model.errors import CalibrationError
 from workbench.model.survey import load_survey
 

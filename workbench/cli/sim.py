@@ -13,11 +13,11 @@ import argparse
 import sys
 from pathlib import Path
 
+from workbench.cli.guard import guarded
 from workbench.model.errors import WorkbenchError
 from workbench.sim.scenario import load_scenario
 from workbench.sim.session import deliver_world, write_log
 from workbench.sim.world import simulate
-from workbench.terminal.guard import guarded
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -20,7 +20,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from workbench.calibration.fit import (
+from workbench.cli.guard import guarded
+from workbench.logformat.reader import Log, read_log
+from workbench.measurements.calibration import (
     RangeFit,
     calibrated_survey,
     distance_summary,
@@ -30,13 +32,11 @@ from workbench.calibration.fit import (
     read_stations,
     true_ranges_m,
 )
-from workbench.logformat.reader import Log, read_log
 from workbench.measurements.ranging import Scheme
 from workbench.model.errors import CalibrationError
 from workbench.model.survey import Survey, load_survey
 from workbench.pipelines.twr import measure_ranges
 from workbench.pipelines.twr_params import TwrParams
-from workbench.terminal.guard import guarded
 
 _BOX_WIDTH = 41
 

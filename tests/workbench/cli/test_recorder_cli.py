@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from gateway_lines import RECORDER, node_lines
 
-from recorders.cli import main
+from workbench.cli.record import main
 from workbench.logformat.reader import iter_raw, read_log
 
 
