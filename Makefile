@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    := out
 
-.PHONY: demo test venv samples bench screenshot clean
+.PHONY: demo test lint venv samples bench screenshot clean
 
 venv: $(STAMP)
 
@@ -28,8 +28,14 @@ demo: $(STAMP)
 	@echo "Output is in $(OUT)/: the fixes table drone-flight.tdoa-kf.parquet and the Rerun recording"
 	@echo "drone-flight.tdoa-kf.rrd. Open the recording with:  $(BIN)/rerun $(OUT)/drone-flight.tdoa-kf.rrd"
 
-test: $(STAMP)
+test: $(STAMP) lint
 	$(BIN)/python -m pytest
+
+# Style, types and the layering contract (pyproject.toml); part of make test.
+lint: $(STAMP)
+	$(BIN)/ruff check workbench recorders analyses tests benchmarks
+	$(BIN)/mypy workbench recorders analyses
+	$(BIN)/lint-imports
 
 samples: $(STAMP)
 	$(BIN)/python -m workbench.cli.samples data_samples

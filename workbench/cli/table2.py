@@ -8,6 +8,7 @@ from pathlib import Path
 
 from workbench.cli.guard import guarded
 
+
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="uwb-table2",

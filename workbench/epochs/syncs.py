@@ -17,6 +17,7 @@ import pandas as pd
 
 from workbench.clocks.base import SyncTable
 from workbench.epochs.corrections import power_bias_ticks
+from workbench.epochs.params import EpochParams
 from workbench.epochs.tables import codes_of, column_rows
 from workbench.epochs.unwrap import (
     group_starts,
@@ -26,7 +27,6 @@ from workbench.epochs.unwrap import (
 )
 from workbench.model.constants import C_AIR_M_S, TICK_S
 from workbench.model.events import Frame
-from workbench.pipelines.config import EpochParams
 
 
 @dataclass(frozen=True)

@@ -17,13 +17,13 @@ import numpy as np
 import pandas as pd
 
 from workbench.clocks.base import SyncTable
+from workbench.epochs.params import EpochParams
 from workbench.epochs.syncs import AnchorColumns, anchor_columns, sync_epochs, sync_table
 from workbench.epochs.tables import codes_of, column_rows
 from workbench.epochs.unwrap import group_starts, group_time_order
 from workbench.model.errors import MethodError
 from workbench.model.events import Frame
 from workbench.model.survey import Survey
-from workbench.pipelines.config import EpochParams
 
 _RANGE, _SYNC = 0, 1  # codes of codes_of(rx["frame"], [RANGE, SYNC])
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from workbench.measurements.params import MeasurementParams, PairMode, Reference
 from workbench.model.constants import TICK_M
-from workbench.pipelines.config import MeasurementParams, PairMode, Reference
 from workbench.solvers.tdoa import gate_physical
 
 

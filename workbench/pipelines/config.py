@@ -25,23 +25,11 @@ from typing import Any
 
 from workbench.clocks.base import ClockParams
 from workbench.clocks.registry import ClockModel
+from workbench.epochs.params import EpochParams
+from workbench.measurements.params import MeasurementParams
 from workbench.model.errors import MethodError
 from workbench.pipelines.twr_params import TwrParams, apply_twr_overrides
 from workbench.solvers.chan import ChanVariant
-
-
-class PairMode(enum.StrEnum):
-    """Which anchor pairs a frame's TDoA measurements use."""
-
-    REFERENCE = "reference"  # every anchor against one reference, correlated covariance
-    ALL = "all"  # every pair once, independent errors assumed
-
-
-class Reference(enum.StrEnum):
-    """How the reference anchor of a frame is chosen."""
-
-    FIRST = "first"  # the first anchor in survey order that heard the frame
-    STRONGEST = "strongest"  # the highest received power
 
 
 class SolverKind(enum.StrEnum):
@@ -66,30 +54,6 @@ class StartPoint(enum.StrEnum):
     CENTROID = "centroid"
     CHAN = "chan"  # the closed-form fix where it exists
     TRACK = "track"  # an earlier fix of the same tag (centroid for the first ones)
-
-
-@dataclass(frozen=True, slots=True)
-class EpochParams:
-    """Epoch assembly: which sync node, and how reports group into RANGE frames."""
-
-    sync_node: str = ""  # "" = the sync node whose SYNCs the anchors heard most
-    #: Reports of one tag and seq further apart in host time than this are different frames.
-    frame_gap_ms: float = 500.0
-    #: A node's device-time step that disagrees with its host-time step by more than this is
-    #: a counter restart (reboot): the clock models start that node's clock afresh.
-    clock_jump_ms: float = 250.0
-    #: Remove the received-power-dependent timestamp bias (APS011) from every reception.
-    power_bias_correction: bool = True
-
-
-@dataclass(frozen=True, slots=True)
-class MeasurementParams:
-    """TDoA measurement builder."""
-
-    pairs: PairMode = PairMode.REFERENCE
-    reference: Reference = Reference.FIRST
-    #: Add each anchor's clock-model variance to its timestamp noise in the covariance.
-    clock_variance: bool = True
 
 
 @dataclass(frozen=True, slots=True)

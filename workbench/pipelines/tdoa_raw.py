@@ -10,6 +10,7 @@ import pandas as pd
 from workbench.clocks.base import ClockEstimate, ClockStatus
 from workbench.clocks.registry import estimate_clocks
 from workbench.epochs.tdoa import Epochs, assemble_epochs
+from workbench.measurements.params import PairMode
 from workbench.measurements.tdoa import (
     TdoaBatch,
     anchor_variances_m2,
@@ -18,7 +19,7 @@ from workbench.measurements.tdoa import (
 )
 from workbench.model.constants import TICK_M
 from workbench.model.survey import Survey
-from workbench.pipelines.config import MethodConfig, PairMode, SolverKind
+from workbench.pipelines.config import MethodConfig, SolverKind
 from workbench.pipelines.output import (
     PipelineOutput,
     StageTimer,

@@ -10,10 +10,10 @@ import pandas as pd
 import pytest
 
 from tests.support.tdoa_synth import SYNC_M, SynthLog, make_log
+from workbench.epochs.params import EpochParams
 from workbench.epochs.tdoa import Epochs, assemble_epochs
 from workbench.model.constants import C_AIR_M_S, TICK_S
 from workbench.model.errors import MethodError
-from workbench.pipelines.config import EpochParams
 
 
 def _one(lg: SynthLog, **kw: Any) -> tuple[Epochs, dict[str, int]]:

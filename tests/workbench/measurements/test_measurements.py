@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from workbench.measurements.params import MeasurementParams, PairMode, Reference
 from workbench.measurements.tdoa import build_tdoa
 from workbench.model.constants import TICK_M
-from workbench.pipelines.config import MeasurementParams, PairMode, Reference
 from workbench.pipelines.solve import predicted_ddiff_m
 from workbench.solvers.tdoa import gate_physical, solve_tdoa
 
