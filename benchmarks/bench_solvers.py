@@ -78,8 +78,8 @@ def _bench_geometry(name: str, anchors: np.ndarray, dims: int, args: argparse.Na
     for variant in ("two-step", "constrained"):
         if variant == "constrained" and anchors.shape[0] < dims + 2:
             continue
-        run = (lambda v=variant: solve_tdoa_chan(anchors, ep["toa"], dims=dims, sigma_m=SIGMA_M,
-                                                 variant=v))
+        def run(v: str = variant) -> object:
+            return solve_tdoa_chan(anchors, ep["toa"], dims=dims, sigma_m=SIGMA_M, variant=v)
         label = "chan" if anchors.shape[0] == dims + 1 else f"chan {variant}"
         rows.append((label, args.n, _best_us_per_fix(run, args.n, args.repeat)))
         if anchors.shape[0] == dims + 1:

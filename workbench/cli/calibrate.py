@@ -16,6 +16,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -99,7 +100,7 @@ def calibrate(
     return CalibrationResult(fits, summary, calibrated_survey(survey, fits), len(ranges))
 
 
-def _box(row: pd.Series, lo: float, hi: float) -> str:
+def _box(row: Any, lo: float, hi: float) -> str:
     """Return a text box plot of one summary row on the axis [lo, hi] metres."""
     cells = [" "] * _BOX_WIDTH
 

@@ -121,8 +121,9 @@ def exchange_ranges(
     """
     if not np.isfinite(sigma_m) or sigma_m <= 0:
         raise TwrError(f"sigma_m must be a positive number of metres, got {sigma_m!r}")
-    cols = [exchanges[c].to_numpy(np.int64) for c in _TS_COLS]
-    range_m = twr_range_m(*cols, scheme=scheme)
+    poll_tx, resp_rx, final_tx, poll_rx, resp_tx, final_rx = (
+        exchanges[c].to_numpy(np.int64) for c in _TS_COLS)
+    range_m = twr_range_m(poll_tx, resp_rx, final_tx, poll_rx, resp_tx, final_rx, scheme=scheme)
     out = pd.DataFrame(
         {
             "t_ns": exchanges["t_ns"].to_numpy(np.int64),

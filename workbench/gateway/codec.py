@@ -180,7 +180,8 @@ def parse_line(line: bytes) -> Event | Rejected:
     if expected is None:
         return Rejected(Reject.UNKNOWN_KIND, line, f"{kind} frame {rest[0] if rest else ''!r}")
     if len(rest) != expected:
-        return Rejected(Reject.BAD_FIELD, line, f"{kind} has {len(rest)} fields, expected {expected}")
+        return Rejected(Reject.BAD_FIELD, line,
+                        f"{kind} has {len(rest)} fields, expected {expected}")
     try:
         node = _node(fields[2], "node")
         lseq = _uint(fields[3], "lseq", 65536)

@@ -67,7 +67,9 @@ Anchors = dict[str, tuple[float, float]]
 
 
 def _parse_ranges(path: Path, t0_ns: int) -> tuple[pd.DataFrame, Anchors, int]:
-    rows, anchors, skipped = [], {}, 0
+    rows: list[tuple[int, str, float, float]] = []
+    anchors: Anchors = {}
+    skipped = 0
     for no, f in enumerate(_read_lines(path), start=1):
         if not f or f[0] != "range2":
             skipped += bool(f)
@@ -84,8 +86,8 @@ def _parse_ranges(path: Path, t0_ns: int) -> tuple[pd.DataFrame, Anchors, int]:
         rows.append((t0_ns + round(t_s * 1e9), anchor, r_m, var_m2))
     if not rows:
         raise ImportFormatError(f"{path}: no range2 lines")
-    t, anchor, r, v = zip(*rows)
-    df = pd.DataFrame({"t_ns": np.array(t, dtype=np.int64), "tag": TAG, "anchor": list(anchor),
+    t, anchor_ids, r, v = zip(*rows)
+    df = pd.DataFrame({"t_ns": np.array(t, dtype=np.int64), "tag": TAG, "anchor": list(anchor_ids),
                        "range_m": np.array(r), "var_m2": np.array(v)})
     return df, anchors, skipped
 

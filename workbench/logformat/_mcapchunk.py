@@ -272,7 +272,8 @@ class ReadAhead:
                 self._queue[-1].indexes.append(record)
             return  # an index after anything but a chunk was never used
         if isinstance(record, Chunk):
-            record = PendingChunk(record, self._pool.submit(chunk_data, record))
             self._chunks += 1
-        self._queue.append(record)
+            self._queue.append(PendingChunk(record, self._pool.submit(chunk_data, record)))
+        else:
+            self._queue.append(record)
         self._positions.append(self._f.tell())

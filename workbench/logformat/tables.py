@@ -228,8 +228,9 @@ def merge_codes(parts: list[_Codes | Runs]) -> _Codes:
     for p in parts:
         lut = np.array([index[c] for c in p.categories], dtype=np.int32)
         remapped.append(lut[p.codes] if len(p.codes) else p.codes.astype(np.int32))
-    if all(isinstance(p, Runs) for p in parts):  # one string per message: expanded once
-        return _Codes(np.repeat(np.concatenate(remapped), np.concatenate([p.rows for p in parts])),
+    runs = [p for p in parts if isinstance(p, Runs)]
+    if len(runs) == len(parts):  # one string per message: expanded once
+        return _Codes(np.repeat(np.concatenate(remapped), np.concatenate([p.rows for p in runs])),
                       union)
     expanded = [np.repeat(codes, p.rows) if isinstance(p, Runs) else codes
                 for codes, p in zip(remapped, parts)]

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
-from typing import Union
 
 
 class Kind(enum.StrEnum):
@@ -127,7 +126,7 @@ class Rx:
     kind = Kind.RX
 
 
-Event = Union[Boot, Heartbeat, Tx, Rx]
+Event = Boot | Heartbeat | Tx | Rx
 
 
 @dataclass(frozen=True, slots=True)

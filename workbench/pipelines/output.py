@@ -74,8 +74,9 @@ def measurement_frame(
     def at(values: np.ndarray) -> np.ndarray:
         return np.asarray(values).reshape(-1)[cell]
 
-    def anchor(pair: np.ndarray) -> pd.Categorical:
-        return pd.Categorical.from_codes(lut[at(pair)], categories=unique, validate=False)
+    def anchor(pair: np.ndarray) -> pd.Categorical[str]:
+        return pd.Categorical.from_codes(lut[at(pair)], categories=pd.Index(unique),
+                                         validate=False)
 
     return pd.DataFrame(
         {
@@ -111,7 +112,8 @@ def str_categorical(values: np.ndarray) -> pd.Categorical:
         codes, uniques = pd.factorize(values, use_na_sentinel=False)
     names = np.asarray(uniques, dtype=object).astype(str)
     categories, remap = np.unique(names, return_inverse=True)
-    return pd.Categorical.from_codes(remap.ravel()[codes], categories=categories, validate=False)
+    return pd.Categorical.from_codes(remap.ravel()[codes], categories=pd.Index(categories),
+                                     validate=False)
 
 
 def _factorize_strings(values: np.ndarray, few: int = 16) -> tuple[np.ndarray, np.ndarray]:

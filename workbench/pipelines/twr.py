@@ -72,7 +72,8 @@ def twr_methods() -> list[TwrMethodSpec]:
         TwrMethodSpec("twr-lsq", "DS-TWR ranges, least squares (TRF) on the range cost; two-anchor "
                       "mode with bounds and history", "radio", replace(p, solver=TwrSolver.TRF)),
         TwrMethodSpec("twr-ekf", "DS-TWR or logged ranges, constant-velocity EKF over single "
-                      "ranges with the tag's range bias, Huber-weighted and gated", "radio", replace(p, solver=TwrSolver.EKF)),
+                      "ranges with the tag's range bias, Huber-weighted and gated", "radio",
+                      replace(p, solver=TwrSolver.EKF)),
         TwrMethodSpec("twr-meas", "logged ranges (imported data): each anchor's latest range in "
                       "a window, batched least squares", "ranges",
                       replace(p, solver=TwrSolver.BATCHED, source=RangeSource.RANGES)),
@@ -92,7 +93,7 @@ def measure_ranges(log_: Any, params: TwrParams) -> tuple[pd.DataFrame, dict[str
         source = RangeSource.EXCHANGES if has_final else RangeSource.RANGES
     where = getattr(log_, "path", "the log")
     if source is RangeSource.EXCHANGES:
-        if not has_final:
+        if rx is None or not has_final:
             raise MethodError(f"{where}: no DS-TWR exchanges (RX FINAL lines) in this log")
         ex = assemble_exchanges(rx, log_.tx, max_exchange_ns=int(params.max_exchange_ms * 1e6))
         ranges = exchange_ranges(ex, scheme=params.scheme, sigma_m=params.sigma_m)
@@ -203,7 +204,7 @@ def _measurements(ep: Epochs, fb: FixBatch, anchors_m: np.ndarray, dims: int,
     gated = fb.status[fix] == FixStatus.RESIDUAL_GATE.value
     return pd.DataFrame({
         "fix": fix.astype(np.int64),
-        "anchor": pd.Categorical.from_codes(col, categories=list(ep.anchors)),
+        "anchor": pd.Categorical.from_codes(col, categories=pd.Index(list(ep.anchors))),
         "range_m": ep.range_m[fix, col], "sigma_m": np.sqrt(ep.var_m2[fix, col]),
         "gated": gated, "residual_m": np.where(fb.ok[fix], res[fix, col], np.nan),
     })

@@ -126,11 +126,11 @@ def _code_positions(names: np.ndarray, name: str) -> np.ndarray:
     return np.where(hits == len(names) - 1, -1, hits)
 
 
-def _constant_categorical(value: str, n: int) -> pd.Categorical:
+def _constant_categorical(value: str, n: int) -> pd.Categorical[str]:
     """Return ``pd.Categorical([value] * n)`` without building the list."""
     if not n:
         return pd.Categorical([value] * n)
-    return pd.Categorical.from_codes(np.zeros(n, dtype=np.int8), categories=[value])
+    return pd.Categorical.from_codes(np.zeros(n, dtype=np.int8), categories=pd.Index([value]))
 
 
 def estimates_frame(out: PipelineOutput, label: str, truth: pd.DataFrame | None) -> pd.DataFrame:

@@ -212,7 +212,7 @@ def without(prob: TdoaProblem, drop: np.ndarray, x0: np.ndarray | None = None) -
         cov = np.where(valid[:, :, None] & valid[:, None, :], cov, np.eye(p))
     start = prob.x0
     if x0 is not None:
-        start = np.where(drop.any(axis=1)[:, None], x0, prob.x0)
+        start = np.where(np.asarray(drop.any(axis=1))[:, None], x0, prob.x0)
     return replace(prob, valid=valid, pa=pa, pb=pb, ddiff=np.where(valid, prob.ddiff, 0.0),
                    cov=cov, x0=start)
 

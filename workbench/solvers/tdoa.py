@@ -102,16 +102,20 @@ def _solve_trf_core(
     """Return (x (n, dims), converged (n,)): scipy least_squares (TRF), one fix at a time."""
     x_out = prob.x0.copy()
     converged = np.zeros(prob.n, dtype=bool)
+    linv = wh.linv
     for i in range(prob.n):
         idx = np.flatnonzero(prob.valid[i])
         a, b = prob.anchors[prob.pa[i, idx]], prob.anchors[prob.pb[i, idx]]
         dd = prob.ddiff[i, idx]
-        white = np.diag(wh.w[i, idx]) if wh.linv is None else wh.linv[i][np.ix_(idx, idx)]
+        white = np.diag(np.asarray(wh.w)[i, idx]) if linv is None else linv[i][np.ix_(idx, idx)]
 
-        def fun(x: np.ndarray) -> np.ndarray:
+        # this fix's anchors, differences and whitening are bound now, not looked up later
+        def fun(x: np.ndarray, a: np.ndarray = a, b: np.ndarray = b, dd: np.ndarray = dd,
+                white: np.ndarray = white) -> np.ndarray:
             return white @ (dd - (np.linalg.norm(x - b, axis=1) - np.linalg.norm(x - a, axis=1)))
 
-        def jac(x: np.ndarray) -> np.ndarray:
+        def jac(x: np.ndarray, a: np.ndarray = a, b: np.ndarray = b,
+                white: np.ndarray = white) -> np.ndarray:
             ua = (x - a) / np.maximum(np.linalg.norm(x - a, axis=1), 1e-12)[:, None]
             ub = (x - b) / np.maximum(np.linalg.norm(x - b, axis=1), 1e-12)[:, None]
             return -white @ (ub - ua)

@@ -162,7 +162,8 @@ def finish(pb: Problem, p_m: np.ndarray, status: np.ndarray) -> FixBatch:
     """
     n = len(p_m)
     status = np.asarray(status, dtype=STATUS_DTYPE).copy()
-    status[~np.isfinite(p_m).all(axis=1) & (status == FixStatus.OK.value)] = FixStatus.NO_CONVERGENCE.value
+    ok = status == FixStatus.OK.value
+    status[~np.isfinite(p_m).all(axis=1) & ok] = FixStatus.NO_CONVERGENCE.value
     p = np.where((status == FixStatus.OK.value)[:, None], p_m, 0.0)
     xyz = np.full((n, 3), np.nan)
     cov3 = np.full((n, 3, 3), np.nan)
@@ -171,7 +172,8 @@ def finish(pb: Problem, p_m: np.ndarray, status: np.ndarray) -> FixBatch:
     res = np.where(pb.mask, range_residuals_m(p, pb.anchors, pb.ranges), 0.0)
     n_meas = pb.mask.sum(axis=1)
     rms = np.sqrt((res**2).sum(axis=1) / np.maximum(n_meas, 1))
-    status[(status == FixStatus.OK.value) & ~np.isfinite(cov3[:, 0, 0])] = FixStatus.SINGULAR_GEOMETRY.value
+    singular = (status == FixStatus.OK.value) & ~np.isfinite(cov3[:, 0, 0])
+    status[singular] = FixStatus.SINGULAR_GEOMETRY.value
     bad = status != FixStatus.OK.value
     xyz[bad], cov3[bad], rms[bad] = np.nan, np.nan, np.nan
     return FixBatch(xyz, cov3, rms, n_meas.astype(np.int64), status)

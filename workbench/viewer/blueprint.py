@@ -8,6 +8,7 @@ logged (docs/rerun.md).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -126,7 +127,7 @@ def _series_view(layout: Layout, panel: str) -> rrb.TimeSeriesView | None:
     return rrb.TimeSeriesView(name=panel, origin="/", contents=paths)
 
 
-def _stack(views: list[rrb.View | rrb.Container | None],
+def _stack(views: Sequence[rrb.View | rrb.Container | None],
            tabs: bool = False) -> rrb.Container | None:
     """Return the non-empty views as tabs or a vertical stack, or None when all are empty."""
     present = [v for v in views if v is not None]

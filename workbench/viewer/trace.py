@@ -50,8 +50,8 @@ def trace_of(result: Any) -> MethodTrace:
         method=str(result.method),
         estimates=result.estimates,
         clock=getattr(result, "clock_traces", None),
-        tdoa=meas if has_rows and "ddiff_m" in meas else None,
-        ranges=meas if has_rows and "range_m" in meas else None,
+        tdoa=meas if meas is not None and has_rows and "ddiff_m" in meas else None,
+        ranges=meas if meas is not None and has_rows and "range_m" in meas else None,
         survey=getattr(result, "survey", None),
     )
 

@@ -1,4 +1,4 @@
-"""The bundled DS-TWR sample (simulator truth): calibration, then fixes consistent with their noise."""
+"""The bundled DS-TWR sample (simulator truth): calibration, then fixes consistent with noise."""
 
 from __future__ import annotations
 
