@@ -27,6 +27,7 @@ from typing import Any, TypeVar
 from urllib.parse import urlsplit
 
 from workbench.model.errors import WorkbenchError
+from workbench.model.extras import require_extra
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +64,7 @@ def check_scheduler(address: str) -> str:
         parts = None
     if parts is None or not parts.scheme or not parts.hostname or port is None:
         raise ParallelError(f"scheduler {address!r} must look like tcp://HOST:PORT")
+    require_extra("dask", "cluster", "--scheduler (a Dask cluster)")
     return address
 
 
@@ -127,7 +129,8 @@ def _run_pool(fn: Callable[[T], R], items: list[T], workers: int,
     try:
         return _collect({pool.submit(fn, item): i for i, item in enumerate(items)}, on_done)
     except BrokenProcessPool as err:
-        raise ParallelError(f"a worker process died ({err}); rerun with --jobs 1 to see why") from err
+        raise ParallelError(
+            f"a worker process died ({err}); rerun with --jobs 1 to see why") from err
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 

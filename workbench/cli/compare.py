@@ -41,6 +41,7 @@ from analyses.compare.run import (
     write_outputs,
 )
 from workbench.cli.guard import guarded
+from workbench.model.extras import require_extra
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -136,6 +137,8 @@ def run(args: argparse.Namespace) -> int:
     baseline = None if args.baseline is None else load_baseline(args.baseline)
     if args.scheduler is not None:
         check_scheduler(args.scheduler)
+    if args.report is not None:
+        require_extra("matplotlib", "report", "--report")
     with progress_bar(len(args.logs), "replaying", describe=lambda r: r.name) as on_done:
         result = compare(args.logs, runs, window=window, jobs=args.jobs,
                          scheduler=args.scheduler, on_done=on_done)
