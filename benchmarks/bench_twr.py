@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.cli.calibrate import calibrate
+from workbench.pipelines.calibrate import calibrate
 from workbench.logformat.reader import read_log
 from workbench.pipelines.twr import run_twr, twr_methods
 from workbench.pipelines.twr_params import TwrParams, TwrSolver

@@ -15,9 +15,6 @@ from pathlib import Path
 
 from workbench.cli.guard import guarded
 from workbench.model.errors import WorkbenchError
-from workbench.sim.scenario import load_scenario
-from workbench.sim.session import deliver_world, write_log
-from workbench.sim.world import simulate
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -50,6 +47,10 @@ def run_cli(args: argparse.Namespace) -> int:
         raise WorkbenchError("nothing to do: give --out FILE and/or --serve-pty")
     if not args.speed > 0:
         raise WorkbenchError(f"--speed {args.speed} must be > 0")
+    from workbench.sim.scenario import load_scenario
+    from workbench.sim.session import deliver_world, write_log
+    from workbench.sim.world import simulate
+
     scenario = load_scenario(args.scenario)
     world = simulate(scenario)
     streams = deliver_world(world)

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from tests.support.twr_synth import TwrWorld, as_log, generate, survey_of, write_log
-from workbench.cli.calibrate import calibrate, log_start_ns, main
+from workbench.cli.calibrate import main
 from workbench.logformat.reader import read_log
 from workbench.measurements.calibration import (
     correct_ranges,
@@ -20,6 +20,7 @@ from workbench.measurements.calibration import (
 )
 from workbench.model.errors import CalibrationError
 from workbench.model.survey import load_survey
+from workbench.pipelines.calibrate import calibrate, log_start_ns
 
 ROOM = {"A1": (5.2, 4.3, 0.0), "A2": (0.0, 0.0, 0.0), "A3": (0.0, 4.3, 0.0)}
 BIAS = {"A1": 0.12, "A2": -0.05, "A3": 0.30}

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from tests.support.paths import REAL
-from workbench.cli.calibrate import calibrate, log_start_ns
 from workbench.importers.labyrinth import import_labyrinth, read_labyrinth
 from workbench.logformat.reader import read_log
 from workbench.model.errors import ImportFormatError
+from workbench.pipelines.calibrate import calibrate, log_start_ns
 from workbench.pipelines.twr import run_twr, twr_methods
 from workbench.replay.run import estimates_frame
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from tests.support.paths import SAMPLES
-from workbench.cli.calibrate import calibrate
 from workbench.logformat.reader import read_log
+from workbench.pipelines.calibrate import calibrate
 from workbench.pipelines.twr import run_twr
 from workbench.pipelines.twr_params import TwrParams, TwrSolver
 from workbench.replay.run import truth_at
