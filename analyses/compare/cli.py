@@ -17,18 +17,16 @@ import argparse
 import sys
 from pathlib import Path
 
-from analyses.compare.baseline import (
+from analyses.compare.baseline import load_baseline, save_baseline
+from analyses.compare.checks import (
     COMPARISON_COLUMNS,
     Comparison,
-    Tolerance,
-    Verdict,
     compare_to_baseline,
     comparison_markdown,
-    load_baseline,
-    save_baseline,
     summary_line,
     write_comparison,
 )
+from analyses.compare.decision import Tolerance, Verdict
 from analyses.compare.parallel import check_scheduler, progress_bar
 from analyses.compare.run import (
     TRACK_COLUMNS,
@@ -57,7 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", metavar="START:END", help="replay only these seconds of each log")
     p.add_argument("--out", type=Path, metavar="DIR", help="write metrics.{csv,md,json} here")
     p.add_argument("--report", type=Path, metavar="DIR", help="write PNG figures and index.md here")
-    p.add_argument("--save-baseline", type=Path, metavar="FILE", help="store this run as a baseline")
+    p.add_argument("--save-baseline", type=Path, metavar="FILE",
+                   help="store this run as a baseline")
     p.add_argument("--baseline", type=Path, metavar="FILE", help="gate this run against a baseline")
     p.add_argument("--tol-m", type=float, default=d.abs_m, metavar="M",
                    help=f"allowed worsening of a length metric, metres (default {d.abs_m})")

@@ -11,18 +11,14 @@ import pytest
 
 from analyses.compare.baseline import (
     BaselineError,
-    Tolerance,
-    Verdict,
-    block_length,
-    bootstrap_interval,
-    compare_to_baseline,
-    decide,
     decode_fixes,
     encode_fixes,
     load_baseline,
     save_baseline,
 )
+from analyses.compare.checks import compare_to_baseline
 from analyses.compare.cli import main
+from analyses.compare.decision import Tolerance, Verdict, block_length, bootstrap_interval, decide
 from analyses.compare.run import Failure, LogResult, MethodRun, Run, assemble
 from analyses.metrics.accuracy import mean_m
 from tests.support.paths import SAMPLES
