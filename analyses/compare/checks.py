@@ -3,7 +3,11 @@
 :func:`compare_to_baseline` pairs each new run with its baseline entry frame by frame
 (same ``tag, seq, t_ns`` key) and makes one :class:`Check` per gated metric with
 :mod:`analyses.compare.decision`, seeded by the log and the run so that a rerun gives the
-same interval. :func:`comparison_markdown` and :func:`write_comparison` report them.
+same interval. A gate must not pass on nothing: a baseline entry that no run matches is a
+``missing`` check, a comparison in which nothing matches at all is refused
+(:class:`NothingMatchedError`, see :func:`check_coverage`), and so is a log whose content
+changed since the baseline was saved (:class:`ChangedLogError`) unless allowed.
+:func:`comparison_markdown` and :func:`write_comparison` report the checks.
 """
 
 from __future__ import annotations
@@ -11,13 +15,14 @@ from __future__ import annotations
 import logging
 import math
 import zlib
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from analyses.compare.baseline import STORED_FLOATS, Baseline, BaselineEntry
+from analyses.compare.baseline import STORED_FLOATS, Baseline, BaselineEntry, BaselineError
 from analyses.compare.decision import (
     NO_TRUTH_GATES,
     TRUTH_GATES,
@@ -28,10 +33,18 @@ from analyses.compare.decision import (
     bootstrap_interval,
     decide,
 )
-from analyses.compare.run import CompareResult, LogResult, MethodRun, join_fixes, plain
+from analyses.compare.run import CompareResult, LogResult, MethodRun, Run, join_fixes, plain
 from workbench import __version__
 
 log = logging.getLogger(__name__)
+
+
+class NothingMatchedError(BaselineError):
+    """No log of the corpus is in the baseline, or no run matches any of its entries."""
+
+
+class ChangedLogError(BaselineError):
+    """A log's content (SHA-256) differs from the log the baseline was saved from."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +71,8 @@ class Check:
         """Return one line naming the log, run, metric, the change and its interval."""
         if self.verdict is Verdict.FAILED:
             return f"{self.log} {self.label}: the run failed ({self.note})"
+        if self.verdict is Verdict.MISSING:
+            return f"{self.log} {self.baseline_label}: {self.note}"
         vs = "" if self.baseline_label == self.label else f" vs {self.baseline_label}"
         pairing = "paired" if self.paired else "unpaired"
         return (f"{self.log} {self.label}{vs} {self.metric}: {self.base:.4g} -> {self.new:.4g} "
@@ -73,11 +88,23 @@ class Comparison:
     notes: tuple[str, ...]
     baseline_version: str
     version: str
+    #: Whether missing baseline entries are tolerated (they are still listed as checks).
+    allow_missing: bool = False
 
     @property
     def regressions(self) -> list[Check]:
-        """Return the checks that fail the gate (regressed, or the run failed)."""
+        """Return the checks that regressed or whose run failed."""
         return [c for c in self.checks if c.verdict in (Verdict.REGRESSED, Verdict.FAILED)]
+
+    @property
+    def missing(self) -> list[Check]:
+        """Return the checks of baseline entries that no run matched."""
+        return [c for c in self.checks if c.verdict is Verdict.MISSING]
+
+    @property
+    def failing(self) -> list[Check]:
+        """Return the checks that fail the gate: regressions, and missing entries unless allowed."""
+        return self.regressions + ([] if self.allow_missing else self.missing)
 
     def table(self) -> pd.DataFrame:
         """Return the checks as a DataFrame (one row per log, run and metric)."""
@@ -151,35 +178,75 @@ def check_run(r: LogResult, m: MethodRun, entry: BaselineEntry, tol: Tolerance) 
     return [_check_gate(p, g, i, where, tol) for i, g in enumerate(gates)]
 
 
-def _failed(entry: BaselineEntry, label: str, error: str) -> Check:
+def _without_values(entry: BaselineEntry, label: str, metric: str, verdict: Verdict,
+                    note: str) -> Check:
+    """Return a check that has no metric to compare: its run failed, or nothing ran."""
     nan = math.nan
-    return Check(entry.log, label, entry.label, "replay", "", nan, nan, nan, nan, nan, nan, 0,
-                 False, Verdict.FAILED, error)
+    return Check(entry.log, label, entry.label, metric, "", nan, nan, nan, nan, nan, nan, 0,
+                 False, verdict, note)
 
 
-def _failure_checks(r: LogResult, baseline: Baseline) -> list[Check]:
+def _failure_checks(r: LogResult, runs: Sequence[Run], baseline: Baseline) -> list[Check]:
+    """Return a ``failed`` check per baseline entry whose run failed (or whose log did not read)."""
+    method_of = {run.label: run.method for run in runs}
     out = []
     for f in r.failures:
-        if not f.label:
-            out += [_failed(e, e.label, f.error) for e in baseline.entries if e.log == r.name]
-            continue
-        method = f.label.split(":", 1)[0]
-        entry = baseline.find(r.name, f.label, method)
-        if entry is not None:
-            out.append(_failed(entry, f.label, f.error))
+        labels = [f.label] if f.label else list(method_of)
+        for label in labels:
+            entry = baseline.find(r.name, label, method_of.get(label, ""))
+            if entry is not None:
+                out.append(_without_values(entry, label, "replay", Verdict.FAILED, f.error))
     return out
 
 
-def _notes(result: CompareResult, baseline: Baseline, used: set[tuple[str, str]]) -> list[str]:
-    notes = []
+def _missing_checks(result: CompareResult, baseline: Baseline, used: set[tuple[str, str]]
+                    ) -> list[Check]:
+    """Return a ``missing`` check per baseline entry that no run of ``result`` matched."""
     ran = {r.name for r in result.results}
-    notes += [f"{e.log} {e.label}: in the baseline but not run now" for e in baseline.entries
-              if e.log not in ran]
-    notes += [f"{e.log} {e.label}: in the baseline but no run now matches it"
-              for e in baseline.entries if e.log in ran and (e.log, e.label) not in used]
-    shas = {e.log: e.log_sha256 for e in baseline.entries}
-    notes += [f"{r.name}: the log's content differs from the baseline's (sha256)"
-              for r in result.results if r.sha256 and shas.get(r.name, r.sha256) != r.sha256]
+    return [_without_values(e, e.label, "entry", Verdict.MISSING,
+                            "in the baseline, but no run of this comparison matches it"
+                            if e.log in ran else
+                            "in the baseline, but its log is not in this comparison")
+            for e in baseline.entries if (e.log, e.label) not in used]
+
+
+def _listed(names: Iterable[str], most: int = 4) -> str:
+    """Return ``names`` (sorted, unique) as ``a, b, c and 2 more``, or ``none``."""
+    unique = sorted(set(names))
+    if len(unique) <= most:
+        return ", ".join(unique) or "none"
+    return f"{', '.join(unique[:most])} and {len(unique) - most} more"
+
+
+def check_coverage(baseline: Baseline, log_names: Sequence[str], runs: Sequence[Run]) -> None:
+    """Raise NothingMatchedError unless some run on some log has an entry in ``baseline``.
+
+    Matching depends only on the log names and the runs' labels and methods, so this
+    holds before any replay: a gate pointed at the wrong corpus or with renamed methods
+    fails at once instead of passing on nothing.
+    """
+    if not {e.log for e in baseline.entries} & set(log_names):
+        raise NothingMatchedError(
+            f"no log of this comparison ({_listed(log_names)}) is in baseline {baseline.path}, "
+            f"which holds {_listed(e.log for e in baseline.entries)}; give the logs it was "
+            "saved from")
+    if not any(baseline.find(name, r.label, r.method) for name in log_names for r in runs):
+        raise NothingMatchedError(
+            f"no run matches an entry of baseline {baseline.path}: it holds "
+            f"{_listed(e.label for e in baseline.entries)}, this comparison runs "
+            f"{_listed(r.label for r in runs)}; give the --method it was saved with")
+
+
+def _changed_logs(result: CompareResult, baseline: Baseline) -> list[str]:
+    """Return the names of the logs whose SHA-256 differs from the baseline's."""
+    shas = {e.log: e.log_sha256 for e in baseline.entries if e.log_sha256}
+    return [r.name for r in result.results
+            if r.sha256 and r.name in shas and shas[r.name] != r.sha256]
+
+
+def _notes(result: CompareResult, baseline: Baseline, changed: Sequence[str]) -> list[str]:
+    notes = [f"{name}: the log's content differs from the baseline's (sha256); compared anyway"
+             for name in changed]
     w = result.window
     window = None if w is None else [w.start_s, w.end_s]
     if plain(window) != baseline.window_s:
@@ -188,9 +255,22 @@ def _notes(result: CompareResult, baseline: Baseline, used: set[tuple[str, str]]
 
 
 def compare_to_baseline(result: CompareResult, baseline: Baseline,
-                        tol: Tolerance | None = None) -> Comparison:
-    """Return the Comparison of a corpus run against a baseline (see the module docstring)."""
+                        tol: Tolerance | None = None, *, allow_missing: bool = False,
+                        allow_changed_logs: bool = False) -> Comparison:
+    """Return the Comparison of a corpus run against a baseline (see the module docstring).
+
+    Raises NothingMatchedError when nothing of ``result`` is in the baseline, and
+    ChangedLogError when a log changed since the baseline was saved, unless
+    ``allow_changed_logs``. ``allow_missing`` keeps missing entries from failing the gate.
+    """
     tol = tol or Tolerance()
+    check_coverage(baseline, [r.name for r in result.results], result.runs)
+    changed = _changed_logs(result, baseline)
+    if changed and not allow_changed_logs:
+        raise ChangedLogError(
+            f"{_listed(changed)}: not the same content (sha256) as when baseline "
+            f"{baseline.path} was saved; gate the logs it was saved from, save a new "
+            "baseline, or pass --allow-changed-logs")
     checks: list[Check] = []
     notes: list[str] = []
     used: set[tuple[str, str]] = set()
@@ -202,13 +282,16 @@ def compare_to_baseline(result: CompareResult, baseline: Baseline,
                 continue
             used.add((entry.log, entry.label))
             checks += check_run(r, m, entry, tol)
-        failed = _failure_checks(r, baseline)
+        failed = _failure_checks(r, result.runs, baseline)
         used |= {(c.log, c.baseline_label) for c in failed}
         checks += failed
-    notes += _notes(result, baseline, used)
+    checks += _missing_checks(result, baseline, used)
+    notes += _notes(result, baseline, changed)
+    comparison = Comparison(tuple(checks), tuple(notes), baseline.workbench_version, __version__,
+                            allow_missing)
     log.info("%d checks against %s, %d fail the gate", len(checks), baseline.path,
-             sum(c.verdict in (Verdict.REGRESSED, Verdict.FAILED) for c in checks))
-    return Comparison(tuple(checks), tuple(notes), baseline.workbench_version, __version__)
+             len(comparison.failing))
+    return comparison
 
 
 COMPARISON_COLUMNS = (
@@ -247,5 +330,6 @@ def summary_line(comparison: Comparison) -> str:
     return f"{len(comparison.checks)} checks against the baseline: {parts or 'none'}"
 
 
-__all__ = ["COMPARISON_COLUMNS", "Check", "Comparison", "check_run", "compare_to_baseline",
-           "comparison_markdown", "summary_line", "write_comparison"]
+__all__ = ["COMPARISON_COLUMNS", "ChangedLogError", "Check", "Comparison", "NothingMatchedError",
+           "check_coverage", "check_run", "compare_to_baseline", "comparison_markdown",
+           "summary_line", "write_comparison"]

@@ -4,11 +4,13 @@
                 [--window START:END] [--out DIR] [--report DIR]
                 [--save-baseline baseline.json] [--baseline baseline.json] [--tol-m M]
                 [--tol-rel R] [--tol-pct P] [--confidence C] [--bootstrap N] [--seed S]
-                [--jobs N | --scheduler tcp://HOST:PORT]
+                [--allow-missing] [--allow-changed-logs] [--jobs N | --scheduler tcp://HOST:PORT]
 
-Tables go to stdout; progress, skipped logs, notes and regressions to stderr. Exit
-status: 0, or 1 when a metric regressed against ``--baseline`` (each regression named
-on one line ``regression: LOG METHOD METRIC ...``), or 2 with one line ``error: ...``.
+Tables go to stdout; progress, skipped logs, notes, regressions and missing entries to
+stderr. Exit status (:data:`EXIT_STATUSES`): 0; 1 when the gate fails against
+``--baseline`` (each cause on one line, ``regression: LOG METHOD METRIC ...`` or
+``missing: LOG METHOD: ...``); 2 with one line ``error: ...`` when the command itself
+failed, including a baseline that nothing matches or a log that changed since it.
 """
 
 from __future__ import annotations
@@ -17,10 +19,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from analyses.compare.baseline import load_baseline, save_baseline
+from analyses.compare.baseline import Baseline, load_baseline, save_baseline
 from analyses.compare.checks import (
     COMPARISON_COLUMNS,
+    ChangedLogError,
     Comparison,
+    check_coverage,
     compare_to_baseline,
     comparison_markdown,
     summary_line,
@@ -38,7 +42,17 @@ from analyses.compare.run import (
     format_text,
     write_outputs,
 )
-from workbench.terminal.guard import guarded
+from workbench.terminal.guard import exit_status_help, guarded
+
+#: Exit statuses of uwb-compare (as in docs/comparing.md).
+EXIT_STATUSES = (
+    (0, "done; with --baseline, no check fails the gate"),
+    (1, "with --baseline, the gate fails: a metric regressed, a run failed on a log of the "
+        "baseline, or an entry of the baseline has no run (unless --allow-missing)"),
+    (2, "error: a bad option or input, no log could be replayed, nothing matches the "
+        "baseline, or a log changed since it was saved (unless --allow-changed-logs)"),
+    (130, "interrupted (Ctrl-C)"),
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = Tolerance()
     p = argparse.ArgumentParser(
         prog="uwb-compare",
-        description="Replay logs with methods and variants: accuracy tables and a regression gate.")
+        description="Replay logs with methods and variants: accuracy tables and a regression gate.",
+        epilog=exit_status_help(EXIT_STATUSES),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("logs", nargs="+", type=Path, metavar="LOG", help="uwb-workbench logs (.mcap)")
     p.add_argument("--method", action="append", default=[], metavar="NAME",
                    help="a method to run with its defaults (repeat for more)")
@@ -69,6 +85,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bootstrap", type=int, default=d.n_boot, metavar="N",
                    help=f"bootstrap resamples (default {d.n_boot})")
     p.add_argument("--seed", type=int, default=d.seed, help="bootstrap seed (default 0)")
+    p.add_argument("--allow-missing", action="store_true",
+                   help="a baseline entry that no run matches is a note, not a failure")
+    p.add_argument("--allow-changed-logs", action="store_true",
+                   help="compare a log even though its content (SHA-256) differs from the "
+                   "baseline's")
     p.add_argument("--jobs", type=int, metavar="N", help="worker processes (default: every core)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run on this Dask cluster")
     return p
@@ -106,6 +127,11 @@ def _print_comparison(comparison: Comparison) -> None:
         print(format_text(changed, COMPARISON_COLUMNS[2:]))
     for note in comparison.notes:
         print(f"note: {note}", file=sys.stderr)
+    for check in comparison.missing:
+        if comparison.allow_missing:
+            print(f"note: {check.describe()} (--allow-missing)", file=sys.stderr)
+        else:
+            print(f"missing: {check.describe()}", file=sys.stderr)
     for check in comparison.regressions:
         print(f"regression: {check.describe()}", file=sys.stderr)
 
@@ -127,12 +153,36 @@ def _write(args: argparse.Namespace, result: CompareResult, comparison: Comparis
     return written
 
 
+def _announce(paths: list[Path]) -> None:
+    for path in paths:
+        print(f"wrote {path}", file=sys.stderr)
+
+
+def _gate(args: argparse.Namespace, result: CompareResult, baseline: Baseline | None,
+          tol: Tolerance) -> Comparison | None:
+    """Return the comparison against ``baseline`` (None without one) after writing the files.
+
+    When a changed log refuses the comparison, the run's own files are still written.
+    """
+    try:
+        comparison = None if baseline is None else compare_to_baseline(
+            result, baseline, tol, allow_missing=args.allow_missing,
+            allow_changed_logs=args.allow_changed_logs)
+    except ChangedLogError:
+        _announce(_write(args, result, None))
+        raise
+    _announce(_write(args, result, comparison))
+    return comparison
+
+
 def run(args: argparse.Namespace) -> int:
-    """Run the command of parsed ``args``; returns the exit status (0, or 1 on a regression)."""
+    """Run the command of parsed ``args``; returns the exit status (0, or 1 if the gate fails)."""
     runs = build_runs(args.method, args.config)  # bad inputs fail before a long run
     window = None if args.window is None else Window.parse(args.window)
     tol = _tolerance(args)
     baseline = None if args.baseline is None else load_baseline(args.baseline)
+    if baseline is not None:
+        check_coverage(baseline, [Path(p).name for p in args.logs], runs)
     if args.scheduler is not None:
         check_scheduler(args.scheduler)
     with progress_bar(len(args.logs), "replaying", describe=lambda r: r.name) as on_done:
@@ -142,13 +192,11 @@ def run(args: argparse.Namespace) -> int:
     if not any(r.runs for r in result.results):
         raise CompareError("no log could be replayed with any method (see the lines above)")
     print(tables_text(result))
-    comparison = None if baseline is None else compare_to_baseline(result, baseline, tol)
-    for path in _write(args, result, comparison):
-        print(f"wrote {path}", file=sys.stderr)
+    comparison = _gate(args, result, baseline, tol)
     if comparison is None:
         return 0
     _print_comparison(comparison)
-    return 1 if comparison.regressions else 0
+    return 1 if comparison.failing else 0
 
 
 def main(argv: list[str] | None = None) -> int:

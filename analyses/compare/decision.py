@@ -96,6 +96,7 @@ class Verdict(enum.StrEnum):
     IMPROVED = "improved"
     REGRESSED = "regressed"
     FAILED = "failed"  # the run failed on a log the baseline has
+    MISSING = "missing"  # a baseline entry that no run of this comparison matches
     UNDECIDED = "undecided"  # too few values on one side to compute the metric
 
 

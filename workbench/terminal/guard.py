@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import sys
+import textwrap
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, TextIO
 
 from workbench.model.errors import WorkbenchError
@@ -36,3 +37,16 @@ def _run(run: Callable[[], int], error_status: int) -> Any:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+
+
+def exit_status_help(statuses: Sequence[tuple[int, str]]) -> str:
+    """Return an ``exit status:`` block for a parser's epilog, one indented entry per status.
+
+    For a parser with ``formatter_class=argparse.RawDescriptionHelpFormatter``, which
+    keeps the block's line breaks.
+    """
+    lines = ["exit status:"]
+    for code, text in statuses:
+        lines += textwrap.wrap(text, width=78, initial_indent=f"  {code:<5}",
+                               subsequent_indent=" " * 7, break_on_hyphens=False)
+    return "\n".join(lines)

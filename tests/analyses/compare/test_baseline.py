@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from analyses.compare.baseline import (
     load_baseline,
     save_baseline,
 )
-from analyses.compare.checks import compare_to_baseline
+from analyses.compare.checks import ChangedLogError, NothingMatchedError, compare_to_baseline
 from analyses.compare.cli import main
 from analyses.compare.decision import Tolerance, Verdict, block_length, bootstrap_interval, decide
 from analyses.compare.run import Failure, LogResult, MethodRun, Run, assemble
@@ -51,9 +52,10 @@ def _fixes(err_m: np.ndarray, resid_m: np.ndarray | None = None, t0_ns: int = 0)
     })
 
 
-def _result(fixes: pd.DataFrame, label: str = "tdoa-kf", failures: tuple[Failure, ...] = ()):
+def _result(fixes: pd.DataFrame, label: str = "tdoa-kf", failures: tuple[Failure, ...] = (),
+            sha256: str = "abc"):
     run = Run(label, "tdoa-kf", get_method("tdoa-kf").config)
-    log = LogResult("site.mcap", "site.mcap", "abc", 2, (),
+    log = LogResult("site.mcap", "site.mcap", sha256, 2, (),
                     (MethodRun(label, "tdoa-kf", "", 1.0, fixes),) if fixes is not None else (),
                     failures)
     return assemble([log], [run])
@@ -179,6 +181,49 @@ def test_a_run_that_fails_on_a_baselined_log_fails_the_gate(tmp_path: Path) -> N
     comparison = compare_to_baseline(broken, baseline)
     (check,) = comparison.regressions
     assert check.verdict is Verdict.FAILED and "solver exploded" in check.describe()
+
+
+def test_an_unreadable_log_fails_the_entries_its_runs_match_and_misses_the_others(
+        tmp_path: Path) -> None:
+    fixes = _fixes(np.full(50, 0.1))
+    runs = [Run(m, m, get_method(m).config) for m in ("tdoa-kf", "tdoa-chan")]
+    both = LogResult("site.mcap", "site.mcap", "abc", 2, (),
+                     tuple(MethodRun(r.label, r.method, "", 1.0, fixes) for r in runs), ())
+    baseline = load_baseline(save_baseline(assemble([both], runs), tmp_path / "b.json"))
+    unreadable = _result(None, failures=(Failure("site.mcap", "", "not an MCAP file"),),
+                         sha256="")
+    comparison = compare_to_baseline(unreadable, baseline)
+    assert [(c.baseline_label, c.verdict) for c in comparison.checks] == [
+        ("tdoa-kf", Verdict.FAILED), ("tdoa-chan", Verdict.MISSING)]
+    assert comparison.failing == list(comparison.checks)
+    allowed = compare_to_baseline(unreadable, baseline, allow_missing=True)
+    assert [c.baseline_label for c in allowed.failing] == ["tdoa-kf"]
+
+
+def test_a_baseline_that_nothing_matches_is_refused(tmp_path: Path) -> None:
+    fixes = _fixes(np.full(50, 0.1))
+    baseline = _baseline(tmp_path, fixes)  # site.mcap, tdoa-kf
+    kf = _result(fixes)
+    elsewhere = dataclasses.replace(kf.results[0], name="elsewhere.mcap")
+    with pytest.raises(NothingMatchedError, match=r"no log of this comparison \(elsewhere.mcap\)"):
+        compare_to_baseline(assemble([elsewhere], kf.runs), baseline)
+    chan = Run("tdoa-chan", "tdoa-chan", get_method("tdoa-chan").config)
+    other_method = LogResult("site.mcap", "site.mcap", "abc", 2, (),
+                             (MethodRun("tdoa-chan", "tdoa-chan", "", 1.0, fixes),), ())
+    with pytest.raises(NothingMatchedError, match="holds tdoa-kf, this comparison runs tdoa-chan"):
+        compare_to_baseline(assemble([other_method], [chan]), baseline)
+
+
+def test_a_changed_log_is_compared_only_when_allowed(tmp_path: Path) -> None:
+    fixes = _fixes(np.full(50, 0.1))
+    baseline = _baseline(tmp_path, fixes)
+    changed = _result(fixes, sha256="def")
+    with pytest.raises(ChangedLogError, match="site.mcap: not the same content"):
+        compare_to_baseline(changed, baseline)
+    comparison = compare_to_baseline(changed, baseline, allow_changed_logs=True)
+    assert {c.verdict for c in comparison.checks} == {Verdict.SAME} and not comparison.failing
+    assert comparison.notes == ("site.mcap: the log's content differs from the baseline's "
+                                "(sha256); compared anyway",)
 
 
 def test_without_truth_the_gate_uses_the_residuals(tmp_path: Path) -> None:

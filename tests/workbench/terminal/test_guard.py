@@ -7,7 +7,7 @@ import warnings
 import pytest
 
 from workbench.model.errors import LogFormatError
-from workbench.terminal.guard import guarded
+from workbench.terminal.guard import exit_status_help, guarded
 
 
 def test_a_known_error_is_one_line_and_the_given_status(capsys: pytest.CaptureFixture[str]) -> None:
@@ -46,3 +46,13 @@ def test_an_unexpected_exception_is_not_swallowed() -> None:
 
     with pytest.raises(ZeroDivisionError):
         guarded(bug)
+
+
+def test_exit_statuses_are_listed_one_per_entry_with_long_texts_wrapped_under_their_text() -> None:
+    long = "the gate fails: a metric regressed, or an entry has no run (unless --allow-missing)"
+    text = exit_status_help([(0, "done"), (130, long)])
+    lines = text.splitlines()
+    assert lines[:2] == ["exit status:", "  0    done"]
+    assert lines[2].startswith("  130  the gate fails:") and len(lines) == 4
+    assert lines[3].startswith(" " * 7) and lines[3][7] != " " and max(map(len, lines)) <= 78
+    assert " ".join(line[7:] for line in lines[2:]) == long  # wrapped at spaces only
