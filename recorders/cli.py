@@ -1,11 +1,14 @@
 """``uwb-record``: record serial gateways into an MCAP log, or recover a truncated one.
 
     uwb-record --out session.mcap --port URL [--port URL ...] [--survey site.toml]
-               [--duration S] [--quiet] [--force]
+               [--duration S] [--quiet] [--force] [--allow-absent]
     uwb-record recover BROKEN.mcap FIXED.mcap
 
-Ctrl-C or SIGTERM ends a recording properly (exit 0). Errors are one line
-``error: ...`` on stderr and a non-zero exit status, never a traceback.
+Ctrl-C or SIGTERM ends a recording properly. Errors are one line ``error: ...`` on
+stderr and a non-zero exit status (:data:`EXIT_STATUSES`), never a traceback. A port
+that never opened during the whole session is such an error (status 3) once the log is
+finished, unless ``--allow-absent``: a typo in a port name must not look like a quiet
+session.
 """
 
 from __future__ import annotations
@@ -31,7 +34,20 @@ from recorders.status import RateMeter, live_table, summary_table
 from workbench.logformat.recover import recover
 from workbench.model.errors import WorkbenchError
 from workbench.model.survey import load_survey
-from workbench.terminal.guard import guarded
+from workbench.terminal.guard import exit_status_help, guarded
+
+#: Exit status of a session in which a port never opened (the log is still complete).
+EXIT_ABSENT = 3
+#: Exit statuses of uwb-record (as in docs/recording.md).
+EXIT_STATUSES = (
+    (0, "the session ended (Ctrl-C, SIGTERM or --duration) and every port opened at least "
+        "once (with --allow-absent: whether or not it did); recover: the file was rewritten"),
+    (1, "error: a bad port, option or output before recording, or the log could not be "
+        "written during it (what was flushed is readable and recoverable)"),
+    (2, "usage: a missing or unknown option"),
+    (EXIT_ABSENT, "a port never opened during the whole session (without --allow-absent); "
+                  "the log is written and valid, with every other port's lines"),
+)
 
 
 class _ConsoleHandler(logging.Handler):
@@ -49,8 +65,10 @@ class _ConsoleHandler(logging.Handler):
 def _record_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="uwb-record",
-        description="Record UWB gateways (serial ports or pyserial URLs) into an MCAP log. "
+        description="Record UWB gateways (serial ports or pyserial URLs) into an MCAP log.\n"
         "`uwb-record recover BROKEN.mcap FIXED.mcap` repairs a truncated log.",
+        epilog=exit_status_help(EXIT_STATUSES),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", required=True, type=Path, help="output .mcap file")
     p.add_argument("--port", action="append", required=True, metavar="[LABEL=]URL",
@@ -61,6 +79,9 @@ def _record_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true",
                    help="no live table, warnings or summary; only errors")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    p.add_argument("--allow-absent", action="store_true",
+                   help=f"a port that never opens is not an error (exit 0, not {EXIT_ABSENT}): "
+                   "for gateways plugged in while recording, or not at all")
     return p
 
 
@@ -75,7 +96,7 @@ def _recover_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; return the exit status (0 ok, 1 error, 2 usage)."""
+    """Run the command line; return the exit status (:data:`EXIT_STATUSES`)."""
     args = sys.argv[1:] if argv is None else argv
     if args[:1] == ["recover"]:
         ns = _recover_parser().parse_args(args[1:])
@@ -121,7 +142,20 @@ def _record(ns: argparse.Namespace) -> int:
     if result.error is not None:
         print(f"error: {result.error}", file=sys.stderr)
         return 1
+    if result.absent and not ns.allow_absent:
+        print(f"error: {absent_message(result)}", file=sys.stderr)
+        return EXIT_ABSENT
     return 0
+
+
+def absent_message(result: RecordResult) -> str:
+    """Return one line naming the ports that never opened, why, and what the log holds."""
+    ports = ", ".join(f"{gw} ({result.urls.get(gw, '')}: {why or 'not available'})"
+                      for gw, why in result.absent.items())
+    one = len(result.absent) == 1
+    return (f"{'port' if one else 'ports'} never opened during the session: {ports}; "
+            f"{result.out} is written and valid but holds nothing from {'it' if one else 'them'}; "
+            "check the port name, or pass --allow-absent if a port may stay unplugged")
 
 
 def _print_summary(result: RecordResult) -> None:

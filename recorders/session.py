@@ -24,7 +24,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import serial
@@ -95,7 +95,8 @@ class Snapshot:
 
 @dataclass(frozen=True, slots=True)
 class RecordResult:
-    """How a session ended: final per-gateway statistics, and the write error if any."""
+    """How a session ended: final per-gateway statistics, the write error if any, and the
+    gateways whose port never opened during the whole session (with the last reason)."""
 
     out: Path
     elapsed_s: float
@@ -103,6 +104,7 @@ class RecordResult:
     urls: dict[str, str]
     error: str | None = None
     peak_queued: int = 0
+    absent: dict[str, str] = field(default_factory=dict)
 
     def lines_per_s(self, gateway: str) -> float:
         """Return the accepted lines per second of ``gateway`` over the session."""
@@ -303,6 +305,7 @@ class Recorder:
         self._inbox.put(_END)
         self._writer.join()
         elapsed = time.monotonic() - self._t0
+        absent = {r.spec.gateway: r.last_error for r in self._readers if r.connections == 0}
         return RecordResult(
             out=self.cfg.out,
             elapsed_s=elapsed,
@@ -310,6 +313,7 @@ class Recorder:
             urls={s.gateway: s.url for s in self.cfg.ports},
             error=self._writer.error,
             peak_queued=self._writer.peak_queued,
+            absent=absent,
         )
 
 

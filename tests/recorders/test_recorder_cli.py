@@ -133,3 +133,75 @@ def test_sigint_ends_a_session_cleanly(tmp_path: Path, pty_path: tuple[int, str]
     assert proc.returncode == 0 and stderr == "" and stdout == ""
     status = read_log(out).status
     assert int(status["lines_ok"].iloc[-1]) == 50 and set(status["gateway"]) == {"ptyname"}
+
+
+def test_a_port_that_never_opened_fails_the_session_but_the_log_is_valid(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    missing, out = tmp_path / "nonexistent", tmp_path / "x.mcap"
+    assert main(["--out", str(out), "--port", str(missing), "--duration", "1"]) == 3
+    err = capsys.readouterr().err.splitlines()
+    assert err == [
+        f"warning: gateway nonexistent: port {missing} not available (No such file or "
+        "directory); retrying",
+        f"error: port never opened during the session: nonexistent ({missing}: No such file "
+        f"or directory); {out} is written and valid but holds nothing from it; check the port "
+        "name, or pass --allow-absent if a port may stay unplugged",
+    ]
+    log = read_log(out)
+    assert not log.truncated and log.gateways == {"nonexistent": str(missing)}
+    assert set(log.status["gateway"]) == {"nonexistent"}
+    assert (log.status["lines_ok"] == 0).all() and len(log.rx) == 0
+
+
+@pytest.mark.parametrize(("extra", "status"), [([], 3), (["--allow-absent"], 0)])
+def test_an_absent_port_beside_a_good_one_loses_none_of_the_good_ones_lines(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], pty_path: tuple[int, str],
+    extra: list[str], status: int,
+) -> None:
+    master, name = pty_path
+    payload = b"".join(node_lines("A1", (500,), 1000.0).lines)
+    out, gone = tmp_path / "s.mcap", tmp_path / "gone"
+    writer = threading.Timer(0.5, lambda: os.write(master, payload))
+    writer.start()
+    argv = ["--out", str(out), "--port", f"good={name}", "--port", str(gone), "--duration", "1.5"]
+    assert main([*argv, *extra]) == status
+    writer.join()
+    captured = capsys.readouterr()
+    errors = [line for line in captured.err.splitlines() if line.startswith("error: ")]
+    assert errors == ([] if extra else [
+        f"error: port never opened during the session: gone ({gone}: No such file or "
+        f"directory); {out} is written and valid but holds nothing from it; check the port "
+        "name, or pass --allow-absent if a port may stay unplugged"])
+    assert b"".join(c.data for c in iter_raw(out, "good")) == payload
+    log = read_log(out)
+    assert not log.truncated and log.gateways == {"good": name, "gone": str(gone)}
+    last = log.status.groupby("gateway", observed=True).tail(1).set_index("gateway")
+    assert int(last.loc["good", "lines_ok"]) == 500 and int(last.loc["gone", "lines_ok"]) == 0
+
+
+def test_a_port_lost_after_it_opened_is_a_warning_not_a_failure(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    name = os.ttyname(slave)
+    lines = node_lines("A1", (100,), 1000.0).lines
+
+    def write_then_hang_up() -> None:
+        os.write(master, b"".join(lines))
+        time.sleep(0.3)
+        os.close(master)  # the far end goes away for good: reads fail, reopening fails
+
+    hang_up = threading.Timer(0.3, write_then_hang_up)
+    hang_up.start()
+    try:
+        assert main(["--out", str(tmp_path / "lost.mcap"), "--port", f"g={name}",
+                     "--duration", "1.5"]) == 0
+    finally:
+        hang_up.join()
+        os.close(slave)
+    err = capsys.readouterr().err
+    assert f"warning: gateway g: port {name} lost (" in err and "error:" not in err
+    last = read_log(tmp_path / "lost.mcap").status.iloc[-1]
+    assert int(last["lines_ok"]) == 100 and not bool(last["connected"])
