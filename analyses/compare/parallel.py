@@ -127,7 +127,8 @@ def _run_pool(fn: Callable[[T], R], items: list[T], workers: int,
     try:
         return _collect({pool.submit(fn, item): i for i, item in enumerate(items)}, on_done)
     except BrokenProcessPool as err:
-        raise ParallelError(f"a worker process died ({err}); rerun with --jobs 1 to see why") from err
+        raise ParallelError(f"a worker process died ({err}); rerun with --jobs 1 to see why") \
+            from err
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 

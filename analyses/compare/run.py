@@ -277,7 +277,8 @@ def run_task(task: Task) -> LogResult:
         try:
             lg = read_log(path, tables=set(READ_TABLES))
         except WorkbenchError as err:
-            return LogResult(path.name, str(path), "", 0, (), (), (Failure(path.name, "", str(err)),))
+            failure = Failure(path.name, "", str(err))
+            return LogResult(path.name, str(path), "", 0, (), (), (failure,))
         runs, failures = evaluate_log(window_log(lg, task.window), path.name, task.runs)
     survey = lg.survey
     anchors: tuple[tuple[str, float, float], ...] = ()

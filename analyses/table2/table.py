@@ -115,7 +115,8 @@ def experiment_of(scenario_toml: str | None, source: str) -> Experiment:
             float(radio.get("timestamp_noise_ps", ClockParams().sigma_ts_ps)),
         )
     except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError, AttributeError) as err:
-        raise Table2Error(f"{source}: the scenario does not describe the experiment: {err}") from err
+        raise Table2Error(f"{source}: the scenario does not describe the experiment: {err}") \
+            from err
 
 
 def causal_sigma_m(exp: Experiment, params: ClockParams) -> float:

@@ -106,7 +106,8 @@ def test_a_real_shift_beyond_tolerance_is_flagged_through_the_same_noise() -> No
     assert decide(delta, low, high, 0.005, higher_is_better=False) is Verdict.REGRESSED
     assert decide(-delta, -high, -low, 0.005, higher_is_better=True) is Verdict.REGRESSED
     assert decide(-delta, -high, -low, 0.005, higher_is_better=False) is Verdict.IMPROVED
-    assert decide(delta, low, high, 0.05, higher_is_better=False) is Verdict.SAME  # within tolerance
+    # within tolerance
+    assert decide(delta, low, high, 0.05, higher_is_better=False) is Verdict.SAME
 
 
 def test_block_length_follows_the_correlation_of_the_differences() -> None:

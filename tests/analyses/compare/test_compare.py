@@ -1,4 +1,5 @@
-"""Accuracy tables over a corpus: aggregation against numpy, replays, failures, outputs, pictures."""
+"""Accuracy tables over a corpus: aggregation against numpy, replays, failures, outputs and
+pictures."""
 
 from __future__ import annotations
 

@@ -83,7 +83,7 @@ def test_the_writers_own_batches_take_the_compact_path_and_read_as_json_does(
     rng = np.random.default_rng(7)
     path = tmp_path / "own.mcap"
     with LogWriter(path, source="test") as w:
-        for g, node in (("gw1", "A1"), ("gw2", "A2")):
+        for g in ("gw1", "gw2"):
             w.add_gateway(g, f"socket://h:{g}")
         streams = {g: [format_line(e) for e in random_events(rng, node, 3000)]
                    for g, node in (("gw1", "A1"), ("gw2", "A2"))}

@@ -48,7 +48,8 @@ def test_paper_room_survey_loads_with_roles_positions_and_calibration() -> None:
     assert survey.dimensions == 2
     assert survey.anchors == ["A1", "A2", "A3"]
     assert survey.sync_nodes == ["S0"]
-    np.testing.assert_array_equal(survey.positions(["A1", "S0"]), [[5.2, 4.3, 0.0], [2.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(survey.positions(["A1", "S0"]),
+                                  [[5.2, 4.3, 0.0], [2.0, 0.0, 0.0]])
     a3 = survey.node("A3")
     assert (a3.range_bias_m, a3.range_scale, a3.antenna_delay_ticks) == (0.12, 0.98, 16436)
     assert survey.node("A1").role is Role.ANCHOR
@@ -77,10 +78,12 @@ def test_bounds_cover_infrastructure_with_margin() -> None:
     ("edit", "message"),
     [
         (("frame = \"room\"", "frame = \"room\"\ncolour = 1"), r"<survey>:4: unknown key 'colour'"),
-        (("range_scale = 0.98", "range_scale = 0.98\nheight_m = 2"), r":\d+: unknown key 'height_m'"),
+        (("range_scale = 0.98", "range_scale = 0.98\nheight_m = 2"),
+         r":\d+: unknown key 'height_m'"),
         (("position_m = [0.0, 0.0, 0.0]\n", ""), r"is missing 'position_m'"),
         (("id = \"A3\"", "id = \"A2\""), r"duplicate id 'A2'"),
-        (("position_m = [5.2, 4.3, 0.0]", "position_m = [5.2, 4.3]"), r":9: position_m of A1 must be three"),
+        (("position_m = [5.2, 4.3, 0.0]", "position_m = [5.2, 4.3]"),
+         r":9: position_m of A1 must be three"),
         (("dimensions = 2", "dimensions = 4"), r":4: dimensions must be 2 or 3"),
         (("dimensions = 2", "dimensions = 3"), r"dimensions = 3 but every anchor has z = 0"),
         (("role = \"sync\"", "role = \"master\""), r"role 'master' of S0"),

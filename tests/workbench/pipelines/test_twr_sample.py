@@ -1,4 +1,5 @@
-"""The bundled DS-TWR sample (simulator truth): calibration, then fixes consistent with their noise."""
+"""The bundled DS-TWR sample (simulator truth): calibration, then fixes consistent with
+their noise."""
 
 from __future__ import annotations
 

@@ -146,7 +146,8 @@ def test_segment_obstacle_crossings() -> None:
 
 
 def _two_tag_twr(slot_ms: float):
-    tags = '[[tag]]\nid = "T1"\nposition_m = [0.0, 2.0]\n[[tag]]\nid = "T2"\nposition_m = [1.0, 2.0]\n'
+    tags = ('[[tag]]\nid = "T1"\nposition_m = [0.0, 2.0]\n'
+            '[[tag]]\nid = "T2"\nposition_m = [1.0, 2.0]\n')
     proto = f'kind = "twr"\nrate_hz = 10\nslot_ms = {slot_ms}'
     return simulate(parse_scenario(paper_text(proto, tags=tags, duration_s=5.0)))
 
