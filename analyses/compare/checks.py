@@ -237,11 +237,20 @@ def check_coverage(baseline: Baseline, log_names: Sequence[str], runs: Sequence[
             f"{_listed(r.label for r in runs)}; give the --method it was saved with")
 
 
-def _changed_logs(result: CompareResult, baseline: Baseline) -> list[str]:
-    """Return the names of the logs whose SHA-256 differs from the baseline's."""
+def _changed_logs(result: CompareResult, baseline: Baseline, allowed: bool) -> list[str]:
+    """Return the names of the logs whose SHA-256 differs from the baseline's.
+
+    Raises ChangedLogError when there are any and they are not ``allowed``.
+    """
     shas = {e.log: e.log_sha256 for e in baseline.entries if e.log_sha256}
-    return [r.name for r in result.results
-            if r.sha256 and r.name in shas and shas[r.name] != r.sha256]
+    changed = [r.name for r in result.results
+               if r.sha256 and r.name in shas and shas[r.name] != r.sha256]
+    if changed and not allowed:
+        raise ChangedLogError(
+            f"{_listed(changed)}: not the same content (sha256) as when baseline "
+            f"{baseline.path} was saved; gate the logs it was saved from, save a new "
+            "baseline, or pass --allow-changed-logs")
+    return changed
 
 
 def _notes(result: CompareResult, baseline: Baseline, changed: Sequence[str]) -> list[str]:
@@ -265,12 +274,7 @@ def compare_to_baseline(result: CompareResult, baseline: Baseline,
     """
     tol = tol or Tolerance()
     check_coverage(baseline, [r.name for r in result.results], result.runs)
-    changed = _changed_logs(result, baseline)
-    if changed and not allow_changed_logs:
-        raise ChangedLogError(
-            f"{_listed(changed)}: not the same content (sha256) as when baseline "
-            f"{baseline.path} was saved; gate the logs it was saved from, save a new "
-            "baseline, or pass --allow-changed-logs")
+    changed = _changed_logs(result, baseline, allow_changed_logs)
     checks: list[Check] = []
     notes: list[str] = []
     used: set[tuple[str, str]] = set()
