@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.pipelines.calibrate import calibrate
 from workbench.logformat.reader import read_log
+from workbench.pipelines.calibrate import calibrate
 from workbench.pipelines.twr import run_twr, twr_methods
 from workbench.pipelines.twr_params import TwrParams, TwrSolver
 from workbench.replay.run import estimates_frame, truth_at

@@ -31,7 +31,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -277,7 +277,8 @@ def run_task(task: Task) -> LogResult:
         try:
             lg = read_log(path, tables=set(READ_TABLES))
         except WorkbenchError as err:
-            return LogResult(path.name, str(path), "", 0, (), (), (Failure(path.name, "", str(err)),))
+            failure = Failure(path.name, "", str(err))
+            return LogResult(path.name, str(path), "", 0, (), (), (failure,))
         runs, failures = evaluate_log(window_log(lg, task.window), path.name, task.runs)
     survey = lg.survey
     anchors: tuple[tuple[str, float, float], ...] = ()
@@ -326,7 +327,8 @@ def metrics_table(results: Sequence[LogResult], labels: Sequence[str]) -> pd.Dat
     return pd.DataFrame(rows, columns=["log", "method", "truth", *(c for c, _, _ in COLUMNS)])
 
 
-def join_fixes(a: pd.DataFrame, b: pd.DataFrame, how: str = "inner") -> pd.DataFrame:
+def join_fixes(a: pd.DataFrame, b: pd.DataFrame,
+               how: Literal["inner", "outer", "left", "right"] = "inner") -> pd.DataFrame:
     """Return the frames of two per-frame tables joined on :data:`KEYS` (suffixes _a, _b)."""
     left = a.drop_duplicates(list(KEYS)).astype({"tag": str})
     right = b.drop_duplicates(list(KEYS)).astype({"tag": str})
