@@ -161,3 +161,10 @@ def test_unknown_scheme_is_an_error() -> None:
     iv = Intervals(*(np.array([1]) for _ in range(4)))
     with pytest.raises(TwrError, match="unknown ranging scheme 'xx'"):
         tof_ticks(iv, "xx")
+
+
+def test_the_calibrate_command_offers_every_scheme() -> None:
+    from workbench.cli.calibrate import SCHEMES
+    from workbench.measurements.ranging import Scheme
+
+    assert sorted(SCHEMES) == sorted(s.value for s in Scheme)
