@@ -15,7 +15,7 @@ try:
     main(["--help"])
 except SystemExit:
     pass
-print(",".join(m for m in {heavy!r} if m in sys.modules))
+print("loaded:" + ",".join(m for m in {heavy!r} if m in sys.modules))
 """
 
 
@@ -23,4 +23,4 @@ print(",".join(m for m in {heavy!r} if m in sys.modules))
 def test_help_loads_none_of_the_numeric_stack(command: str) -> None:
     out = subprocess.run([sys.executable, "-c", PROBE.format(command=command, heavy=HEAVY)],
                          capture_output=True, text=True, check=True, timeout=60)
-    assert out.stdout.strip().splitlines()[-1] == ""
+    assert out.stdout.splitlines()[-1] == "loaded:"
