@@ -22,18 +22,14 @@ import numpy as np
 import pandas as pd
 
 from analyses.compare.run import CompareResult, LogResult, MethodRun, plain
+from analyses.compare.tolerance import BaselineError
 from workbench import __version__
-from workbench.model.errors import WorkbenchError
 from workbench.pipelines.config import as_dict
 
 FORMAT = "uwb-compare-baseline"
 FORMAT_VERSION = 1
 #: Per-frame columns kept in a baseline (besides the key), as float32.
 STORED_FLOATS = ("err_m", "residual_rms_m", "x_m", "y_m", "z_m")
-
-
-class BaselineError(WorkbenchError):
-    """A baseline file that is missing, not JSON, of another format or version, or damaged."""
 
 
 @dataclass(frozen=True)

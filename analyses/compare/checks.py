@@ -22,18 +22,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from analyses.compare.baseline import STORED_FLOATS, Baseline, BaselineEntry, BaselineError
+from analyses.compare.baseline import STORED_FLOATS, Baseline, BaselineEntry
 from analyses.compare.decision import (
     NO_TRUTH_GATES,
     TRUTH_GATES,
     Gate,
-    Tolerance,
     Verdict,
     block_length,
     bootstrap_interval,
     decide,
 )
 from analyses.compare.run import CompareResult, LogResult, MethodRun, Run, join_fixes, plain
+from analyses.compare.tolerance import BaselineError, Tolerance
 from workbench import __version__
 
 log = logging.getLogger(__name__)

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from gateway_lines import (
+
+from tests.support.gateway_lines import (
     RECORDER,
     NodeLines,
     expected_counts,
@@ -19,7 +20,6 @@ from gateway_lines import (
     run_recording,
     stream_of,
 )
-
 from workbench.gateway.ingest import GatewayIngest
 from workbench.logformat.reader import iter_raw, read_log
 from workbench.logformat.recover import recover

@@ -9,11 +9,11 @@ import tty
 from pathlib import Path
 
 import pytest
-from gateway_lines import node_lines
 
 from recorders.errors import RecorderError
 from recorders.ports import PortSpec
 from recorders.session import RecordConfig, Recorder
+from tests.support.gateway_lines import node_lines
 from workbench.logformat.reader import read_log
 
 

@@ -18,32 +18,16 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from analyses.compare.baseline import Baseline, load_baseline, save_baseline
-from analyses.compare.checks import (
-    COMPARISON_COLUMNS,
-    ChangedLogError,
-    Comparison,
-    check_coverage,
-    compare_to_baseline,
-    comparison_markdown,
-    summary_line,
-    write_comparison,
-)
-from analyses.compare.decision import Tolerance, Verdict
-from analyses.compare.parallel import check_scheduler, progress_bar
-from analyses.compare.run import (
-    TRACK_COLUMNS,
-    CompareError,
-    CompareResult,
-    Window,
-    build_runs,
-    compare,
-    format_text,
-    write_outputs,
-)
+from analyses.compare.tolerance import Tolerance
 from workbench.cli.guard import exit_status_help, guarded
 from workbench.model.extras import require_extra
+
+if TYPE_CHECKING:  # the libraries load when the command runs, not for --help
+    from analyses.compare.baseline import Baseline
+    from analyses.compare.checks import Comparison
+    from analyses.compare.run import CompareResult
 
 #: Exit statuses of uwb-compare (as in docs/comparing.md).
 EXIT_STATUSES = (
@@ -111,6 +95,8 @@ def _report_problems(result: CompareResult) -> None:
 
 def tables_text(result: CompareResult) -> str:
     """Return the metrics tables, and for logs without truth the distances between tracks."""
+    from analyses.compare.run import TRACK_COLUMNS, format_text
+
     text = format_text(result.table)
     no_truth = {row.log for row in result.table.itertuples() if not row.truth}
     tracks = result.tracks[result.tracks["log"].isin(no_truth)]
@@ -121,6 +107,10 @@ def tables_text(result: CompareResult) -> str:
 
 
 def _print_comparison(comparison: Comparison) -> None:
+    from analyses.compare.checks import COMPARISON_COLUMNS, summary_line
+    from analyses.compare.decision import Verdict
+    from analyses.compare.run import format_text
+
     table = comparison.table()
     changed = table[table["verdict"] != Verdict.SAME.value].rename(columns={"label": "method"})
     print("\n" + summary_line(comparison))
@@ -140,6 +130,10 @@ def _print_comparison(comparison: Comparison) -> None:
 def _write(args: argparse.Namespace, result: CompareResult, comparison: Comparison | None
            ) -> list[Path]:
     """Return the files written for --out, --report and --save-baseline."""
+    from analyses.compare.baseline import save_baseline
+    from analyses.compare.checks import comparison_markdown, write_comparison
+    from analyses.compare.run import write_outputs
+
     written: list[Path] = []
     if args.out is not None:
         written += write_outputs(result, args.out)
@@ -165,6 +159,8 @@ def _gate(args: argparse.Namespace, result: CompareResult, baseline: Baseline | 
 
     When a changed log refuses the comparison, the run's own files are still written.
     """
+    from analyses.compare.checks import ChangedLogError, compare_to_baseline
+
     try:
         comparison = None if baseline is None else compare_to_baseline(
             result, baseline, tol, allow_missing=args.allow_missing,
@@ -178,6 +174,11 @@ def _gate(args: argparse.Namespace, result: CompareResult, baseline: Baseline | 
 
 def run(args: argparse.Namespace) -> int:
     """Run the command of parsed ``args``; returns the exit status (0, or 1 if the gate fails)."""
+    from analyses.compare.baseline import load_baseline
+    from analyses.compare.checks import check_coverage
+    from analyses.compare.parallel import check_scheduler, progress_bar
+    from analyses.compare.run import CompareError, Window, build_runs, compare
+
     runs = build_runs(args.method, args.config)  # bad inputs fail before a long run
     window = None if args.window is None else Window.parse(args.window)
     tol = _tolerance(args)

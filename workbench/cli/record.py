@@ -23,18 +23,15 @@ import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from rich.console import Console
-from rich.live import Live
-
-from recorders.ports import parse_port_args
-from recorders.session import RecordConfig, RecordResult, Snapshot, record
-from recorders.status import RateMeter, live_table, summary_table
 from workbench.cli.guard import exit_status_help, guarded
-from workbench.logformat.recover import recover
 from workbench.model.errors import WorkbenchError
-from workbench.model.survey import load_survey
+
+if TYPE_CHECKING:  # the recorder and the log writer load when a session starts
+    from rich.console import Console
+
+    from recorders.session import RecordConfig, RecordResult
 
 #: Exit status of a session in which a port never opened (the log is still complete).
 EXIT_ABSENT = 3
@@ -106,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _recover(ns: argparse.Namespace) -> int:
+    from workbench.logformat.recover import recover
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rep = recover(ns.broken, ns.fixed)
@@ -118,6 +117,12 @@ def _recover(ns: argparse.Namespace) -> int:
 def _record(ns: argparse.Namespace) -> int:
     if ns.duration is not None and not ns.duration > 0:
         raise WorkbenchError(f"--duration {ns.duration} must be > 0")
+    from rich.console import Console
+
+    from recorders.ports import parse_port_args
+    from recorders.session import RecordConfig, record
+    from workbench.model.survey import load_survey
+
     cfg = RecordConfig(
         out=ns.out,
         ports=tuple(parse_port_args(ns.port)),
@@ -160,6 +165,10 @@ def absent_message(result: RecordResult) -> str:
 
 def _print_summary(result: RecordResult) -> None:
     """Print the summary table on stdout, as wide as it needs: it is never cut."""
+    from rich.console import Console
+
+    from recorders.status import summary_table
+
     table = summary_table(result)
     need = Console(width=100_000).measure(table).maximum
     out = Console(file=sys.stdout)
@@ -168,6 +177,11 @@ def _print_summary(result: RecordResult) -> None:
 
 
 def _record_live(cfg: RecordConfig, stop: threading.Event, console: Console) -> RecordResult:
+    from rich.live import Live
+
+    from recorders.session import Snapshot, record
+    from recorders.status import RateMeter, live_table
+
     meter = RateMeter()
     with Live(console=console, refresh_per_second=4, transient=True) as live:
 

@@ -10,16 +10,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from analyses.compare.baseline import (
-    BaselineError,
-    decode_fixes,
-    encode_fixes,
-    load_baseline,
-    save_baseline,
-)
+from analyses.compare.baseline import decode_fixes, encode_fixes, load_baseline, save_baseline
 from analyses.compare.checks import ChangedLogError, NothingMatchedError, compare_to_baseline
-from analyses.compare.decision import Tolerance, Verdict, block_length, bootstrap_interval, decide
+from analyses.compare.decision import Verdict, block_length, bootstrap_interval, decide
 from analyses.compare.run import Failure, LogResult, MethodRun, Run, assemble
+from analyses.compare.tolerance import BaselineError, Tolerance
 from analyses.metrics.accuracy import mean_m
 from tests.support.paths import SAMPLES
 from workbench import __version__

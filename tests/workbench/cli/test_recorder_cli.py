@@ -13,8 +13,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from gateway_lines import RECORDER, node_lines
 
+from tests.support.gateway_lines import RECORDER, node_lines
 from workbench.cli.record import main
 from workbench.logformat.reader import iter_raw, read_log
 

@@ -19,7 +19,7 @@ print("loaded:" + ",".join(m for m in {heavy!r} if m in sys.modules))
 """
 
 
-@pytest.mark.parametrize("command", ["sim", "calibrate", "importing", "table2"])
+@pytest.mark.parametrize("command", ["sim", "calibrate", "importing", "table2", "record", "compare"])
 def test_help_loads_none_of_the_numeric_stack(command: str) -> None:
     out = subprocess.run([sys.executable, "-c", PROBE.format(command=command, heavy=HEAVY)],
                          capture_output=True, text=True, check=True, timeout=60)
