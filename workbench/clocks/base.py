@@ -57,13 +57,33 @@ class KfBackend(enum.StrEnum):
     FILTERPY = "filterpy"
 
 
+class NoiseSource(enum.StrEnum):
+    """Where the Kalman and RTS clocks take each anchor's oscillator noise from."""
+
+    AUTO = "auto"  # identified per clock column from the log's SYNCs (workbench/clocks/noise.py)
+    TCXO = "tcxo"  # RADIO.md's TCXO figures for every anchor
+    CRYSTAL = "crystal"  # a plain crystal: 25x the TCXO's h0 and h-2 (5x its Allan deviation)
+    MANUAL = "manual"  # the h0 and hm2 of the config
+
+
+#: Oscillator presets: (h0, h-2). The crystal is the simulator's (RADIO.md: 3-10x worse).
+NOISE_PRESETS: dict[NoiseSource, tuple[float, float]] = {
+    NoiseSource.TCXO: (2e-19, 2e-20),
+    NoiseSource.CRYSTAL: (5e-18, 5e-19),
+}
+
+
 @dataclass(frozen=True, slots=True)
 class ClockParams:
     """Parameters of every clock model; each model reads the ones it needs.
 
-    Defaults are RADIO.md's TCXO figures and 150 ps timestamp noise.
+    ``noise`` = "auto" (the default) identifies each anchor's oscillator from the log;
+    the fixed figures below are RADIO.md's TCXO and 150 ps timestamp noise.
     """
 
+    noise: NoiseSource = NoiseSource.AUTO
+    #: SYNC receptions a clock column needs to be identified ("auto"); fewer: TCXO preset.
+    noise_min_syncs: int = 50
     sigma_ts_ps: float = 150.0
     #: SYNC offset measurement variance = factor * sigma_ts^2 (anchor RX stamp + sync TX stamp).
     sync_var_factor: float = 2.0

@@ -15,12 +15,15 @@ instead costs a microsecond per call and was 4x slower with 8 anchors. ``backend
 "filterpy"`` runs the same filter with ``filterpy.kalman.KalmanFilter``; the default
 is about 60x faster, and tests hold the two equal.
 
-Causal: a reception is mapped with the posterior of the last SYNC before it.
+Each clock column has its own parameters (:func:`workbench.clocks.noise.column_params`:
+with ``noise = "auto"`` its own identified oscillator). Causal: a reception is mapped with
+the posterior of the last SYNC before it.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +41,7 @@ from workbench.clocks.base import (
     process_noise_ticks,
     trace_frame,
 )
+from workbench.clocks.noise import column_params
 from workbench.model.constants import TICK_S
 
 
@@ -48,7 +52,8 @@ class KfHistory:
     ``shift_ticks`` (K,): constant removed from each anchor's offsets (its first one), so
     states stay small; ``x_prior``/``x_post`` (n, K, 2), ``p_prior``/``p_post`` (n, K, 2, 2);
     ``innov_ticks``, ``innov_var_ticks2`` (n, K) NaN where no update; ``n_meas`` (n, K):
-    SYNCs received up to and including each row (0 = filter not started).
+    SYNCs received up to and including each row (0 = filter not started); ``params`` (K,):
+    each column's parameters (its Q and R).
     """
 
     shift_ticks: np.ndarray
@@ -59,6 +64,7 @@ class KfHistory:
     innov_ticks: np.ndarray
     innov_var_ticks2: np.ndarray
     n_meas: np.ndarray
+    params: tuple[ClockParams, ...]
 
 
 def centred_offsets(syncs: SyncTable) -> tuple[np.ndarray, np.ndarray]:
@@ -75,33 +81,47 @@ def initial_covariance(params: ClockParams) -> np.ndarray:
     return np.diag([params.sync_var_ticks2, (params.init_skew_sigma_ppm * 1e-6) ** 2])
 
 
-def run_filter(syncs: SyncTable, params: ClockParams) -> KfHistory:
-    """Return the Kalman filter's history over the SYNC table, with the configured backend."""
+def run_filter(
+    syncs: SyncTable, params: ClockParams, cols: Sequence[ClockParams] | None = None
+) -> KfHistory:
+    """Return the Kalman filter's history over the SYNC table, with the configured backend.
+
+    ``cols`` (K,): each column's parameters; by default :func:`column_params` of ``params``.
+    """
+    per_col = tuple(cols) if cols is not None else column_params(syncs, params)
     if params.backend is KfBackend.FILTERPY:
-        return _filter_filterpy(syncs, params)
-    return _filter_numpy(syncs, params)
+        return _filter_filterpy(syncs, per_col)
+    return _filter_numpy(syncs, per_col)
 
 
 #: Filter components kept per step, in the order of the history arrays.
 _COMPONENTS = ("x0", "x1", "p00", "p01", "p11")
 
 
-def _filter_numpy(syncs: SyncTable, params: ClockParams) -> KfHistory:
+def _filter_numpy(syncs: SyncTable, cols: tuple[ClockParams, ...]) -> KfHistory:
     """Return the filter history, one clock column after another (:func:`_filter_column`)."""
     z, shift = centred_offsets(syncs)
     n, k_count = z.shape
     dts = np.diff(syncs.t_tx_ticks, prepend=syncs.t_tx_ticks[:1])
-    q = process_noise_ticks(dts, params)
-    steps = (dts.tolist(), q[:, 0, 0].tolist(), q[:, 0, 1].tolist(), q[:, 1, 1].tolist())
     prior, post = np.empty((5, n, k_count)), np.empty((5, n, k_count))
     innov, innov_var = np.empty((n, k_count)), np.empty((n, k_count))
     for k in range(k_count):
-        pr, po, y, s = _filter_column(z[:, k].tolist(), steps, params)
+        q = process_noise_ticks(dts, cols[k])
+        steps = (dts.tolist(), q[:, 0, 0].tolist(), q[:, 0, 1].tolist(), q[:, 1, 1].tolist())
+        pr, po, y, s = _filter_column(z[:, k].tolist(), steps, cols[k])
         prior[:, :, k], post[:, :, k] = pr, po
         innov[:, k], innov_var[:, k] = y, s
     n_meas = np.cumsum(~np.isnan(z), axis=0)
     return KfHistory(
-        shift, _state(prior), _cov(prior), _state(post), _cov(post), innov, innov_var, n_meas
+        shift,
+        _state(prior),
+        _cov(prior),
+        _state(post),
+        _cov(post),
+        innov,
+        innov_var,
+        n_meas,
+        cols,
     )
 
 
@@ -158,7 +178,7 @@ def _cov(h: np.ndarray) -> np.ndarray:
     return np.stack([row0, row1], axis=-2)
 
 
-def _filter_filterpy(syncs: SyncTable, params: ClockParams) -> KfHistory:
+def _filter_filterpy(syncs: SyncTable, cols: tuple[ClockParams, ...]) -> KfHistory:
     """Return the filter history computed with filterpy's KalmanFilter, one anchor at a time."""
     from filterpy.kalman import KalmanFilter
 
@@ -169,11 +189,12 @@ def _filter_filterpy(syncs: SyncTable, params: ClockParams) -> KfHistory:
     pb = pa.copy()
     innov, innov_var = np.full((n, k_count), np.nan), np.full((n, k_count), np.nan)
     dts = np.diff(syncs.t_tx_ticks, prepend=syncs.t_tx_ticks[:1])
-    qs = process_noise_ticks(dts, params)
     for k in range(k_count):
         heard = np.flatnonzero(~np.isnan(z[:, k]))
         if not len(heard):
             continue
+        params = cols[k]
+        qs = process_noise_ticks(dts, params)
         kf = KalmanFilter(dim_x=2, dim_z=1)
         kf.H = np.array([[1.0, 0.0]])
         kf.R = np.array([[params.sync_var_ticks2]])
@@ -188,7 +209,7 @@ def _filter_filterpy(syncs: SyncTable, params: ClockParams) -> KfHistory:
                 innov[i, k], innov_var[i, k] = kf.y[0, 0], kf.S[0, 0]
             xb[i, k], pb[i, k] = kf.x[:, 0], kf.P
     n_meas = np.cumsum(~np.isnan(z), axis=0)
-    return KfHistory(shift, xa, pa, xb, pb, innov, innov_var, n_meas)
+    return KfHistory(shift, xa, pa, xb, pb, innov, innov_var, n_meas, cols)
 
 
 def local_times_ticks(syncs: SyncTable, hist_x: np.ndarray, shift: np.ndarray) -> np.ndarray:
@@ -245,8 +266,12 @@ def causal_map(
     shift: np.ndarray,
     query_ticks: np.ndarray,
     params: ClockParams,
+    cols: Sequence[ClockParams],
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return (t_sync, var, status) (n, K): each query mapped from the SYNC state before it."""
+    """Return (t_sync, var, status) (n, K): each query mapped from the SYNC state before it.
+
+    ``cols`` (K,): each column's parameters (its process noise over the extrapolation).
+    """
     local = local_times_ticks(syncs, x, shift)
     t_out, v_out, s_out = empty_estimate(query_ticks.shape)
     for k in range(syncs.n_anchors):
@@ -256,7 +281,7 @@ def causal_map(
         q = query_ticks[rows, k]
         j = last_started_before(local[:, k], n_meas[:, k], q)
         jj = np.maximum(j, 0)
-        t_sync, var = map_from_states(syncs, x, p, local, jj, k, q, params)
+        t_sync, var = map_from_states(syncs, x, p, local, jj, k, q, cols[k])
         since = t_sync - (syncs.t_tx_ticks[jj] + syncs.zeta_ticks[k])
         status = classify(np.where(j >= 0, n_meas[:, k].take(jj), 0), since, params)
         ok = status == ClockStatus.OK
@@ -272,7 +297,14 @@ def kalman(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> Cl
     """Return the receptions ``query_ticks`` (n, K) mapped with the causal Kalman clock."""
     hist = run_filter(syncs, params)
     t, v, s = causal_map(
-        syncs, hist.x_post, hist.p_post, hist.n_meas, hist.shift_ticks, query_ticks, params
+        syncs,
+        hist.x_post,
+        hist.p_post,
+        hist.n_meas,
+        hist.shift_ticks,
+        query_ticks,
+        params,
+        hist.params,
     )
     return ClockEstimate(t, v, s, kf_trace(syncs, hist, hist.x_post, hist.p_post))
 

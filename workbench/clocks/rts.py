@@ -45,7 +45,8 @@ def smooth(syncs: SyncTable, hist: KfHistory, params: ClockParams) -> tuple[np.n
         return _smooth_filterpy(syncs, hist, params)
     x_s, p_s = hist.x_post.copy(), hist.p_post.copy()
     gains, f = _gains(syncs, hist)
-    q = process_noise_ticks(np.diff(syncs.t_tx_ticks), params)[:, None]
+    dt = np.diff(syncs.t_tx_ticks)
+    q = np.stack([process_noise_ticks(dt, c) for c in hist.params], axis=1)  # (n - 1, K, 2, 2)
     a = np.eye(2) - gains @ f  # I - J F
     for i in range(len(syncs.t_tx_ticks) - 2, -1, -1):
         g, gt = gains[i], gains[i].transpose(0, 2, 1)
@@ -89,12 +90,12 @@ def _smooth_filterpy(
     fs = np.zeros((len(dts), 2, 2))
     fs[:, 0, 0] = fs[:, 1, 1] = 1.0
     fs[:, 0, 1] = dts
-    qs = process_noise_ticks(dts, params)
     kf = KalmanFilter(dim_x=2, dim_z=1)
     for k in range(syncs.n_anchors):
         rows = np.flatnonzero(hist.n_meas[:, k] > 0)
         if len(rows) < 2:
             continue
+        qs = process_noise_ticks(dts, hist.params[k])
         xs, ps, _, _ = kf.rts_smoother(
             hist.x_post[rows, k][:, :, None], hist.p_post[rows, k], Fs=fs[rows], Qs=qs[rows]
         )
@@ -107,7 +108,7 @@ def rts(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> Clock
     hist = run_filter(syncs, params)
     x_s, p_s = smooth(syncs, hist, params)
     t_out, v_out, s_out = causal_map(
-        syncs, x_s, p_s, hist.n_meas, hist.shift_ticks, query_ticks, params
+        syncs, x_s, p_s, hist.n_meas, hist.shift_ticks, query_ticks, params, hist.params
     )
     local = local_times_ticks(syncs, x_s, hist.shift_ticks)
     n = len(syncs.t_tx_ticks)
@@ -116,7 +117,8 @@ def rts(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> Clock
         j = last_started_before(local[:, k], hist.n_meas[:, k], query_ticks[rows, k])
         inside = (j >= 0) & (j + 1 < n)
         rows, j = rows[inside], j[inside]
-        t, v = _interpolate(syncs, hist, x_s, p_s, local, k, j, query_ticks[rows, k], params)
+        q = query_ticks[rows, k]
+        t, v = _interpolate(syncs, hist, x_s, p_s, local, k, j, q, hist.params[k])
         t_out[rows, k], v_out[rows, k] = t, v
     return ClockEstimate(t_out, v_out, s_out, kf_trace(syncs, hist, x_s, p_s))
 

@@ -6,7 +6,7 @@ sections and keys exactly as the dataclasses below do, for example::
     name = "kf-robust"            # optional label, shown in the estimates' method column
     method = "tdoa-kf"            # optional; must agree with the method it is applied to
     [clock]
-    h0 = 4e-19
+    h0 = 4e-19                    # explicit figures imply noise = "manual"
     [solver]
     loss = "soft_l1"
 
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from workbench.clocks.base import ClockParams
+from workbench.clocks.base import ClockParams, NoiseSource
 from workbench.clocks.registry import ClockModel
 from workbench.model.errors import MethodError
 from workbench.pipelines.twr_params import TwrParams, apply_twr_overrides
@@ -193,6 +193,8 @@ def _override_section(section: Any, values: Any, name: str, source: str) -> Any:
                 f"{source}: unknown key {name}.{key}; [{name}] keys are {', '.join(known)}"
             )
         changes[key] = _coerce(value, getattr(section, key), f"{source}: {name}.{key}")
+    if name == "clock" and ({"h0", "hm2"} & changes.keys()) and "noise" not in changes:
+        changes["noise"] = NoiseSource.MANUAL  # explicit oscillator figures mean: use them
     return replace(section, **changes)
 
 
@@ -223,6 +225,7 @@ def validate(config: MethodConfig, source: str) -> None:
         ("clock.hm2", config.clock.hm2 >= 0),
         ("clock.init_skew_sigma_ppm", config.clock.init_skew_sigma_ppm > 0),
         ("clock.min_syncs", config.clock.min_syncs >= 1),
+        ("clock.noise_min_syncs", config.clock.noise_min_syncs >= 8),
         ("clock.max_extrapolation_s", config.clock.max_extrapolation_s > 0),
         ("clock.lps_blend_old", 0 <= config.clock.lps_blend_old < 1),
         ("epochs.frame_gap_ms", config.epochs.frame_gap_ms > 0),

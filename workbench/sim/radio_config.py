@@ -35,6 +35,12 @@ class ClockConfig:
     offset_spread_ppm: float = 10.0
     offsets_ppm: dict[str, float] = field(default_factory=dict)
     temp_coeff_ppm_per_c: float = 0.2
+    #: Per-node oscillator noise (h0, h-1, h-2) that replaces the table's own for that node.
+    noise: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+
+    def noise_of(self, node: str) -> tuple[float, float, float]:
+        """Return (h0, h-1, h-2) of ``node``: its own ``[radio.clock.nodes.ID]`` or the table's."""
+        return self.noise.get(node, (self.h0, self.h_1, self.h_2))
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,18 +112,45 @@ def _parse_clock(tab: Table, ideal: bool, nodes: list[str]) -> ClockConfig:
         if node not in nodes:
             raise offsets.error(node, f"{node!r} is not a node of the scenario")
         explicit[node] = offsets.number(node, min_value=-100.0, max_value=100.0)
+    h0, h1, h2 = (
+        tab.number("h0", h0, min_value=0.0),
+        tab.number("h_1", h1, min_value=0.0),
+        tab.number("h_2", h2, min_value=0.0),
+    )
     cfg = ClockConfig(
-        h0=tab.number("h0", h0, min_value=0.0),
-        h_1=tab.number("h_1", h1, min_value=0.0),
-        h_2=tab.number("h_2", h2, min_value=0.0),
+        h0=h0,
+        h_1=h1,
+        h_2=h2,
         flicker=tab.boolean("flicker", True),
         grid_ms=tab.number("grid_ms", 1.0, min_value=0.01, max_value=100.0),
         offset_spread_ppm=tab.number("offset_spread_ppm", 10.0, min_value=0.0, max_value=100.0),
         offsets_ppm=explicit,
         temp_coeff_ppm_per_c=tab.number("temp_coeff_ppm_per_c", 0.2),
+        noise=_parse_node_noise(tab.table("nodes"), nodes, (h0, h1, h2)),
     )
     tab.finish()
     return cfg
+
+
+def _parse_node_noise(
+    tab: Table, nodes: list[str], default: tuple[float, float, float]
+) -> dict[str, tuple[float, float, float]]:
+    """Return node -> (h0, h-1, h-2) of ``[radio.clock.nodes.ID]`` tables (preset, then keys)."""
+    out = {}
+    for node in tab.raw:
+        if node not in nodes:
+            raise tab.error(node, f"{node!r} is not a node of the scenario")
+        sub = tab.table(node)
+        base = default
+        if sub.has("preset"):
+            base = CLOCK_PRESETS[sub.string("preset", choices=tuple(CLOCK_PRESETS))]
+        out[node] = (
+            sub.number("h0", base[0], min_value=0.0),
+            sub.number("h_1", base[1], min_value=0.0),
+            sub.number("h_2", base[2], min_value=0.0),
+        )
+        sub.finish()
+    return out
 
 
 def _parse_temperature(tab: Table) -> TemperatureConfig:

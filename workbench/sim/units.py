@@ -67,7 +67,7 @@ def _build_unit(scenario: Scenario, index: int, node: str, trajectory: Trajector
     temp_start, phase = _temperature(scenario, rng)
     grid_s = ck.grid_ms * 1e-3
     n = math.ceil((scenario.duration_s + _MARGIN_S) / grid_s) + 2
-    x, y = time_deviation_s(ck.h0, ck.h_1, ck.h_2, n, grid_s, rng, ck.flicker)
+    x, y = time_deviation_s(*ck.noise_of(node), n, grid_s, rng, ck.flicker)
     unit = Unit(
         index,
         node,

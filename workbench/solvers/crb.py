@@ -83,3 +83,26 @@ def crb_tdoa(
     r_inv = (np.eye(m) - np.ones((m, m)) / (m + 1)) / _sigma(sigma_m) ** 2
     fim = np.einsum("npi,pq,nqj->nij", h, r_inv, h)
     return _bound(fim, np.ndim(p_m) == 1)
+
+
+def crb_tdoa_weighted(
+    anchors_m: np.ndarray, p_m: np.ndarray, sigma_m: np.ndarray, dims: int
+) -> float | np.ndarray:
+    """Return the TDoA position-error bound, metres, with a 1-sigma per anchor's arrival.
+
+    anchors_m : (K, 3) m; p_m : (3,) or (n, 3) m; sigma_m : (K,) m, each anchor's arrival
+    (time x c) noise, independent. TDoA is TOA with an unknown emission time: the Fisher
+    information of [p, t] with rows [u_k, 1] / sigma_k, the time eliminated (Schur
+    complement). With equal sigmas it equals :func:`crb_tdoa`.
+    """
+    anchors = anchors_array(anchors_m, dims)
+    s = np.asarray(sigma_m, dtype=float)
+    if s.shape != (anchors.shape[0],) or not np.all(np.isfinite(s) & (s > 0)):
+        raise SolverError(f"sigma_m must be (K,) finite and > 0, got {sigma_m!r}")
+    p = _points(p_m, dims)
+    u = _units(anchors, p)
+    w = 1.0 / s**2
+    uu = np.einsum("nki,k,nkj->nij", u, w, u)
+    ut = np.einsum("nki,k->ni", u, w)
+    fim = uu - np.einsum("ni,nj->nij", ut, ut) / w.sum()
+    return _bound(fim, np.ndim(p_m) == 1)

@@ -9,15 +9,20 @@ import numpy as np
 import pytest
 from clock_synth import make_clocks
 
-from workbench.clocks.base import ClockParams, ClockStatus, KfBackend
+from workbench.clocks.base import ClockParams, ClockStatus, KfBackend, NoiseSource
 from workbench.clocks.kf import run_filter
 from workbench.clocks.registry import ClockModel, estimate_clocks
 
 
 def _rms_and_predicted(model: ClockModel, seed: int, **kw: float) -> tuple[float, float]:
-    """Return (RMS error, RMS predicted sigma incl. the query's RX noise), ticks."""
+    """Return (RMS error, RMS predicted sigma incl. the query's RX noise), ticks.
+
+    The error is against the sync node's own time, its wander included, so the filter runs
+    on the generator's model for the anchor-sync pair (the preset; "auto" models only the
+    anchor's own part, which is what a TDoA sees: tests/workbench/clocks/test_noise.py).
+    """
     s = make_clocks(seed, **kw)
-    params = ClockParams()
+    params = ClockParams(noise=NoiseSource.TCXO)
     est = estimate_clocks(model, s.syncs, s.query_ticks, params)
     ok = est.status == ClockStatus.OK
     ok[:20] = False  # leave out the filter's start-up
@@ -102,8 +107,11 @@ def test_kf_beats_two_sync_on_a_thermally_drifting_clock() -> None:
 
 
 def test_kf_is_causal_later_syncs_do_not_change_earlier_mappings() -> None:
+    # with fixed noise: "auto" identifies the oscillators from the whole log before filtering
     s = make_clocks(5, n_sync=200)
-    full = estimate_clocks(ClockModel.KF, s.syncs, s.query_ticks, ClockParams())
+    full = estimate_clocks(
+        ClockModel.KF, s.syncs, s.query_ticks, ClockParams(noise=NoiseSource.TCXO)
+    )
     cut = 120  # queries 0..119 come before SYNC 120
     head = replace(
         s.syncs,
@@ -111,7 +119,9 @@ def test_kf_is_causal_later_syncs_do_not_change_earlier_mappings() -> None:
         rx_ticks=s.syncs.rx_ticks[:cut],
         t_ns=s.syncs.t_ns[:cut],
     )
-    part = estimate_clocks(ClockModel.KF, head, s.query_ticks[:cut], ClockParams())
+    part = estimate_clocks(
+        ClockModel.KF, head, s.query_ticks[:cut], ClockParams(noise=NoiseSource.TCXO)
+    )
     np.testing.assert_array_equal(full.t_sync_ticks[:cut], part.t_sync_ticks)
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from clock_synth import make_clocks
 
-from workbench.clocks.base import ClockParams, ClockStatus, KfBackend
+from workbench.clocks.base import ClockParams, ClockStatus, KfBackend, NoiseSource
 from workbench.clocks.kf import run_filter
 from workbench.clocks.registry import ClockModel, estimate_clocks
 from workbench.clocks.rts import smooth
@@ -26,7 +26,12 @@ def test_numpy_smoother_equals_filterpy_rts_smoother() -> None:
 
 def test_rts_maps_noise_free_clocks_exactly() -> None:
     s = make_clocks(9, n_sync=60, h0=0.0, hm2=0.0, sigma_ts_ps=0.0)
-    est = estimate_clocks(ClockModel.RTS, s.syncs, s.query_ticks, ClockParams(h0=1e-24, hm2=1e-26))
+    est = estimate_clocks(
+        ClockModel.RTS,
+        s.syncs,
+        s.query_ticks,
+        ClockParams(noise=NoiseSource.MANUAL, h0=1e-24, hm2=1e-26),
+    )
     ok = est.status == ClockStatus.OK
     assert ok[5:].all()
     # the generator works in float seconds (ulp 7e-15 s = 5e-4 ticks at 40 s); a ratio from one
@@ -37,7 +42,7 @@ def test_rts_maps_noise_free_clocks_exactly() -> None:
 def _rms(model: ClockModel, interval_s: float) -> tuple[float, float]:
     """Return (RMS error, RMS predicted sigma incl. the query's RX noise), ticks."""
     s = make_clocks(12, n_sync=800, interval_s=interval_s, query_delay_s=interval_s - 0.001)
-    params = ClockParams()
+    params = ClockParams(noise=NoiseSource.TCXO)  # against sync-node time: the pair's model
     est = estimate_clocks(model, s.syncs, s.query_ticks, params)
     ok = est.status == ClockStatus.OK
     ok[:20] = ok[-2:] = False

@@ -1,0 +1,442 @@
+"""Oscillator noise identified from a log's own SYNCs: per clock column h0, h-1, h-2, phase floor.
+
+Anchor k's SYNC offset x_k(t_i) = anchor clock - sync-node clock + RX stamp noise is a
+phase (time-deviation) series sampled every SYNC. Its overlapping Allan variance at
+tau = m T (T the SYNC period) and, between two anchors, its Allan *covariance*
+
+    C_ab(tau) = < d2_a d2_b > / (2 tau^2),   d2 = x(t + 2 tau) - 2 x(t + tau) + x(t),
+
+are computed gap-aware on the SYNC grid (a lost SYNC only removes the second differences
+that need it). The sync node's wander is in every anchor's series and nowhere else, so it
+is the covariance between anchors (the N-cornered hat); each anchor's own part is what its
+variance has beyond it. One weighted non-negative least-squares fit explains every entry,
+
+    C_aa(tau) = M_a(tau) + M_s(tau),   C_ab(tau) = M_s(tau)  (a != b),
+    M(tau) = 3 sigma_x^2 / tau^2 + h0 / (2 tau) + 2 ln2 h-1 + (2 pi^2 / 3) h-2 tau,
+
+(white PM, white FM, flicker FM, random-walk FM; the convention of
+:func:`workbench.clocks.base.process_noise_ticks`), with weights from each entry's
+variance (its equivalent degrees of freedom, Howe's approximations), iterated on the
+model. A term that is not significant (fitted value under twice its standard error) is
+reported as an upper bound: the largest value any measured point allows.
+
+Robustness: SYNC receptions far off a local line through their neighbours (NLOS delays,
+gross outliers) are dropped before the variances (a median-based gate); lost SYNCs are
+gaps; duplicated SYNCs, reboots and 40-bit wraps are handled by epoch assembly (each
+power-up is its own clock column, each sync-node power-up its own table).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import nnls
+
+from workbench.clocks.base import SyncTable
+from workbench.model.constants import TICK_S
+
+log = logging.getLogger(__name__)
+
+#: Model terms, in the order of the fit's columns: (name, tau exponent, coefficient -> h).
+TERMS = ("white_pm", "white_fm", "flicker_fm", "rw_fm")
+_EXPONENTS = np.array([-2.0, -1.0, 0.0, 1.0])
+#: coefficient of each term's basis tau^e per unit of its parameter (sigma_x^2, h0, h-1, h-2)
+_SCALE = np.array([3.0, 0.5, 2.0 * math.log(2.0), 2.0 * math.pi**2 / 3.0])
+#: A SYNC reception this many robust sigmas off its neighbours' line is dropped.
+GATE_SIGMA = 5.0
+#: Averaging factors m (tau = m T) grow by about this ratio.
+_M_RATIO = 1.5
+#: Second differences an entry needs to enter the fit.
+_MIN_PAIRS = 8
+#: Relative jitter of SYNC TX times on the SYNC grid that still counts as periodic.
+_GRID_TOL = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class NoiseFigure:
+    """One identified coefficient: the value, or an upper bound; its standard error (NaN: none)."""
+
+    value: float
+    upper_bound: bool
+    se: float
+
+    def text(self, fmt: str = "{:.2g}") -> str:
+        """Return the figure as text, ``< bound`` for an upper bound."""
+        return ("< " if self.upper_bound else "") + fmt.format(self.value)
+
+
+@dataclass(frozen=True, slots=True)
+class ClockNoise:
+    """Identified noise of one clock (an anchor column's own, or the sync node's common part).
+
+    ``sigma_ts_ps``: the white phase-noise floor (one RX stamp); ``h0``, ``hm1``, ``hm2``:
+    white, flicker and random-walk FM coefficients; ``identified`` False when the column had
+    too few SYNCs and the caller's preset stands in (the figures are then NaN).
+    ``model`` (sigma_x^2 s^2, h0, h-1, h-2): the values a filter should use, the fit where a
+    term is resolved and the fit plus one standard error where it is only bounded.
+    """
+
+    anchor: str
+    column: int
+    n_syncs: int
+    identified: bool
+    sigma_ts_ps: NoiseFigure
+    h0: NoiseFigure
+    hm1: NoiseFigure
+    hm2: NoiseFigure
+    model: tuple[float, float, float, float] = (math.nan,) * 4
+
+    def adev(self, tau_s: np.ndarray | float) -> np.ndarray:
+        """Return the model Allan deviation at ``tau_s`` (values, bounds taken as values)."""
+        return np.sqrt(model_avar(np.asarray(tau_s, dtype=float), self.coefficients()))
+
+    def coefficients(self) -> np.ndarray:
+        """Return (sigma_x^2 s^2, h0, h-1, h-2) as the fit's parameter vector (4,)."""
+        sx = self.sigma_ts_ps.value * 1e-12
+        return np.array([sx * sx, self.h0.value, self.hm1.value, self.hm2.value])
+
+
+@dataclass(frozen=True)
+class ClockIdentification:
+    """Per clock column its own noise, the sync node's common noise, and the Allan points.
+
+    ``allan`` columns: anchor, column, tau_s, adev (measured, relative to the sync node),
+    adev_model (own + common fit), adev_own (own fit), n_pairs.
+    """
+
+    columns: tuple[ClockNoise, ...]
+    common: ClockNoise | None
+    sync_period_s: float
+    allan: pd.DataFrame
+
+
+def model_avar(tau_s: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Return the Allan variance (...,) of parameters ``theta`` (..., 4) at ``tau_s``."""
+    basis = _SCALE * tau_s[..., None] ** _EXPONENTS
+    return np.sum(basis * theta, axis=-1)
+
+
+def sync_grid(t_tx_ticks: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Return (grid index (n,), period s) of the SYNC TX times, or None if they are not periodic."""
+    t_s = (t_tx_ticks - t_tx_ticks[0]) * TICK_S
+    if len(t_s) < 3:
+        return None
+    period = float(np.median(np.diff(t_s)))
+    if period <= 0:
+        return None
+    idx = t_s / period
+    grid = np.rint(idx).astype(np.int64)
+    if np.max(np.abs(idx - grid)) > _GRID_TOL or np.any(np.diff(grid) <= 0):
+        return None
+    return grid, period
+
+
+def gridded_phase_s(syncs: SyncTable, grid: np.ndarray) -> np.ndarray:
+    """Return (N, K) phase x = measured offset, seconds, on the SYNC grid (NaN: not heard)."""
+    x = np.full((int(grid[-1]) + 1, syncs.n_anchors), np.nan)
+    off = syncs.offsets_ticks()
+    x[grid] = (off - np.nanmedian(off, axis=0)) * TICK_S
+    return x
+
+
+def reject_outliers(x: np.ndarray, passes: int = 2) -> np.ndarray:
+    """Return ``x`` (N, K) with receptions off their neighbours' line by > GATE_SIGMA set NaN.
+
+    Each sample is compared with three local predictions: the mean of its two neighbours
+    and the lines through the two before and the two after it; a sample is an outlier only
+    if every prediction that exists is off by more than the gate (in its own robust sigma,
+    1.4826 MAD), so a sample beside an outlier is never condemned by it.
+    """
+    x = x.copy()
+    for _ in range(passes):
+        z = np.full(x.shape, np.inf)
+        pad = np.pad(x, ((2, 2), (0, 0)), constant_values=np.nan)
+        prev2, prev1, nxt1, nxt2 = pad[:-4], pad[1:-3], pad[3:-1], pad[4:]
+        for pred in ((prev1 + nxt1) / 2.0, 2.0 * prev1 - prev2, 2.0 * nxt1 - nxt2):
+            r = x - pred
+            with np.errstate(all="ignore"):
+                med = np.nanmedian(r, axis=0)
+                scale = 1.4826 * np.nanmedian(np.abs(r - med), axis=0)
+            zr = np.abs(r - med) / np.where(scale > 0, scale, np.inf)
+            z = np.where(np.isnan(zr), z, np.minimum(z, zr))
+        bad = np.isfinite(z) & (z > GATE_SIGMA)
+        if not bad.any():
+            break
+        x[bad] = np.nan
+    return x
+
+
+def averaging_factors(n: int) -> np.ndarray:
+    """Return the averaging factors m (about 1.5x apart) for a series of n grid points."""
+    m_max = max(1, n // 5)
+    count = int(math.log(m_max) / math.log(_M_RATIO)) + 1 if m_max > 1 else 1
+    return np.unique(np.rint(_M_RATIO ** np.arange(count + 1)).astype(np.int64).clip(1, m_max))
+
+
+def allan_covariances(x: np.ndarray, period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (tau_s (M,), C (M, K, K), n_pairs (M, K, K)): gap-aware Allan covariances of x."""
+    ms = averaging_factors(len(x))
+    k = x.shape[1]
+    cov, count = np.full((len(ms), k, k), np.nan), np.zeros((len(ms), k, k))
+    for j, m in enumerate(ms):
+        d = x[2 * m :] - 2.0 * x[m:-m] + x[: -2 * m]
+        ok = ~np.isnan(d)
+        d0 = np.where(ok, d, 0.0)
+        n = ok.T.astype(float) @ ok.astype(float)
+        tau = m * period_s
+        with np.errstate(all="ignore"):
+            cov[j] = (d0.T @ d0) / n / (2.0 * tau * tau)
+        count[j] = n
+    return ms * period_s, cov, count
+
+
+def _edf(n_pairs: np.ndarray, m: np.ndarray, shares: np.ndarray) -> np.ndarray:
+    """Return equivalent degrees of freedom of overlapping Allan variances (Howe's forms).
+
+    ``n_pairs`` (...,) second differences, ``m`` (...,) averaging factors, ``shares``
+    (..., 4) the fraction of the variance from each term; the terms' edfs are mixed as
+    1 / edf = sum share / edf_term.
+    """
+    n = n_pairs + 2.0 * m
+    wpm = (n + 1.0) * (n - 2.0 * m) / (2.0 * (n - m))
+    wfm = (3.0 * (n - 1.0) / (2.0 * m) - 2.0 * (n - 2.0) / n) * 4.0 * m * m / (4.0 * m * m + 5.0)
+    ffm = np.where(
+        m == 1, 2.0 * (n - 2.0) ** 2 / (2.3 * n - 4.9), 5.0 * n * n / (4.0 * m * (n + 3 * m))
+    )
+    rwfm = (n - 2.0) / m * ((n - 1.0) ** 2 - 3.0 * m * (n - 1.0) + 4.0 * m * m) / (n - 3.0) ** 2
+    each = np.stack([wpm, wfm, ffm, rwfm], axis=-1).clip(min=1.0)
+    return 1.0 / np.sum(shares / each, axis=-1)
+
+
+@dataclass(frozen=True)
+class _Entries:
+    """The fit's data: one row per (tau, a, b) with enough pairs."""
+
+    tau_s: np.ndarray
+    m: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    value: np.ndarray
+    n_pairs: np.ndarray
+
+
+def _entries(tau_s: np.ndarray, cov: np.ndarray, count: np.ndarray, period_s: float) -> _Entries:
+    j, a, b = np.nonzero((count >= _MIN_PAIRS) & np.triu(np.ones(cov.shape[1:], bool)))
+    return _Entries(tau_s[j], np.rint(tau_s[j] / period_s), a, b, cov[j, a, b], count[j, a, b])
+
+
+def _design(e: _Entries, k: int, with_common: bool) -> np.ndarray:
+    """Return the design matrix (rows, 4 (k + common)): own terms on the diagonal, common on all."""
+    basis = _SCALE * e.tau_s[:, None] ** _EXPONENTS
+    cols = 4 * (k + (1 if with_common else 0))
+    a_mat = np.zeros((len(e.value), cols))
+    diag = np.flatnonzero(e.a == e.b)
+    for t in range(4):
+        a_mat[diag, 4 * e.a[diag] + t] = basis[diag, t]
+        if with_common:
+            a_mat[:, 4 * k + t] = basis[:, t]
+    return a_mat
+
+
+def _entry_sigma(e: _Entries, theta: np.ndarray, k: int, with_common: bool) -> np.ndarray:
+    """Return each entry's standard deviation under the model ``theta``."""
+    basis = _SCALE * e.tau_s[:, None] ** _EXPONENTS
+    own = theta[: 4 * k].reshape(k, 4)
+    common = theta[4 * k :] if with_common else np.zeros(4)
+    terms_a, terms_b = basis * (own[e.a] + common), basis * (own[e.b] + common)
+    maa, mbb = terms_a.sum(axis=1), terms_b.sum(axis=1)
+    mab = np.where(e.a == e.b, maa, (basis * common).sum(axis=1))
+    tiny = 1e-300
+    shares = (
+        terms_a / np.maximum(maa, tiny)[:, None] + terms_b / np.maximum(mbb, tiny)[:, None]
+    ) / 2
+    edf = _edf(e.n_pairs, e.m, shares)
+    return np.sqrt(np.maximum((maa * mbb + mab * mab) / edf, tiny))
+
+
+def _fit(
+    e: _Entries, k: int, with_common: bool, keep: np.ndarray | None = None, iterations: int = 5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (theta (4 (k + common),), standard errors): the iterated weighted NNLS fit.
+
+    ``keep`` (bool per parameter) leaves terms out of the model (their theta is 0).
+    """
+    a_mat = _design(e, k, with_common)
+    if keep is not None:
+        a_mat = a_mat * keep
+    sigma = np.maximum(np.abs(e.value), 1e-40)  # start: every entry known to 100 %
+    theta = np.zeros(a_mat.shape[1])
+    for _ in range(iterations):
+        w = 1.0 / sigma
+        theta, _ = nnls(a_mat * w[:, None], e.value * w, maxiter=50 * a_mat.shape[1])
+        sigma = _entry_sigma(e, theta, k, with_common)
+    # standard errors of the unconstrained weighted least squares over the terms in the
+    # model (a term the fit put at zero still gets one: it sets that term's upper bound)
+    aw = a_mat / sigma[:, None]
+    used = np.any(aw != 0, axis=0)
+    se = np.full(len(theta), np.nan)
+    se[used] = np.sqrt(np.maximum(np.diag(np.linalg.pinv(aw[:, used].T @ aw[:, used])), 0.0))
+    return theta, se
+
+
+def _fit_selecting_flicker(
+    e: _Entries, k: int, with_common: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (theta, se, se of the full model): flicker FM kept only where it is significant.
+
+    Flicker is nearly collinear with white and random-walk FM over a few decades of tau;
+    fitted where it is not resolved it only inflates the others' errors.
+    """
+    theta, se = _fit(e, k, with_common)
+    blocks = k + (1 if with_common else 0)
+    flick = np.arange(blocks) * 4 + 2
+    weak = ~(np.isfinite(se[flick]) & (theta[flick] > 2.0 * se[flick]))
+    if not weak.any():
+        return theta, se, se
+    keep = np.ones(len(theta), dtype=bool)
+    keep[flick[weak]] = False
+    theta2, se2 = _fit(e, k, with_common, keep)
+    se2[flick[weak]] = se[flick[weak]]  # the bound of a dropped term: from the full model
+    theta2[flick[weak]] = 0.0
+    return theta2, se2, se
+
+
+def _upper_bounds(e: _Entries, sel: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Return (4,) the largest coefficient each term could have under every entry ``sel``."""
+    basis = _SCALE * e.tau_s[sel, None] ** _EXPONENTS
+    top = np.abs(e.value[sel]) + 2.0 * sigma[sel]
+    return np.min(top[:, None] / basis, axis=0)
+
+
+def _figures(theta: np.ndarray, se: np.ndarray, envelope: np.ndarray) -> list[NoiseFigure]:
+    """Return the four NoiseFigures: values where significant (> 2 se), else upper bounds.
+
+    The bound is the fit plus two standard errors, or the envelope of the measured points
+    (:func:`_upper_bounds`) where that is tighter.
+    """
+    out = []
+    for t in range(4):
+        if np.isfinite(se[t]) and theta[t] > 2.0 * se[t]:
+            out.append(NoiseFigure(float(theta[t]), False, float(se[t])))
+        else:
+            bound = min(theta[t] + 2.0 * se[t], envelope[t]) if np.isfinite(se[t]) else envelope[t]
+            out.append(NoiseFigure(float(max(bound, theta[t])), True, float(se[t])))
+    return out
+
+
+def _noise(
+    anchor: str, column: int, n: int, theta: np.ndarray, se: np.ndarray, envelope: np.ndarray
+) -> ClockNoise:
+    """Return a ClockNoise of one block of the fit (white PM as one stamp's sigma, ps)."""
+    figs = _figures(theta, se, envelope)
+    wpm = figs[0]
+    root = math.sqrt(wpm.value)
+    sx = NoiseFigure(root * 1e12, wpm.upper_bound, 0.5 * wpm.se / max(root, 1e-300) * 1e12)
+    m = [
+        float(t if not f.upper_bound else min(t + s, f.value) if np.isfinite(s) else f.value)
+        for t, s, f in zip(theta, se, figs)
+    ]
+    return ClockNoise(
+        anchor, column, n, True, sx, figs[1], figs[2], figs[3], (m[0], m[1], m[2], m[3])
+    )
+
+
+def _unidentified(anchor: str, column: int, n: int) -> ClockNoise:
+    nan = NoiseFigure(math.nan, False, math.nan)
+    return ClockNoise(anchor, column, n, False, nan, nan, nan, nan)
+
+
+def identify_clocks(syncs: SyncTable, min_syncs: int = 50) -> ClockIdentification:
+    """Return each clock column's own oscillator noise identified from the SYNC table.
+
+    A column with fewer than ``min_syncs`` SYNC receptions (after the outlier gate) is not
+    identified (``identified`` False); the caller falls back to its preset and warns.
+    """
+    k = syncs.n_anchors
+    heard = (~np.isnan(syncs.rx_ticks)).sum(axis=0)
+    grid = sync_grid(syncs.t_tx_ticks)
+    if grid is None:
+        cols = tuple(_unidentified(a, c, int(heard[c])) for c, a in enumerate(syncs.anchors))
+        return ClockIdentification(cols, None, math.nan, _empty_allan())
+    index, period = grid
+    x = reject_outliers(gridded_phase_s(syncs, index))
+    n_ok = (~np.isnan(x)).sum(axis=0)
+    usable = n_ok >= min_syncs
+    tau, cov, count = allan_covariances(x, period)
+    count[:, ~usable, :] = 0
+    count[:, :, ~usable] = 0
+    e = _entries(tau, cov, count, period)
+    with_common = bool(np.any(e.a != e.b))
+    if not len(e.value):
+        cols = tuple(_unidentified(a, c, int(n_ok[c])) for c, a in enumerate(syncs.anchors))
+        return ClockIdentification(cols, None, period, _empty_allan())
+    theta, se, _ = _fit_selecting_flicker(e, k, with_common)
+    sigma = _entry_sigma(e, theta, k, with_common)
+    cols_out = []
+    for c, name in enumerate(syncs.anchors):
+        sel = (e.a == c) & (e.b == c)
+        if not usable[c] or not sel.any():
+            cols_out.append(_unidentified(name, c, int(n_ok[c])))
+            continue
+        block = slice(4 * c, 4 * c + 4)
+        env = _upper_bounds(e, sel, sigma)
+        cols_out.append(_noise(name, c, int(n_ok[c]), theta[block], se[block], env))
+    common = None
+    if with_common:
+        sel = e.a != e.b
+        env = _upper_bounds(e, sel, sigma)
+        common = _noise("sync", -1, int(len(index)), theta[4 * k :], se[4 * k :], env)
+    allan = _allan_frame(syncs, tau, cov, count, theta, k, with_common)
+    return ClockIdentification(tuple(cols_out), common, period, allan)
+
+
+def _allan_frame(
+    syncs: SyncTable,
+    tau: np.ndarray,
+    cov: np.ndarray,
+    count: np.ndarray,
+    theta: np.ndarray,
+    k: int,
+    with_common: bool,
+) -> pd.DataFrame:
+    """Return the measured and fitted Allan deviations per column per tau (long format)."""
+    common = theta[4 * k :] if with_common else np.zeros(4)
+    frames = []
+    for c, name in enumerate(syncs.anchors):
+        ok = count[:, c, c] >= _MIN_PAIRS
+        if not ok.any():
+            continue
+        own = theta[4 * c : 4 * c + 4]
+        t = tau[ok]
+        frames.append(
+            pd.DataFrame(
+                {
+                    "anchor": name,
+                    "column": c,
+                    "tau_s": t,
+                    "adev": np.sqrt(cov[ok, c, c]),
+                    "adev_model": np.sqrt(model_avar(t, own + common)),
+                    "adev_own": np.sqrt(model_avar(t, own)),
+                    "n_pairs": count[ok, c, c].astype(np.int64),
+                }
+            )
+        )
+    return pd.concat(frames, ignore_index=True) if frames else _empty_allan()
+
+
+def _empty_allan() -> pd.DataFrame:
+    return pd.DataFrame(
+        {
+            "anchor": pd.Series(dtype=object),
+            "column": pd.Series(dtype=np.int64),
+            "tau_s": pd.Series(dtype=float),
+            "adev": pd.Series(dtype=float),
+            "adev_model": pd.Series(dtype=float),
+            "adev_own": pd.Series(dtype=float),
+            "n_pairs": pd.Series(dtype=np.int64),
+        }
+    )
