@@ -41,7 +41,12 @@ def fixed_params(params: ClockParams) -> ClockParams:
 def identified_params(params: ClockParams, noise: ClockNoise) -> ClockParams:
     """Return the parameters of one column's filter from its identified noise."""
     var_x, h0, _, hm2 = noise.model
-    sigma_ps = max(math.sqrt(max(var_x, 0.0)) * 1e12, _MIN_SIGMA_PS)
+    sigma_ps = math.sqrt(max(var_x, 0.0)) * 1e12
+    if noise.sigma_ts_ps.upper_bound:
+        # white FM hides the stamps' floor at every tau the log has: the radio's own figure
+        # (config sigma_ts_ps, RADIO.md's 150 ps) stands, unless the log bounds it lower
+        sigma_ps = min(params.sigma_ts_ps, noise.sigma_ts_ps.value)
+    sigma_ps = max(sigma_ps, _MIN_SIGMA_PS)
     return replace(
         params,
         h0=max(h0, _MIN_H0),
