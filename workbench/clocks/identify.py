@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,11 +48,15 @@ _EXPONENTS = np.array([-2.0, -1.0, 0.0, 1.0])
 #: coefficient of each term's basis tau^e per unit of its parameter (sigma_x^2, h0, h-1, h-2)
 _SCALE = np.array([3.0, 0.5, 2.0 * math.log(2.0), 2.0 * math.pi**2 / 3.0])
 #: A SYNC reception this many robust sigmas off its neighbours' line is dropped.
-GATE_SIGMA = 5.0
+GATE_SIGMA = 4.0
 #: Averaging factors m (tau = m T) grow by about this ratio.
 _M_RATIO = 1.5
 #: Second differences an entry needs to enter the fit.
 _MIN_PAIRS = 8
+#: The fit treats its entries as independent, but overlapping Allan variances at neighbouring
+#: tau share most of their data: a Monte Carlo over 40 seeds (4 TCXO anchors, 60-150 s)
+#: found the fit's errors 1.3-1.6x too small for h-2; reported errors are scaled by this.
+_SE_INFLATION = 1.6
 #: Relative jitter of SYNC TX times on the SYNC grid that still counts as periodic.
 _GRID_TOL = 0.05
 
@@ -91,13 +96,8 @@ class ClockNoise:
     model: tuple[float, float, float, float] = (math.nan,) * 4
 
     def adev(self, tau_s: np.ndarray | float) -> np.ndarray:
-        """Return the model Allan deviation at ``tau_s`` (values, bounds taken as values)."""
-        return np.sqrt(model_avar(np.asarray(tau_s, dtype=float), self.coefficients()))
-
-    def coefficients(self) -> np.ndarray:
-        """Return (sigma_x^2 s^2, h0, h-1, h-2) as the fit's parameter vector (4,)."""
-        sx = self.sigma_ts_ps.value * 1e-12
-        return np.array([sx * sx, self.h0.value, self.hm1.value, self.hm2.value])
+        """Return the Allan deviation of :attr:`model` at ``tau_s``."""
+        return np.sqrt(model_avar(np.asarray(tau_s, dtype=float), np.array(self.model)))
 
 
 @dataclass(frozen=True)
@@ -139,31 +139,36 @@ def gridded_phase_s(syncs: SyncTable, grid: np.ndarray) -> np.ndarray:
     """Return (N, K) phase x = measured offset, seconds, on the SYNC grid (NaN: not heard)."""
     x = np.full((int(grid[-1]) + 1, syncs.n_anchors), np.nan)
     off = syncs.offsets_ticks()
-    x[grid] = (off - np.nanmedian(off, axis=0)) * TICK_S
+    heard = ~np.isnan(off)
+    first = off[np.argmax(heard, axis=0), np.arange(off.shape[1])]
+    x[grid] = (off - np.where(heard.any(axis=0), first, 0.0)) * TICK_S
     return x
 
 
-def reject_outliers(x: np.ndarray, passes: int = 2) -> np.ndarray:
-    """Return ``x`` (N, K) with receptions off their neighbours' line by > GATE_SIGMA set NaN.
+def reject_outliers(x: np.ndarray, passes: int = 3) -> np.ndarray:
+    """Return ``x`` (N, K) with receptions off their neighbours by > GATE_SIGMA set NaN.
 
-    Each sample is compared with three local predictions: the mean of its two neighbours
-    and the lines through the two before and the two after it; a sample is an outlier only
-    if every prediction that exists is off by more than the gate (in its own robust sigma,
-    1.4826 MAD), so a sample beside an outlier is never condemned by it.
+    A sample is compared with the mean of its two neighbours, or where one is missing with
+    the line through the two on the other side, in that predictor's robust sigma (1.4826
+    MAD). Only the worst sample of a neighbourhood goes per pass: an outlier pulls its
+    neighbours' residuals by half its own, and they must not go with it.
     """
     x = x.copy()
     for _ in range(passes):
-        z = np.full(x.shape, np.inf)
         pad = np.pad(x, ((2, 2), (0, 0)), constant_values=np.nan)
         prev2, prev1, nxt1, nxt2 = pad[:-4], pad[1:-3], pad[3:-1], pad[4:]
-        for pred in ((prev1 + nxt1) / 2.0, 2.0 * prev1 - prev2, 2.0 * nxt1 - nxt2):
+        z = np.full(x.shape, np.nan)
+        for pred in (2.0 * nxt1 - nxt2, 2.0 * prev1 - prev2, (prev1 + nxt1) / 2.0):
             r = x - pred
-            with np.errstate(all="ignore"):
+            with np.errstate(all="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # a column never heard
                 med = np.nanmedian(r, axis=0)
                 scale = 1.4826 * np.nanmedian(np.abs(r - med), axis=0)
-            zr = np.abs(r - med) / np.where(scale > 0, scale, np.inf)
-            z = np.where(np.isnan(zr), z, np.minimum(z, zr))
-        bad = np.isfinite(z) & (z > GATE_SIGMA)
+                zr = np.abs(r - med) / np.where(scale > 0, scale, np.inf)
+            z = np.where(np.isnan(zr), z, zr)  # the later (better) predictor wins
+        zz = np.nan_to_num(z, nan=0.0)
+        zp = np.pad(zz, ((1, 1), (0, 0)))
+        bad = (zz > GATE_SIGMA) & (zz >= zp[:-2]) & (zz >= zp[2:])
         if not bad.any():
             break
         x[bad] = np.nan
@@ -279,30 +284,46 @@ def _fit(
     aw = a_mat / sigma[:, None]
     used = np.any(aw != 0, axis=0)
     se = np.full(len(theta), np.nan)
-    se[used] = np.sqrt(np.maximum(np.diag(np.linalg.pinv(aw[:, used].T @ aw[:, used])), 0.0))
+    cov = np.linalg.pinv(aw[:, used].T @ aw[:, used])
+    se[used] = _SE_INFLATION * np.sqrt(np.maximum(np.diag(cov), 0.0))
     return theta, se
 
 
 def _fit_selecting_flicker(
     e: _Entries, k: int, with_common: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return (theta, se, se of the full model): flicker FM kept only where it is significant.
+    """Return (theta, se, se of the full model): flicker FM kept only where it is identifiable.
 
     Flicker is nearly collinear with white and random-walk FM over a few decades of tau;
-    fitted where it is not resolved it only inflates the others' errors.
+    fitted where it is not resolved it inflates the others' errors or takes their place. A
+    clock keeps it where the model with it fits that clock's variances better by more than
+    a 3-sigma chi-square step (9) than the model without, and it dominates the Allan
+    variance at some tau of the log.
     """
-    theta, se = _fit(e, k, with_common)
     blocks = k + (1 if with_common else 0)
     flick = np.arange(blocks) * 4 + 2
-    weak = ~(np.isfinite(se[flick]) & (theta[flick] > 2.0 * se[flick]))
-    if not weak.any():
-        return theta, se, se
-    keep = np.ones(len(theta), dtype=bool)
-    keep[flick[weak]] = False
-    theta2, se2 = _fit(e, k, with_common, keep)
-    se2[flick[weak]] = se[flick[weak]]  # the bound of a dropped term: from the full model
-    theta2[flick[weak]] = 0.0
-    return theta2, se2, se
+    keep = np.ones(4 * blocks, dtype=bool)
+    keep[flick] = False
+    theta_n, se_n = _fit(e, k, with_common, keep)
+    theta_f, se_f = _fit(e, k, with_common)
+    sigma = _entry_sigma(e, theta_n, k, with_common)
+    a_mat = _design(e, k, with_common)
+    r_n = ((e.value - a_mat @ theta_n) / sigma) ** 2
+    r_f = ((e.value - a_mat @ theta_f) / sigma) ** 2
+    taus = np.unique(e.tau_s)
+    chosen = np.zeros(blocks, dtype=bool)
+    for b in range(blocks):
+        rows = (e.a == e.b) & (e.a == b) if b < k else (e.a != e.b)
+        model = _SCALE * taus[:, None] ** _EXPONENTS * theta_f[4 * b : 4 * b + 4]
+        share = model[:, 2] / np.maximum(model.sum(axis=1), 1e-300)
+        chosen[b] = r_n[rows].sum() - r_f[rows].sum() > 9.0 and bool(np.any(share > 0.5))
+    if chosen.all():
+        return theta_f, se_f, se_f
+    keep[flick[chosen]] = True
+    theta, se = _fit(e, k, with_common, keep) if chosen.any() else (theta_n, se_n)
+    se = se.copy()
+    se[flick[~chosen]] = se_f[flick[~chosen]]  # the bound of a dropped term: the full model's
+    return theta, se, se_f
 
 
 def _upper_bounds(e: _Entries, sel: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -315,16 +336,17 @@ def _upper_bounds(e: _Entries, sel: np.ndarray, sigma: np.ndarray) -> np.ndarray
 def _figures(theta: np.ndarray, se: np.ndarray, envelope: np.ndarray) -> list[NoiseFigure]:
     """Return the four NoiseFigures: values where significant (> 2 se), else upper bounds.
 
-    The bound is the fit plus two standard errors, or the envelope of the measured points
-    (:func:`_upper_bounds`) where that is tighter.
+    The bound is the envelope of the measured points (:func:`_upper_bounds`), which holds
+    whatever the other terms are; the fit's own error would understate it where terms trade
+    off (flicker against random-walk FM on a short column).
     """
     out = []
     for t in range(4):
         if np.isfinite(se[t]) and theta[t] > 2.0 * se[t]:
             out.append(NoiseFigure(float(theta[t]), False, float(se[t])))
         else:
-            bound = min(theta[t] + 2.0 * se[t], envelope[t]) if np.isfinite(se[t]) else envelope[t]
-            out.append(NoiseFigure(float(max(bound, theta[t])), True, float(se[t])))
+            bound = max(envelope[t], theta[t] + 2.0 * np.nan_to_num(se[t]))
+            out.append(NoiseFigure(float(bound), True, float(se[t])))
     return out
 
 
@@ -340,6 +362,8 @@ def _noise(
         float(t if not f.upper_bound else min(t + s, f.value) if np.isfinite(s) else f.value)
         for t, s, f in zip(theta, se, figs)
     ]
+    if figs[2].upper_bound:
+        m[2] = 0.0  # flicker left out of the fit: the other terms carry its share
     return ClockNoise(
         anchor, column, n, True, sx, figs[1], figs[2], figs[3], (m[0], m[1], m[2], m[3])
     )
