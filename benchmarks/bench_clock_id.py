@@ -1,4 +1,4 @@
-"""Benchmark: oscillator identification and the clock models against their bounds, on simulated sites.
+"""Benchmark: oscillator identification and the clock models against their bounds on simulated sites.
 
 Sites (workbench/sim/sites.py, 5 anchors in 2-D, oscillators off every preset):
 ``tcxo`` (0.6x RADIO.md's TCXO variances), ``crystal`` (1.7x the simulator's crystal),
@@ -25,8 +25,8 @@ from workbench.epochs.tdoa import assemble_epochs
 from workbench.logformat.reader import read_log
 from workbench.pipelines.config import MethodConfig
 from workbench.replay.run import replay
-from workbench.sim.sites import Oscillator, anchor_ids, site_scenario
 from workbench.sim.session import run
+from workbench.sim.sites import Oscillator, anchor_ids, site_scenario
 from workbench.solvers.crb import crb_tdoa_weighted
 
 TCXO = Oscillator(2e-19, 7e-21, 2e-20)

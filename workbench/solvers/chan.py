@@ -14,6 +14,13 @@ r_i1 = r_i - r_1, each anchor gives an equation linear in theta = (p', r_1):
   |a + b r_1|^2 = r_1^2 is a quadratic in r_1; among the roots with r_1 >= 0 the one inside the
   bounds, then with the smaller hyperbolic residual, wins.
 
+With K >= dims + 2 the closed form is only a start: Chan & Ho's step 2 linearises around a
+step 1 that is poor when the tag is near a reference anchor's degenerate directions or the
+geometry is close to step 1's singular locus, and its roots take step 1's signs, which can
+pick the wrong quadrant; a few fixes then land metres off. The better of the two steps'
+solutions (by the weighted hyperbolic cost) is refined by Gauss-Newton on that cost
+(:func:`_refine`), which is the maximum-likelihood fix the closed form approximates.
+
 The covariance reported is the inverse of the TDoA Fisher information at the solution.
 """
 
@@ -104,7 +111,7 @@ def _solve(a: np.ndarray, b: np.ndarray, check: bool) -> np.ndarray:
 
 
 def _two_step(xr: np.ndarray, rd: np.ndarray, vm: np.ndarray, s_i: np.ndarray,
-              s0: np.ndarray) -> np.ndarray:
+              s0: np.ndarray, box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Return p' (m, dims) by Chan & Ho's two-step WLS; NaN rows for singular geometry."""
     dims = xr.shape[2]
     g = -np.concatenate([xr, rd[:, :, None]], axis=2) * vm[:, :, None]
@@ -120,7 +127,79 @@ def _two_step(xr: np.ndarray, rd: np.ndarray, vm: np.ndarray, s_i: np.ndarray,
     g2t_w2 = w2[:, :dims, :] + w2[:, dims:, :]
     normal2 = g2t_w2[:, :, :dims] + g2t_w2[:, :, dims:]
     z = _solve(normal2, np.matmul(g2t_w2, (theta * theta)[:, :, None])[:, :, 0], check=False)
-    return np.sign(theta[:, :dims]) * np.sqrt(np.maximum(z, 0.0))
+    step2 = np.sign(theta[:, :dims]) * np.sqrt(np.maximum(z, 0.0))
+    return _refine([step2, theta[:, :dims]], xr, rd, vm, (d, v, k), box)
+
+
+#: Gauss-Newton refinement of the over-determined case: iterations, step halvings per iteration.
+_REFINE_ITER = 12
+_REFINE_HALVINGS = 6
+
+
+def _hyperbolic(p: np.ndarray, xr: np.ndarray, rd: np.ndarray,
+                vm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (residuals (m, M), Jacobian of the model (m, M, dims)) at p' (m, dims)."""
+    diff = p[:, None, :] - xr
+    dist = np.maximum(np.linalg.norm(diff, axis=2), _FLOOR_M)
+    d1 = np.maximum(np.linalg.norm(p, axis=1), _FLOOR_M)
+    resid = np.where(vm, rd - (dist - d1[:, None]), 0.0)
+    jac = (diff / dist[:, :, None] - (p / d1[:, None])[:, None, :]) * vm[:, :, None]
+    return resid, jac
+
+
+def _cost(resid: np.ndarray, w: Rank1) -> np.ndarray:
+    d, v, k = w
+    return np.einsum("mp,mp,mp->m", resid, d, resid) - k * np.einsum("mp,mp->m", resid, v) ** 2
+
+
+def _descend(p: np.ndarray, xr: np.ndarray, rd: np.ndarray, vm: np.ndarray,
+             w: Rank1) -> tuple[np.ndarray, np.ndarray]:
+    """Return (p' (m, dims), cost (m,)) after Gauss-Newton with step halving from ``p``."""
+    ok = np.all(np.isfinite(p), axis=1)
+    p = np.where(ok[:, None], p, 0.0)
+    resid, jac = _hyperbolic(p, xr, rd, vm)
+    cost = _cost(resid, w)
+    for _ in range(_REFINE_ITER):
+        normal, rhs = _normal(jac, w, resid)
+        step = _solve(normal, rhs, check=True)
+        step = np.where(np.isfinite(step), step, 0.0)
+        scale = np.ones(len(p))
+        for _ in range(_REFINE_HALVINGS):
+            trial = p + scale[:, None] * step
+            r_try, j_try = _hyperbolic(trial, xr, rd, vm)
+            c_try = _cost(r_try, w)
+            better = (c_try <= cost) & (scale > 0)
+            p = np.where(better[:, None], trial, p)
+            resid = np.where(better[:, None], r_try, resid)
+            jac = np.where(better[:, None, None], j_try, jac)
+            cost = np.where(better, c_try, cost)
+            scale = np.where(better, 0.0, scale * 0.5)
+            if not np.any(scale > 0):
+                break
+    return p, np.where(ok, cost, np.inf)
+
+
+def _refine(starts: list[np.ndarray], xr: np.ndarray, rd: np.ndarray, vm: np.ndarray,
+            w: Rank1, box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Return p' (m, dims): Gauss-Newton on the weighted hyperbolic cost, the best of the starts.
+
+    The anchors' centroid is always one more start: it holds where both closed-form steps
+    land in another basin of the cost. ``box`` (low, high) (m, dims), relative to the
+    reference: a solution inside it beats any outside (another minimum of the cost far out
+    of the room, which K = dims + 2 anchors leave possible).
+    """
+    n_used = np.maximum(vm.sum(axis=1), 1)[:, None]
+    centroid = (xr * vm[:, :, None]).sum(axis=1) / (n_used + 1)  # the reference is at 0
+    results = [_descend(p0, xr, rd, vm, w) for p0 in (*starts, centroid)]
+    costs = np.stack([c for _, c in results], axis=1)
+    if box is not None:
+        pts = np.stack([q for q, _ in results], axis=1)
+        out = np.any((pts < box[0][:, None]) | (pts > box[1][:, None]), axis=2)
+        costs = np.where(out & np.isfinite(costs), costs + 1e12, costs)
+    pick = np.argmin(costs, axis=1)
+    p = np.stack([q for q, _ in results], axis=1)[np.arange(len(pick)), pick]
+    p[~np.isfinite(costs.min(axis=1))] = np.nan
+    return p
 
 
 def _poly_times_linear(poly: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -197,7 +276,8 @@ def _constrained(g: np.ndarray, h: np.ndarray, w: Rank1) -> np.ndarray:
 
 
 def _constrained_steps(xr: np.ndarray, rd: np.ndarray, vm: np.ndarray, s_i: np.ndarray,
-                       s0: np.ndarray) -> np.ndarray:
+                       s0: np.ndarray,
+                       box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Return p' (m, dims) by constrained weighted least squares, weights refined once."""
     dims = xr.shape[2]
     g = -np.concatenate([xr, rd[:, :, None]], axis=2) * vm[:, :, None]
@@ -208,7 +288,8 @@ def _constrained_steps(xr: np.ndarray, rd: np.ndarray, vm: np.ndarray, s_i: np.n
     binv = np.where(vm, 1.0 / np.maximum(dist, _FLOOR_M), 0.0)
     good = np.all(np.isfinite(theta), axis=1)
     binv[~good] = np.where(vm[~good], 1.0, 0.0)
-    return _constrained(g, h, (d * binv * binv, v * binv, k))[:, :dims]
+    second = _constrained(g, h, (d * binv * binv, v * binv, k))[:, :dims]
+    return _refine([second, theta[:, :dims]], xr, rd, vm, (d, v, k), box)
 
 
 def _quadratic(xr: np.ndarray, rd: np.ndarray, x1: np.ndarray, low: np.ndarray,
@@ -333,7 +414,8 @@ def solve_tdoa_chan(
     two = has_ref & (count >= dims + 1)
     quad = has_ref & (count == dims)
     if two.any():
-        p_rel[two] = many(xr[two], rd[two], vm[two], s[two, 1:], s[two, 0])
+        box = (low[None, :] - x[two, 0], high[None, :] - x[two, 0])
+        p_rel[two] = many(xr[two], rd[two], vm[two], s[two, 1:], s[two, 0], box)
     if quad.any():
         p_rel[quad], status[quad] = _quadratic(
             xr[quad, :dims], rd[quad, :dims], x[quad, 0], low, high

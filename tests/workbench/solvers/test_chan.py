@@ -84,10 +84,12 @@ def test_constrained_variant_reaches_the_bound_with_four_anchors_in_2d(sigma_m: 
     assert abs(nees.mean() - 2) < 4 * np.sqrt(4 / len(nees))
 
 
-def test_two_step_breaks_down_on_the_rectangle_axis_and_constrained_does_not() -> None:
+def test_two_step_holds_on_the_rectangle_axis_where_its_closed_form_breaks_down() -> None:
     # With four anchors in 2-D step 1 is a square system, singular where the tag is on the
     # rectangle's axis y = 2.15 (two pairs of equal ranges make its rows dependent): even at
-    # 0.1 mm of noise the two-step fix is off by far more than the bound there.
+    # 0.1 mm of noise the closed-form two-step fix is off by far more than the bound there
+    # (the first assertion, on step 2 alone); the Gauss-Newton refinement of the best
+    # closed-form candidate brings it to the bound, as the constrained variant is.
     truth = np.column_stack([np.linspace(0.8, 4.4, 200), np.full(200, 2.15), np.zeros(200)])
     batch = make_batch(RECT_ROOM, 2, truth, 1e-4, seed=11)
     crb = crb_tdoa(RECT_ROOM, truth, 1e-4, 2)
@@ -95,9 +97,22 @@ def test_two_step_breaks_down_on_the_rectangle_axis_and_constrained_does_not() -
     con = solve_tdoa_chan(RECT_ROOM, batch.toa, dims=2, sigma_m=1e-4, variant="constrained")
     err_two = np.linalg.norm(error_m(two.xyz_m, truth, 2), axis=1)
     err_con = np.linalg.norm(error_m(con.xyz_m, truth, 2), axis=1)
-    assert np.nanmedian(err_two / crb) > 10
+    closed = _closed_form_two_step(batch.toa)
+    assert np.nanmedian(np.linalg.norm(closed - truth[:, :2], axis=1) / crb) > 10
     # chi-square with 2 dof: |e| / CRB > 4 has probability exp(-8) = 3e-4 per fix.
     assert np.all(con.ok) and np.all(err_con / crb < 4)
+    assert np.all(two.ok) and np.all(err_two / crb < 4)
+
+
+def _closed_form_two_step(toa: np.ndarray) -> np.ndarray:
+    """Return Chan & Ho's step-2 fixes (n, 2) without the refinement (reference anchor 0)."""
+    from unittest import mock
+
+    import workbench.solvers.chan as chan_mod
+
+    with mock.patch.object(chan_mod, "_refine", lambda starts, *a, **k: starts[0]):
+        fixes = chan_mod.solve_tdoa_chan(RECT_ROOM, toa, dims=2, sigma_m=1e-4)
+    return fixes.xyz_m[:, :2]
 
 
 def test_reference_choice_does_not_move_a_noise_free_fix() -> None:
