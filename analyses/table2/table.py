@@ -9,7 +9,10 @@ Beside the paper's numbers each row has two bounds for that geometry:
 * ``causal_bound_m``: the same bound with each anchor's arrival variance increased by the
   steady-state prediction variance of the optimal causal clock estimator (the Kalman filter
   of RADIO.md's oscillator model, per anchor: its own oscillator and its SYNC RX stamps; the
-  sync node's wander is common to all anchors and cancels in every difference).
+  sync node's wander is common to all anchors and cancels in every difference);
+* ``offline_bound_m``: the same with the steady-state variance of the two-sided
+  (Rauch-Tung-Striebel) smoother instead, every SYNC before and after the RANGE known: the
+  bound of ``tdoa-rts`` (analyses/table2/bounds.py).
 
 Percentages follow analyses.metrics.accuracy: over all RANGE frames, a frame without a fix counts
 as outside (the paper's "points out of 1000"); the ``*_of_fixes`` columns are over solved
@@ -33,6 +36,7 @@ import pandas as pd
 from scipy.linalg import solve_discrete_are
 
 from analyses.metrics.accuracy import summarize
+from analyses.table2.bounds import clock_variances_ticks2
 from workbench.clocks.base import ClockParams, process_noise_ticks
 from workbench.model.constants import TICK_M, TICK_S
 from workbench.model.errors import WorkbenchError
@@ -85,6 +89,7 @@ class Row:
     rmse_m: float
     crb_m: float
     causal_bound_m: float
+    offline_bound_m: float
     paper_row: str
     paper_20cm: float
     paper_10cm: float
@@ -99,6 +104,11 @@ class Row:
         """Return RMSE / the causal-clock bound."""
         return self.rmse_m / self.causal_bound_m
 
+    @property
+    def rmse_over_offline(self) -> float:
+        """Return RMSE / the offline (smoothed) clock bound."""
+        return self.rmse_m / self.offline_bound_m
+
 
 def experiment_of(scenario_toml: str | None, source: str) -> Experiment:
     """Return the experiment a sample's scenario describes; raises Table2Error if it is not one."""
@@ -108,14 +118,16 @@ def experiment_of(scenario_toml: str | None, source: str) -> Experiment:
         raw = tomllib.loads(scenario_toml)
         proto, radio = raw.get("protocol", {}), raw.get("radio", {})
         if proto.get("kind") != "tdoa-periodic":
-            raise Table2Error(f"{source}: protocol {proto.get('kind')!r} is not periodic TDoA")
+            kind = proto.get("kind")
+            raise Table2Error(f"{source}: protocol {kind!r} is not periodic TDoA")
         return Experiment(
             float(proto["sync_interval_ms"]),
             float(proto["range_delay_ms"]),
             float(radio.get("timestamp_noise_ps", ClockParams().sigma_ts_ps)),
         )
     except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError, AttributeError) as err:
-        raise Table2Error(f"{source}: the scenario does not describe the experiment: {err}") from err
+        msg = f"{source}: the scenario does not describe the experiment: {err}"
+        raise Table2Error(msg) from err
 
 
 def causal_sigma_m(exp: Experiment, params: ClockParams) -> float:
@@ -145,6 +157,19 @@ def causal_sigma_m(exp: Experiment, params: ClockParams) -> float:
     return math.sqrt(pred[0, 0] + one.rx_var_ticks2) * TICK_M
 
 
+def offline_sigma_m(exp: Experiment, params: ClockParams) -> float:
+    """Return the 1-sigma of one anchor's arrival, metres, under the optimal offline clock.
+
+    The steady-state smoother variance at the RANGE (own oscillator, one RX stamp per SYNC,
+    SYNCs on both sides), plus the RANGE's own RX stamp.
+    """
+    _, smoothed = clock_variances_ticks2(
+        exp.sync_ms * 1e-3, exp.range_delay_ms * 1e-3, params.h0, params.hm2, exp.timestamp_noise_ps
+    )
+    rx = (exp.timestamp_noise_ps * 1e-12 / TICK_S) ** 2
+    return math.sqrt(smoothed + rx) * TICK_M
+
+
 def _truth_point(truth: pd.DataFrame) -> np.ndarray:
     """Return the static tag's mean position (3,)."""
     return truth[["x_m", "y_m", "z_m"]].to_numpy(dtype=float).mean(axis=0)
@@ -168,6 +193,7 @@ def evaluate(
     dims = lg.survey.dimensions
     crb = float(crb_tdoa(anchors, p, exp.timestamp_noise_ps * 1e-12 / TICK_S * TICK_M, dims))
     causal = float(crb_tdoa(anchors, p, causal_sigma_m(exp, ClockParams()), dims))
+    offline = float(crb_tdoa(anchors, p, offline_sigma_m(exp, ClockParams()), dims))
     rows = []
     for name in methods:
         if progress is not None:
@@ -194,6 +220,7 @@ def evaluate(
                 s.rmse_m,
                 crb,
                 causal,
+                offline,
                 label,
                 *paper,
             )
@@ -217,6 +244,7 @@ def table2(
     df = pd.DataFrame([asdict(r) for r in rows])
     df["rmse_over_crb"] = [r.rmse_over_crb for r in rows]
     df["rmse_over_causal"] = [r.rmse_over_causal for r in rows]
+    df["rmse_over_offline"] = [r.rmse_over_offline for r in rows]
     order = df["method"].map({m: i for i, m in enumerate(methods)})
     return df.iloc[np.lexsort((df["sync_ms"].to_numpy(), order.to_numpy()))].reset_index(drop=True)
 
@@ -226,7 +254,7 @@ def format_table(df: pd.DataFrame) -> str:
     head = (
         f"{'method':<11} {'sync':>6} {'<=20cm':>7} {'<=10cm':>7} {'(of fixes)':>13}  "
         f"{'paper':>11}  {'RMSE m':>7} {'CRB m':>6} {'RMSE/CRB':>8} {'causal m':>8} "
-        f"{'RMSE/causal':>11}"
+        f"{'RMSE/causal':>11} {'offline m':>9} {'RMSE/offl':>9}"
     )
     lines = [head, "-" * len(head)]
     for r in df.itertuples():
@@ -235,7 +263,7 @@ def format_table(df: pd.DataFrame) -> str:
             f"{r.method:<11} {r.sync_ms:>4}ms {r.within_20cm:7.1f} {r.within_10cm:7.1f} "
             f"{r.within_20cm_of_fixes:6.1f}/{r.within_10cm_of_fixes:<6.1f}  {paper}  "
             f"{r.rmse_m:7.3f} {r.crb_m:6.3f} {r.rmse_over_crb:8.2f} {r.causal_bound_m:8.3f} "
-            f"{r.rmse_over_causal:11.2f}"
+            f"{r.rmse_over_causal:11.2f} {r.offline_bound_m:9.3f} {r.rmse_over_offline:9.2f}"
         )
     return "\n".join(lines)
 

@@ -95,9 +95,13 @@ class ClockNoise:
     hm2: NoiseFigure
     model: tuple[float, float, float, float] = (math.nan,) * 4
 
-    def adev(self, tau_s: np.ndarray | float) -> np.ndarray:
-        """Return the Allan deviation of :attr:`model` at ``tau_s``."""
-        return np.sqrt(model_avar(np.asarray(tau_s, dtype=float), np.array(self.model)))
+    def adev(self, tau_s: np.ndarray | float, stamps: bool = True) -> np.ndarray:
+        """Return the Allan deviation of :attr:`model` at ``tau_s``; the oscillator alone
+        (without the stamps' white phase noise) when ``stamps`` is False."""
+        theta = np.array(self.model)
+        if not stamps:
+            theta[0] = 0.0
+        return np.sqrt(model_avar(np.asarray(tau_s, dtype=float), theta))
 
 
 @dataclass(frozen=True)

@@ -147,6 +147,19 @@ def _info(path: str) -> None:
     for w in caught:
         print(f"warning: {w.message}", file=sys.stderr)
     print(format_summary(summarize(log)))
+    clocks = _clock_lines(log)
+    if clocks:
+        print("clocks (own noise identified from the SYNCs; < an upper bound)")
+        print("\n".join(clocks))
+
+
+def _clock_lines(log: Log) -> list[str]:
+    """Return the identified clock table of a log with SYNCs and a survey (else empty)."""
+    from workbench.pipelines.clock_noise import noise_lines
+
+    if log.survey is None or log.rx is None or not len(log.rx):
+        return []
+    return noise_lines(log.rx, log.tx, log.survey, boot=log.boot)
 
 
 def _recover(src: str, dst: str) -> None:

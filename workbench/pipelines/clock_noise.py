@@ -15,6 +15,7 @@ import pandas as pd
 
 from workbench.clocks.identify import ClockIdentification, ClockNoise, identify_clocks
 from workbench.epochs.tdoa import assemble_epochs
+from workbench.model.errors import WorkbenchError
 from workbench.model.survey import Survey
 from workbench.pipelines.config import MethodConfig
 
@@ -48,7 +49,7 @@ def identify_log(
 
 
 def _row(n: ClockNoise, segment: int, common: ClockNoise | None) -> dict[str, object]:
-    adev = n.adev(np.array(SUMMARY_TAUS_S)) if n.identified else np.full(2, np.nan)
+    adev = n.adev(np.array(SUMMARY_TAUS_S), stamps=False) if n.identified else np.full(2, np.nan)
     return {
         "segment": segment,
         "anchor": n.anchor,
@@ -95,6 +96,21 @@ def noise_report(
     idents = identify_log(rx, tx, survey, config, boot)
     allan = [i.allan.assign(segment=s) for s, i in enumerate(idents)]
     return ClockNoiseReport(noise_frame(idents), pd.concat(allan, ignore_index=True))
+
+
+def noise_lines(
+    rx: pd.DataFrame,
+    tx: pd.DataFrame,
+    survey: Survey,
+    config: MethodConfig | None = None,
+    boot: pd.DataFrame | None = None,
+) -> list[str]:
+    """Return the report's text lines for a radio log, [] when it has no SYNCs to identify."""
+    try:
+        rep = noise_report(rx, tx, survey, config, boot)
+    except WorkbenchError:
+        return []
+    return format_noise(rep.table) if len(rep.table) else []
 
 
 def format_noise(table: pd.DataFrame) -> list[str]:

@@ -27,6 +27,7 @@ from analyses.metrics.accuracy import summarize
 from workbench.model.errors import WorkbenchError
 from workbench.model.survey import load_survey
 from workbench.pipelines.config import MethodConfig
+from workbench.pipelines.clock_noise import noise_lines
 from workbench.pipelines.pool import warm
 from workbench.pipelines.registry import METHODS
 from workbench.replay.run import ReplayResult, estimates_format, replay, resolve, write_estimates
@@ -123,6 +124,13 @@ def summary_text(result: ReplayResult) -> str:
         ]
         lines += _split_3d(est, ok)
     return "\n".join(lines)
+
+
+def _clock_lines(lg: Any, result: ReplayResult) -> list[str]:
+    """Return the identified clock table of a radio log (empty for other layers)."""
+    if lg.rx is None or not len(lg.rx):
+        return []
+    return noise_lines(lg.rx, lg.tx, result.survey, result.config, getattr(lg, "boot", None))
 
 
 def _split_3d(est: pd.DataFrame, ok: np.ndarray) -> list[str]:
@@ -231,6 +239,10 @@ def run(args: argparse.Namespace) -> int:
             results.append(replay(lg, method, config=config, tag=args.tag, survey=survey,
                                   progress=progress))
     print("\n\n".join(summary_text(r) for r in results))
+    clocks = _clock_lines(lg, results[0])
+    if clocks:
+        print("\nclocks (own noise identified from the SYNCs; < an upper bound)")
+        print("\n".join(clocks))
     for sink in SINKS:
         if sink.wanted(args):
             print(sink.write(results, args))

@@ -34,6 +34,7 @@ OFFSET = "clock offset residual (ns)"
 INNOVATION = "KF innovation (ns)"
 HEALTH = "gateway health (cumulative)"
 REJECTIONS = "rejected fixes"
+ALLAN = "Allan deviation (log10 tau s across, log10 adev up)"
 
 
 def part(name: str) -> str:
@@ -126,6 +127,14 @@ def _series_view(layout: Layout, panel: str) -> rrb.TimeSeriesView | None:
     return rrb.TimeSeriesView(name=panel, origin="/", contents=paths)
 
 
+def _allan_view(layout: Layout) -> rrb.Spatial2DView | None:
+    """Return the Allan-deviation plot (workbench/viewer/allan.py), or None without one."""
+    paths = layout.panels.get(ALLAN)
+    if not paths:
+        return None
+    return rrb.Spatial2DView(name=ALLAN, origin="/", contents=[f"{p}/**" for p in paths])
+
+
 def _stack(views: list[rrb.View | rrb.Container | None],
            tabs: bool = False) -> rrb.Container | None:
     """Return the non-empty views as tabs or a vertical stack, or None when all are empty."""
@@ -149,7 +158,8 @@ def build_blueprint(layout: Layout) -> rrb.Blueprint:
     )
     right_parts = [
         _stack([_series_view(layout, ERROR), _series_view(layout, RESIDUAL)]),
-        _stack([_series_view(layout, p) for p in (SKEW, OFFSET, INNOVATION)], tabs=True),
+        _stack([*(_series_view(layout, p) for p in (SKEW, OFFSET, INNOVATION)),
+                _allan_view(layout)], tabs=True),
         _stack([_series_view(layout, p) for p in (RATE, ANCHORS_USED, HEALTH)], tabs=True),
     ]
     right = _stack(right_parts)

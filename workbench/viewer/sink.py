@@ -32,6 +32,7 @@ import rerun as rr
 from workbench.model.errors import WorkbenchError
 from workbench.model.survey import Survey
 from workbench.viewer import blueprint as bp
+from workbench.viewer.allan import allan_frame, allan_items
 from workbench.viewer.entities import (
     Item,
     MethodTrace,
@@ -151,6 +152,7 @@ def _items(traces: list[MethodTrace], log_: Any, survey: Survey,
         more, steps[tr.method] = method_items(tr, k, tr.survey or survey, thin_max)
         items += more
     items += gateway_items(getattr(log_, "status", None), sync_map(traces[0].clock))
+    items += allan_items(allan_frame(log_, survey))
     return items, steps
 
 

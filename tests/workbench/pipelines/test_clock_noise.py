@@ -88,7 +88,7 @@ def test_the_report_prints_each_clock_with_bounds_marked(rebooted_log: Path) -> 
     assert len(lines) == len(rep.table) + 1
     assert any(line.startswith("sync node") for line in lines)
     a3 = rep.table[(rep.table["anchor"] == "A3") & ~rep.table["common"]].iloc[0]
-    # the bad crystal's own Allan deviation at 1 s: sqrt(h0 / 2 + 2 pi^2 / 3 h-2 + ...)
+    # the bad crystal's own oscillator at 1 s: sqrt(h0 / 2 + 2 pi^2 / 3 h-2 + 2 ln2 h-1)
     true_1s = math.sqrt(BAD.h0 / 2 + 2 * math.pi**2 / 3 * BAD.h_2 + 2 * math.log(2) * BAD.h_1)
     assert a3["adev_1s"] == pytest.approx(true_1s, rel=0.5)
     assert set(rep.allan["anchor"]) >= set(anchor_ids(5))
