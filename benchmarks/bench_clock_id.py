@@ -1,4 +1,4 @@
-"""Benchmark: oscillator identification and the clock models against their bounds on simulated sites.
+"""Benchmark: oscillator identification and the clock models against their bounds, simulated.
 
 Sites (workbench/sim/sites.py, 5 anchors in 2-D, oscillators off every preset):
 ``tcxo`` (0.6x RADIO.md's TCXO variances), ``crystal`` (1.7x the simulator's crystal),
@@ -26,7 +26,7 @@ from workbench.logformat.reader import read_log
 from workbench.pipelines.config import MethodConfig
 from workbench.replay.run import replay
 from workbench.sim.session import run
-from workbench.sim.sites import Oscillator, anchor_ids, site_scenario
+from workbench.sim.sites import Oscillator, anchor_ids, anchor_positions_m, site_scenario
 from workbench.solvers.crb import crb_tdoa_weighted
 
 TCXO = Oscillator(2e-19, 7e-21, 2e-20)
@@ -103,9 +103,7 @@ def bounds_m(name: str, sync_ms: float, xy: np.ndarray, slot: int) -> tuple[floa
     h0 = np.array([truth[a].h0 for a in ids])
     hm2 = np.array([truth[a].h_2 for a in ids])
     causal, offline = arrival_sigmas_m(sync_ms / 1000.0, leads, h0, hm2, 150.0)
-    from workbench.sim.sites import _ANCHORS
-
-    anchors = np.array([[x, y, 0.0] for x, y in _ANCHORS[:5]])
+    anchors = np.array(anchor_positions_m(5))
     p = np.column_stack([xy, np.zeros(len(xy))])
     out = []
     for sig in (causal, offline):

@@ -26,8 +26,8 @@ import pandas as pd
 from analyses.metrics.accuracy import summarize
 from workbench.model.errors import WorkbenchError
 from workbench.model.survey import load_survey
-from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.clock_noise import noise_lines
+from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.pool import warm
 from workbench.pipelines.registry import METHODS
 from workbench.replay.run import ReplayResult, estimates_format, replay, resolve, write_estimates

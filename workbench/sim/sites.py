@@ -43,6 +43,11 @@ CIRCLE_CENTRE_XY = (4.5, 3.2)
 CIRCLE_RADIUS_M = 1.5
 
 
+def anchor_positions_m(n_anchors: int) -> list[tuple[float, float, float]]:
+    """Return the positions (x, y, 0) m of a site's anchors, in anchor order."""
+    return [(x, y, 0.0) for x, y in _ANCHORS[:n_anchors]]
+
+
 def anchor_ids(n_anchors: int) -> list[str]:
     """Return the anchor ids of a site with ``n_anchors`` anchors."""
     return [f"A{i + 1}" for i in range(n_anchors)]
