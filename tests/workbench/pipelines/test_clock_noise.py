@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from workbench.clocks.base import NoiseSource
 from workbench.clocks.identify import NoiseFigure
 from workbench.logformat.reader import read_log
+from workbench.model.errors import MethodError
 from workbench.pipelines.clock_noise import format_noise, identify_log, noise_report
 from workbench.pipelines.registry import configure, get_method
 from workbench.replay.run import replay
@@ -92,3 +94,14 @@ def test_the_report_prints_each_clock_with_bounds_marked(rebooted_log: Path) -> 
     true_1s = math.sqrt(BAD.h0 / 2 + 2 * math.pi**2 / 3 * BAD.h_2 + 2 * math.log(2) * BAD.h_1)
     assert a3["adev_1s"] == pytest.approx(true_1s, rel=0.5)
     assert set(rep.allan["anchor"]) >= set(anchor_ids(5))
+
+
+def test_auto_is_the_default_and_explicit_figures_mean_manual() -> None:
+    for name in ("tdoa-kf", "tdoa-rts", "tdoa-chan"):
+        assert get_method(name).config.clock.noise is NoiseSource.AUTO
+    method = get_method("tdoa-kf")
+    assert configure(method, {"clock": {"h0": 4e-19}}).clock.noise is NoiseSource.MANUAL
+    crystal = configure(method, {"clock": {"noise": "crystal", "h0": 4e-19}})
+    assert crystal.clock.noise is NoiseSource.CRYSTAL
+    with pytest.raises(MethodError, match=r"clock\.noise = 'quartz': choose one of auto"):
+        configure(method, {"clock": {"noise": "quartz"}})
