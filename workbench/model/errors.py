@@ -41,3 +41,7 @@ class GeometryError(TwrError, SolverError):
 
 class CalibrationError(TwrError):
     """A range calibration cannot be fitted (no truth, too few distances, a bad stations file)."""
+
+
+class TrackError(MethodError):
+    """A tracker's input or configuration is invalid."""

@@ -26,6 +26,7 @@ from typing import Any
 from workbench.clocks.base import ClockParams
 from workbench.clocks.registry import ClockModel
 from workbench.model.errors import MethodError
+from workbench.pipelines.track_params import TrackParams, validate_track
 from workbench.pipelines.twr_params import TwrParams, apply_twr_overrides
 from workbench.solvers.chan import ChanVariant
 
@@ -150,10 +151,11 @@ class MethodConfig:
     gating: GateParams = field(default_factory=GateParams)
     window: WindowParams = field(default_factory=WindowParams)
     twr: TwrParams = field(default_factory=TwrParams)
+    track: TrackParams = field(default_factory=TrackParams)
     variant: str = ""
 
 
-_SECTIONS = ("epochs", "clock", "measurements", "solver", "gating", "window", "twr")
+_SECTIONS = ("epochs", "clock", "measurements", "solver", "gating", "window", "twr", "track")
 _TOP_KEYS = ("name", "method", "clock_model")
 
 
@@ -241,6 +243,7 @@ def validate(config: MethodConfig, source: str) -> None:
     for where, ok in checks:
         if not ok:
             raise MethodError(f"{source}: {where} is out of range")
+    validate_track(config.track, source)
 
 
 def read_variant(path: str | Path) -> dict[str, Any]:

@@ -1,0 +1,71 @@
+"""Parameters of the track stage: the ``[track]`` section of a variant config.
+
+A variant TOML changes any of them by name, for example::
+
+    method = "tdoa-smooth"
+    [track]
+    model = "ca"          # constant acceleration (agile vehicles)
+    psd = 20.0            # m^2/s^5 for "ca", m^2/s^3 for "cv"
+    rate_hz = 50.0        # output at a fixed rate instead of per frame / sample
+
+``mode`` is what the registry sets per method: "off" (a snapshot fix per frame),
+"filter" (the causal EKF) or "smooth" (the EKF, then RTS over the whole track).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, fields
+
+from workbench.model.errors import MethodError
+from workbench.tracks.motion import MotionModel
+from workbench.tracks.tdoa_ekf import TrackConfig
+
+
+class TrackMode(enum.StrEnum):
+    """Whether a method tracks, and how."""
+
+    OFF = "off"
+    FILTER = "filter"  # causal EKF
+    SMOOTH = "smooth"  # EKF, then RTS over the whole track (offline)
+
+
+@dataclass(frozen=True, slots=True)
+class TrackParams:
+    """The track stage: the EKF's tuning (workbench/tracks/tdoa_ekf.py) and the output rate."""
+
+    mode: TrackMode = TrackMode.OFF
+    model: MotionModel = MotionModel.CV
+    psd: float = 2.0
+    gate_sigma: float = 4.0
+    huber_k: float = 1.345
+    huber_iters: int = 3
+    nlos_sigma: float = 3.0
+    reset_after: int = 10
+    lost_sigma_m: float = 3.0
+    reacquire_age_s: float = 1.0
+    init_vel_sigma_m_s: float = 1.0
+    reopen_pos_sigma_m: float = 1.0
+    max_dt_s: float = 2.0
+    #: Output at this fixed rate per tag, Hz; 0: one row per frame (or logged sample).
+    rate_hz: float = 0.0
+    #: Logged samples: 1-sigma of a sample, m; 0 takes each sample's var_m2 (else window.sigma_m).
+    sigma_m: float = 0.0
+
+    def filter_config(self) -> TrackConfig:
+        """Return the EKF configuration of these parameters."""
+        same = {f.name for f in fields(TrackConfig)} & {f.name for f in fields(self)}
+        return TrackConfig(**{name: getattr(self, name) for name in same})
+
+
+def validate_track(p: TrackParams, source: str) -> None:
+    """Raise MethodError when a track parameter is out of its range (names track.key)."""
+    if not (math.isfinite(p.rate_hz) and p.rate_hz >= 0):
+        raise MethodError(f"{source}: track.rate_hz must be >= 0, got {p.rate_hz!r}")
+    if not (math.isfinite(p.sigma_m) and p.sigma_m >= 0):
+        raise MethodError(f"{source}: track.sigma_m must be >= 0, got {p.sigma_m!r}")
+    try:
+        p.filter_config()
+    except MethodError as err:
+        raise MethodError(f"{source}: {err}") from None

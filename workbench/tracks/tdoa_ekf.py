@@ -1,0 +1,416 @@
+"""tdoa-track: an extended Kalman filter over single TDoA measurements, many tags in lockstep.
+
+State per tag [p, v] (constant velocity) or [p, v, a] (constant acceleration),
+workbench/tracks/motion.py. A measurement is a weighted sum of distances to the anchors,
+z = sum_k c_k |p - A_k|, with H = [sum_k c_k u_k^T, 0] (u_k the unit vector from anchor k
+to p). A logged sample of anchors (a, b) is c = e_b - e_a (ddiff = |p - b| - |p - a|).
+
+Epochs are the times at which measurements arrive: one logged sample (:class:`PairEpochs`),
+or one RANGE frame after clock mapping (:class:`FrameEpochs`). At each epoch the state is
+predicted once and then updated by the epoch's measurements one scalar at a time. A frame's
+pairs share their reference anchor, R = diag(v_b) + v_ref 1 1^T; the frame's pair vector
+is whitened with the Cholesky factor L of R (z' = L^-1 z, c' = L^-1 c), which makes the
+components independent with unit variance, so sequential scalar updates are exact.
+
+Robustness, per scalar update:
+
+* Mahalanobis gate: a measurement with y^2 > gate_sigma^2 S is rejected.
+* Huber weighting, iterated within the update: the measurement variance becomes r / w with
+  w = min(1, k sqrt(r) / |e|), e the residual of the updated state (for the linearized
+  model e = y r_w / S_w); the weight is iterated ``huber_iters`` times, the fixed point of
+  the M-estimate that weighs the prior as Gaussian and the measurement by Huber's loss.
+* NLOS gate of a frame, one-sided per anchor: NLOS only lengthens a path, so anchor k's
+  arrival, against the prediction, e_k = c tau_k - |p - A_k|, exceeds the frame's common
+  offset (the tag's transmit time; estimated by the median over the anchors) only when
+  late. An anchor whose excess is above ``nlos_sigma`` times its predicted sigma is left
+  out of the frame before the pairs are formed, and the reference is the first anchor
+  left (a late reference would bias every pair of the frame).
+
+The track starts from a snapshot fix (the caller's per-epoch least-squares fixes), is lost
+after ``reset_after`` rejected measurements in a row or when its position sigma exceeds
+``lost_sigma_m``, and then reacquires from the newest snapshot fix no older than
+``reacquire_age_s`` (else it reopens its position covariance). A gap over ``max_dt_s``
+restarts the velocity. Each reacquisition starts a new segment, over which the smoother
+(workbench/tracks/rts.py) does not reach.
+
+Lockstep: the k-th epoch of every tag is processed together, so one Python step costs the
+same for one tag or a hundred; the filter is per epoch by nature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from workbench.model.errors import TrackError
+from workbench.tracks.motion import MotionModel, order, transition
+
+
+@dataclass(frozen=True, slots=True)
+class TrackConfig:
+    """Tuning of :func:`run_track`; SI units as named; 0 turns an option off where noted."""
+
+    model: MotionModel = MotionModel.CV
+    #: Spectral density of the driving noise: m^2/s^3 (white acceleration, CV) or m^2/s^5
+    #: (white jerk, CA).
+    psd: float = 2.0
+    gate_sigma: float = 4.0
+    #: Huber's constant on the normalized residual; 0: every ungated measurement at full weight.
+    huber_k: float = 1.345
+    huber_iters: int = 3
+    #: One-sided per-anchor NLOS gate of a frame, in predicted sigmas; 0: off.
+    nlos_sigma: float = 3.0
+    reset_after: int = 10
+    lost_sigma_m: float = 3.0
+    reacquire_age_s: float = 1.0
+    init_vel_sigma_m_s: float = 1.0
+    init_acc_sigma_m_s2: float = 2.0
+    reopen_pos_sigma_m: float = 1.0
+    max_dt_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        positive = ("psd", "gate_sigma", "lost_sigma_m", "reacquire_age_s", "init_vel_sigma_m_s",
+                    "init_acc_sigma_m_s2", "reopen_pos_sigma_m", "max_dt_s")
+        for name in positive:
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise TrackError(f"track: {name} must be a positive number, got {value!r}")
+        for name in ("huber_k", "nlos_sigma"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value < 0:
+                raise TrackError(f"track: {name} must be a number >= 0, got {value!r}")
+        if self.reset_after < 1 or self.huber_iters < 1:
+            raise TrackError("track: reset_after and huber_iters must be >= 1")
+
+
+@dataclass(frozen=True)
+class PairEpochs:
+    """One logged TDoA sample per epoch, T tags in lockstep (E epochs, NaN time: padding).
+
+    t_s (T, E) seconds; a, b (T, E) anchor indices; z_m (T, E) = |p - b| - |p - a|;
+    var_m2 (T, E).
+    """
+
+    t_s: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    z_m: np.ndarray
+    var_m2: np.ndarray
+
+
+@dataclass(frozen=True)
+class FrameEpochs:
+    """One RANGE frame per epoch: arrival times x c and their variances, T tags in lockstep.
+
+    t_s (T, E) seconds (NaN: padding); toa_m (T, E, K) arrival time x c in the sync node's
+    time base, metres from any per-frame origin (NaN: not heard or not mapped);
+    var_m2 (T, E, K) each arrival's variance (clock model + timestamp noise).
+    """
+
+    t_s: np.ndarray
+    toa_m: np.ndarray
+    var_m2: np.ndarray
+
+
+@dataclass(frozen=True)
+class Snapshots:
+    """Snapshot fixes a track starts and reacquires from, per tag, time-ordered.
+
+    t_s (T, F) seconds, NaN padding; xyz_m (T, F, dims); var_m2 (T, F) the position
+    variance per axis to start with.
+    """
+
+    t_s: np.ndarray
+    xyz_m: np.ndarray
+    var_m2: np.ndarray
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """The filter's states and what each measurement did, (T, E, ...) as the epochs.
+
+    x, p: filtered state (nx,) and covariance (nx, nx) after each epoch (NaN before the
+    track starts); x_pred, p_pred: the prediction to each epoch; dt_s (T, E) the interval
+    predicted over; segment (T, E) True where a track starts or reacquires; live (T, E)
+    True where the track has a state. Per measurement slot (T, E, M): pair_a, pair_b
+    (-1: none), innovation_m (prediction residual of the pair), sigma_m (its predicted
+    sigma), rejected (gated: Mahalanobis or NLOS). lost (T,) times each track was lost.
+    """
+
+    x: np.ndarray
+    p: np.ndarray
+    x_pred: np.ndarray
+    p_pred: np.ndarray
+    dt_s: np.ndarray
+    segment: np.ndarray
+    live: np.ndarray
+    pair_a: np.ndarray
+    pair_b: np.ndarray
+    innovation_m: np.ndarray
+    sigma_m: np.ndarray
+    rejected: np.ndarray
+    lost: np.ndarray
+
+
+@dataclass
+class _State:
+    """The mutable lockstep state of T tracks."""
+
+    x: np.ndarray  # (T, nx)
+    p: np.ndarray  # (T, nx, nx)
+    live: np.ndarray  # (T,) bool
+    t_last: np.ndarray  # (T,)
+    gated_run: np.ndarray  # (T,) int
+    lost: np.ndarray  # (T,) int
+
+
+def _initial_cov(var_pos: float, dims: int, cfg: TrackConfig) -> np.ndarray:
+    sig = [var_pos] * dims + [cfg.init_vel_sigma_m_s**2] * dims
+    if cfg.model is MotionModel.CA:
+        sig += [cfg.init_acc_sigma_m_s2**2] * dims
+    return np.diag(sig)
+
+
+def _acquire(st: _State, need: np.ndarray, t: np.ndarray, snaps: Snapshots, dims: int,
+             cfg: TrackConfig) -> np.ndarray:
+    """Start or reacquire the tracks ``need`` at times t; return (T,) True where a segment
+    starts. A lost track without a fresh snapshot fix reopens its position covariance."""
+    started = np.zeros(len(t), dtype=bool)
+    for i in np.flatnonzero(need):
+        ts = snaps.t_s[i]
+        j = int(np.searchsorted(ts[np.isfinite(ts)], t[i], side="right")) - 1
+        fresh = j >= 0 and t[i] - ts[j] <= cfg.reacquire_age_s
+        if st.live[i]:
+            st.lost[i] += 1
+        if fresh:
+            st.x[i] = 0.0
+            st.x[i, :dims] = snaps.xyz_m[i, j, :dims]
+            st.p[i] = _initial_cov(max(float(snaps.var_m2[i, j]), 1e-6), dims, cfg)
+        elif st.live[i]:
+            pos = slice(0, dims)
+            st.p[i, pos, :] = st.p[i, :, pos] = 0.0
+            st.p[i, pos, pos] = np.eye(dims) * cfg.reopen_pos_sigma_m**2
+        else:
+            continue  # no track yet and no fix to start from
+        st.live[i] = True
+        st.t_last[i] = t[i]
+        st.gated_run[i] = 0
+        started[i] = True
+    return started
+
+
+def _predict(st: _State, dt: np.ndarray, dims: int, cfg: TrackConfig) -> None:
+    """Predict every live track by dt (T,) seconds; a gap over max_dt_s restarts the velocity."""
+    long_gap = dt > cfg.max_dt_s
+    if long_gap.any():
+        v = slice(dims, st.x.shape[1])
+        st.x[long_gap, v] = 0.0
+        st.p[long_gap, v, :] = 0.0
+        st.p[long_gap, :, v] = 0.0
+        init = _initial_cov(1.0, dims, cfg)
+        st.p[np.ix_(long_gap, range(dims, st.x.shape[1]), range(dims, st.x.shape[1]))] = init[
+            dims:, dims:
+        ]
+    f, q = transition(np.minimum(dt, cfg.max_dt_s), dims, cfg.model, cfg.psd)
+    st.x = (f @ st.x[:, :, None])[:, :, 0]
+    p = f @ st.p @ f.transpose(0, 2, 1) + q
+    st.p = 0.5 * (p + p.transpose(0, 2, 1))
+
+
+def _ranges(x: np.ndarray, anchors: np.ndarray, dims: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (r (T, K) distances, u (T, K, dims) unit vectors anchor -> position)."""
+    diff = x[:, None, :dims] - anchors[None, :, :]
+    r = np.maximum(np.sqrt((diff * diff).sum(-1)), 1e-9)
+    return r, diff / r[..., None]
+
+
+def _huber_var(y: np.ndarray, hph: np.ndarray, var: np.ndarray, cfg: TrackConfig) -> np.ndarray:
+    """Return the Huber-weighted measurement variance r / w, iterated to its fixed point."""
+    r = var.copy()
+    if cfg.huber_k <= 0:
+        return r
+    k_sd = cfg.huber_k * np.sqrt(var)
+    for _ in range(cfg.huber_iters):
+        e = np.abs(y) * r / (hph + r)  # residual of the updated state (linearized)
+        w = np.minimum(1.0, k_sd / np.maximum(e, 1e-12))
+        r = var / w
+    return r
+
+
+def _scalar_update(st: _State, anchors: np.ndarray, coef: np.ndarray, z: np.ndarray,
+                   var: np.ndarray, valid: np.ndarray, dims: int, cfg: TrackConfig
+                   ) -> tuple[np.ndarray, ...]:
+    """Update the tracks with one scalar measurement each (where ``valid``).
+
+    coef (T, K); z, var (T,). Returns (innovation y, its variance S, rejected, used), (T,).
+    """
+    diff = st.x[:, None, :dims] - anchors[None, :, :]
+    r = np.sqrt((diff * diff).sum(-1))
+    hp = ((coef / np.maximum(r, 1e-9))[:, :, None] * diff).sum(1)
+    pht = (st.p[:, :, :dims] @ hp[:, :, None])[:, :, 0]
+    hph = (hp * pht[:, :dims]).sum(-1)
+    y = z - (coef * r).sum(-1)
+    s = hph + var
+    rejected = valid & (y * y > cfg.gate_sigma**2 * s)
+    used = valid & ~rejected
+    r_w = _huber_var(y, hph, var, cfg)
+    gain = pht * np.where(used, 1.0 / (hph + r_w), 0.0)[:, None]
+    st.x = st.x + gain * y[:, None]
+    st.p = st.p - gain[:, :, None] * pht[:, None, :]
+    return y, s, rejected, used
+
+
+def _nlos_keep(st: _State, anchors: np.ndarray, toa: np.ndarray, var: np.ndarray,
+               heard: np.ndarray, dims: int, cfg: TrackConfig) -> np.ndarray:
+    """Return (T, K) the heard anchors that are not late beyond the one-sided NLOS gate."""
+    if cfg.nlos_sigma <= 0:
+        return heard
+    r, u = _ranges(st.x, anchors, dims)
+    e = np.where(heard, toa - r, np.nan)
+    spread = np.einsum("tkd,tde,tke->tk", u, st.p[:, :dims, :dims], u) + var
+    with np.errstate(all="ignore"):
+        offset = np.nanmedian(np.where(heard.sum(1, keepdims=True) > 0, e, 0.0), axis=1)
+    late = heard & (e - offset[:, None] > cfg.nlos_sigma * np.sqrt(np.maximum(spread, 1e-12)))
+    return heard & ~late
+
+
+def _frame_measurements(toa: np.ndarray, var: np.ndarray, keep: np.ndarray
+                        ) -> tuple[np.ndarray, ...]:
+    """Return the frame's whitened reference pairs and their raw form.
+
+    toa, var, keep (T, K). Returns coef_w (T, M, K), z_w (T, M), valid (T, M), ref (T,),
+    b (T, M) (-1 padding), coef (T, M, K), z (T, M), var_pair (T, M); M = K - 1.
+    """
+    t_count, k_count = toa.shape
+    m = max(k_count - 1, 1)
+    ref = np.where(keep.any(1), np.argmax(keep, axis=1), -1)
+    other = keep & (np.arange(k_count)[None, :] != ref[:, None])
+    # the other anchors, in survey order, packed to the front of M slots
+    rank = np.cumsum(other, axis=1) - 1
+    rows, cols = np.nonzero(other)
+    b = np.full((t_count, m), -1, dtype=np.int64)
+    b[rows, rank[rows, cols]] = cols
+    valid = (b >= 0) & (ref[:, None] >= 0)
+    tr = np.arange(t_count)[:, None]
+    safe_b, safe_ref = np.maximum(b, 0), np.maximum(ref, 0)
+    v_ref = var[np.arange(t_count), safe_ref]
+    z = np.where(valid, toa[tr, safe_b] - toa[np.arange(t_count), safe_ref][:, None], 0.0)
+    var_pair = np.where(valid, var[tr, safe_b] + v_ref[:, None], 1.0)
+    coef = np.zeros((t_count, m, k_count))
+    coef[rows, rank[rows, cols], cols] = 1.0
+    vr, vc = np.nonzero(valid)
+    coef[vr, vc, safe_ref[vr]] = -1.0
+    cov = np.where(valid[:, :, None] & valid[:, None, :], v_ref[:, None, None], 0.0)
+    cov += np.eye(m)[None] * np.where(valid, var[tr, safe_b], 1.0)[:, None, :]
+    chol = np.linalg.cholesky(cov)
+    z_w = np.linalg.solve(chol, z[..., None])[..., 0]
+    coef_w = np.linalg.solve(chol, coef)
+    return coef_w, z_w, valid, ref, b, coef, z, var_pair
+
+
+def _validate(anchors_m: np.ndarray, t_s: np.ndarray, snaps: Snapshots, dims: int) -> np.ndarray:
+    if dims not in (2, 3):
+        raise TrackError(f"track: dims must be 2 or 3, got {dims!r}")
+    a = np.asarray(anchors_m, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] < dims or not np.isfinite(a[:, :dims]).all():
+        raise TrackError(f"track: anchors_m must be finite (K, 3), got shape {a.shape}")
+    if t_s.ndim != 2 or snaps.t_s.shape[0] != t_s.shape[0]:
+        raise TrackError("track: epochs and snapshots must have one row per tag")
+    return a[:, :dims]
+
+
+def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Snapshots,
+              *, dims: int = 3, cfg: TrackConfig | None = None) -> TrackResult:
+    """Return the causal track of T tags over their epochs (see the module docstring).
+
+    anchors_m (K, 3) metres; ``epochs`` one sample or one frame per epoch; ``snaps`` the
+    snapshot fixes to start and reacquire from.
+    """
+    cfg = cfg or TrackConfig()
+    anchors = _validate(anchors_m, epochs.t_s, snaps, dims)
+    t_count, e_count = epochs.t_s.shape
+    k_count = len(anchors)
+    frames = isinstance(epochs, FrameEpochs)
+    m = max(k_count - 1, 1) if frames else 1
+    nx = order(cfg.model) * dims
+    st = _State(np.zeros((t_count, nx)), np.tile(np.eye(nx), (t_count, 1, 1)),
+                np.zeros(t_count, bool), np.full(t_count, np.nan), np.zeros(t_count, np.int64),
+                np.zeros(t_count, np.int64))
+    out_x, out_xp = np.full((t_count, e_count, nx), np.nan), np.full((t_count, e_count, nx), np.nan)
+    out_p = np.full((t_count, e_count, nx, nx), np.nan)
+    out_pp = np.full_like(out_p, np.nan)
+    dt_all = np.zeros((t_count, e_count))
+    segment, live_all = np.zeros((t_count, e_count), bool), np.zeros((t_count, e_count), bool)
+    pa, pb = np.full((t_count, e_count, m), -1), np.full((t_count, e_count, m), -1)
+    innov, sig = np.full((t_count, e_count, m), np.nan), np.full((t_count, e_count, m), np.nan)
+    rej = np.zeros((t_count, e_count, m), bool)
+    eye_k = np.eye(k_count)
+    if not frames:
+        ok = ((epochs.a >= 0) & (epochs.b >= 0) & np.isfinite(epochs.z_m)
+              & np.isfinite(epochs.var_m2) & (epochs.var_m2 > 0))
+        pair_a, pair_b = np.where(ok, epochs.a, 0), np.where(ok, epochs.b, 0)
+        pair_z, pair_var = np.where(ok, epochs.z_m, 0.0), np.where(ok, epochs.var_m2, 1.0)
+    for k in range(e_count):
+        t = epochs.t_s[:, k]
+        present = np.isfinite(t)
+        pos_var = st.p.diagonal(axis1=1, axis2=2)[:, :dims].sum(1)
+        need = present & (~st.live | (st.gated_run >= cfg.reset_after)
+                          | (pos_var > cfg.lost_sigma_m**2))
+        if need.any():
+            segment[:, k] = _acquire(st, need, t, snaps, dims, cfg)
+        live = present & st.live
+        if not live.any():
+            continue
+        dt = np.where(live, t - np.where(np.isfinite(st.t_last), st.t_last, t), 0.0)
+        _predict(st, dt, dims, cfg)
+        out_xp[:, k], out_pp[:, k], dt_all[:, k] = st.x, st.p, dt
+        if frames:
+            toa, var = epochs.toa_m[:, k], epochs.var_m2[:, k]
+            heard = live[:, None] & np.isfinite(toa)
+            keep = _nlos_keep(st, anchors, np.nan_to_num(toa), var, heard, dims, cfg)
+            coef_w, z_w, valid, ref, b, coef, z, var_pair = _frame_measurements(
+                np.nan_to_num(toa), np.where(heard, var, 1.0), keep)
+            r, u = _ranges(st.x, anchors, dims)
+            innov[:, k] = np.where(valid, z - (coef * r[:, None, :]).sum(-1), np.nan)
+            hp = np.einsum("tmk,tkd->tmd", coef, u)
+            hph = np.einsum("tmd,tde,tme->tm", hp, st.p[:, :dims, :dims], hp)
+            sig[:, k] = np.where(valid, np.sqrt(hph + var_pair), np.nan)
+            pa[:, k] = np.where(valid, ref[:, None], -1)
+            pb[:, k] = b
+            late = heard & ~keep
+            used_any = np.zeros(t_count, bool)
+            gated_any = late.any(1)
+            for j in range(m):
+                _, _, g, used = _scalar_update(st, anchors, coef_w[:, j], z_w[:, j],
+                                               np.ones(t_count), valid[:, j] & live, dims, cfg)
+                rej[:, k, j] = g | (valid[:, j] & late[np.arange(t_count), np.maximum(ref, 0)])
+                used_any |= used
+                gated_any |= g
+            # a late anchor is rejected with the pair it would have made with the reference
+            lr, lc = np.nonzero(late)
+            for i, c in zip(lr.tolist(), lc.tolist()):
+                slot = np.flatnonzero(pa[i, k] < 0)
+                if slot.size:
+                    pa[i, k, slot[0]], pb[i, k, slot[0]] = max(int(ref[i]), 0), c
+                    rej[i, k, slot[0]] = True
+                    z_late = epochs.toa_m[i, k, c] - epochs.toa_m[i, k, max(int(ref[i]), 0)]
+                    r_i, _ = _ranges(out_xp[i, k][None], anchors, dims)
+                    innov[i, k, slot[0]] = z_late - (r_i[0, c] - r_i[0, max(int(ref[i]), 0)])
+        else:
+            a_i, b_i = pair_a[:, k], pair_b[:, k]
+            valid = live & ok[:, k]
+            y, s_var, g, used_any = _scalar_update(st, anchors, eye_k[b_i] - eye_k[a_i],
+                                                   pair_z[:, k], pair_var[:, k], valid, dims, cfg)
+            innov[:, k, 0] = np.where(valid, y, np.nan)
+            sig[:, k, 0] = np.where(valid, np.sqrt(s_var), np.nan)
+            pa[:, k, 0], pb[:, k, 0] = np.where(valid, a_i, -1), np.where(valid, b_i, -1)
+            rej[:, k, 0] = g
+            gated_any = g
+        st.gated_run = np.where(used_any, 0, st.gated_run + (gated_any & ~used_any))
+        st.t_last = np.where(live, t, st.t_last)
+        out_x[:, k], out_p[:, k] = st.x, st.p
+        live_all[:, k] = live
+    out_x[~live_all], out_p[~live_all] = np.nan, np.nan
+    return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live_all, pa, pb, innov,
+                       sig, rej, st.lost)
