@@ -22,7 +22,8 @@ class PipelineOutput:
     status "ok" or why the frame was rejected; n_anchors (n,); measurements: one row per
     fix per anchor pair (columns fix, anchor_a, anchor_b, ddiff_m, sigma_m, gated,
     residual_m); clock_traces: one row per anchor per SYNC (empty without clocks);
-    counts: event and rejection counts; timings_s: seconds per stage.
+    counts: event and rejection counts; timings_s: seconds per stage; velocity_mps (n, 3)
+    the track's velocity (None for snapshot fixes; z NaN in 2-D).
     """
 
     dims: int
@@ -35,6 +36,7 @@ class PipelineOutput:
     clock_traces: pd.DataFrame
     counts: dict[str, int]
     timings_s: dict[str, float] = field(default_factory=dict)
+    velocity_mps: np.ndarray | None = None
 
 
 class StageTimer:
@@ -176,4 +178,5 @@ def concat_outputs(outs: list[PipelineOutput], dims: int) -> PipelineOutput:
         meas,
         pd.concat([o.clock_traces for o in outs], ignore_index=True),
         {},
+        velocity_mps=None if any(o.velocity_mps is None for o in outs) else cat("velocity_mps"),
     )

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -25,6 +25,8 @@ from workbench.pipelines.output import PipelineOutput
 from workbench.pipelines.solve import Progress
 from workbench.pipelines.tdoa_meas import run_measurements
 from workbench.pipelines.tdoa_raw import run_radio
+from workbench.pipelines.tdoa_track import run_meas_track, run_radio_track
+from workbench.pipelines.track_params import TrackMode, TrackParams
 from workbench.pipelines.twr import run_twr, twr_methods
 
 
@@ -60,8 +62,10 @@ class LogTables(Protocol):
     def tdoa(self) -> pd.DataFrame: ...
 
 
-def _radio(name: str, summary: str, clock: ClockModel, solver: SolverKind) -> Method:
-    config = MethodConfig(clock_model=clock, solver=SolverParams(kind=solver))
+def _radio(name: str, summary: str, clock: ClockModel, solver: SolverKind,
+           track: TrackMode = TrackMode.OFF) -> Method:
+    config = MethodConfig(clock_model=clock, solver=SolverParams(kind=solver),
+                          track=TrackParams(mode=track))
     return Method(name, summary, Layer.RADIO, config)
 
 
@@ -113,12 +117,38 @@ METHODS: dict[str, Method] = {
             Layer.TDOA,
             _MEAS_DEFAULTS,
         ),
+        _radio(
+            "tdoa-track",
+            "Kalman clock + EKF over single TDoA pairs (whitened per frame), Huber, gated",
+            ClockModel.KF,
+            SolverKind.GN,
+            TrackMode.FILTER,
+        ),
+        _radio(
+            "tdoa-smooth",
+            "RTS-smoothed clock + EKF over single TDoA pairs + RTS track smoother (offline)",
+            ClockModel.RTS,
+            SolverKind.GN,
+            TrackMode.SMOOTH,
+        ),
+        Method(
+            "tdoa-meas-track",
+            "logged TDoA differences: EKF over single samples, Huber, gated",
+            Layer.TDOA,
+            replace(_MEAS_DEFAULTS, track=TrackParams(mode=TrackMode.FILTER)),
+        ),
+        Method(
+            "tdoa-meas-smooth",
+            "logged TDoA differences: EKF over single samples + RTS track smoother (offline)",
+            Layer.TDOA,
+            replace(_MEAS_DEFAULTS, track=TrackParams(mode=TrackMode.SMOOTH)),
+        ),
         *(
             Method(
                 s.name,
                 s.summary,
                 Layer.RANGES if s.layer == "ranges" else Layer.TWR,
-                MethodConfig(twr=s.params),
+                MethodConfig(twr=s.params, track=TrackParams(mode=s.track)),
             )
             for s in twr_methods()
         ),
@@ -164,10 +194,17 @@ def run_method(
 ) -> PipelineOutput:
     """Return the fixes of ``method`` with ``config`` over the log's tables."""
     try:
+        tracked = config.track.mode is not TrackMode.OFF
         if method.layer is Layer.TDOA:
-            return run_measurements(log.tdoa, survey, config, tag, progress)
+            run = run_meas_track if tracked else run_measurements
+            return run(log.tdoa, survey, config, tag, progress)
         if method.layer in (Layer.TWR, Layer.RANGES):
-            return run_twr(log, config.twr, survey, tag, progress)
+            smooth = config.track.mode is TrackMode.SMOOTH
+            return run_twr(log, config.twr, survey, tag, progress, smooth=smooth)
+        if tracked:
+            return run_radio_track(
+                log.rx, log.tx, survey, config, tag, progress, getattr(log, "boot", None)
+            )
         return run_radio(log.rx, log.tx, survey, config, tag, progress, getattr(log, "boot", None))
     except MethodError as err:
         raise MethodError(f"{method.name}: {err}") from err

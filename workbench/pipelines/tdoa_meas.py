@@ -42,7 +42,7 @@ def window_index(t_ns: np.ndarray, params: WindowParams) -> tuple[np.ndarray, np
     return idx, right - 1
 
 
-def _samples(tdoa: pd.DataFrame, survey: Survey, tag: str | None) -> tuple[pd.DataFrame, int]:
+def tdoa_samples(tdoa: pd.DataFrame, survey: Survey, tag: str | None) -> tuple[pd.DataFrame, int]:
     """Return (samples of surveyed anchor pairs sorted by tag and time, unsurveyed count)."""
     if not len(tdoa):
         raise MethodError(
@@ -121,7 +121,7 @@ def run_measurements(
     anchors = tuple(survey.anchors)
     anchors_m, dims = survey.positions(list(anchors)), survey.dimensions
     with timer.stage("windows"):
-        df, unsurveyed = _samples(tdoa, survey, tag)
+        df, unsurveyed = tdoa_samples(tdoa, survey, tag)
         if not len(df):
             raise MethodError("no tdoa row names two surveyed anchors")
         idx, newest = _windows(df, config.window)

@@ -49,7 +49,7 @@ def frame_status(est: ClockEstimate, batch: TdoaBatch, dims: int) -> np.ndarray:
     return status
 
 
-def _toa(est: ClockEstimate, batch: TdoaBatch) -> np.ndarray:
+def arrivals_m(est: ClockEstimate, batch: TdoaBatch) -> np.ndarray:
     """Return (n, K) arrival times x c, metres from each frame's earliest, without gated anchors."""
     t = est.t_sync_ticks.copy()
     rows, cols = np.nonzero(batch.gated)
@@ -87,7 +87,7 @@ def _solve(
     n = len(batch.pair_a)
     pre = frame_status(est, batch, epochs.dims)
     todo = np.flatnonzero(pre == "")
-    toa = _toa(est, batch)
+    toa = arrivals_m(est, batch)
     sigma = np.sqrt(anchor_variances_m2(est.var_ticks2, config.clock.rx_var_ticks2, True))
     solved = solve_fixes(
         epochs.anchors_m,
@@ -132,6 +132,17 @@ def _run_epochs(
     progress: Progress | None,
 ) -> PipelineOutput:
     """Return the fixes of the frames of one sync-node time base."""
+    return solve_epochs(epochs, survey, config, timer, progress)[0]
+
+
+def solve_epochs(
+    epochs: Epochs,
+    survey: Survey,
+    config: MethodConfig,
+    timer: StageTimer,
+    progress: Progress | None,
+) -> tuple[PipelineOutput, ClockEstimate, TdoaBatch]:
+    """Return (fixes, clock estimate, TDoA batch) of the frames of one sync-node time base."""
     with timer.stage("clock"):
         est = estimate_clocks(
             config.clock_model, epochs.syncs, epochs.frames.rx_ticks, config.clock
@@ -167,9 +178,10 @@ def _run_epochs(
         )
     f = epochs.frames
     counts = {"measurements_gated_physical": int(batch.gated.sum())}
-    return PipelineOutput(
+    out = PipelineOutput(
         epochs.dims, f.t_ns, f.tag, f.seq, fixes, n_anchors, details, est.trace, counts
     )
+    return out, est, batch
 
 
 def run_radio(

@@ -37,12 +37,13 @@ class TrackParams:
 
     mode: TrackMode = TrackMode.OFF
     model: MotionModel = MotionModel.CV
-    psd: float = 2.0
+    psd: float = 5.0
     gate_sigma: float = 4.0
     huber_k: float = 1.345
     huber_iters: int = 3
     nlos_sigma: float = 3.0
     reset_after: int = 10
+    snapshot_gate_sigma: float = 5.0
     lost_sigma_m: float = 3.0
     reacquire_age_s: float = 1.0
     init_vel_sigma_m_s: float = 1.0

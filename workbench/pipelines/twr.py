@@ -30,6 +30,7 @@ from workbench.epochs.exchanges import assemble_exchanges, exchange_ranges
 from workbench.epochs.twr import Epochs, build_epochs
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
+from workbench.pipelines.track_params import TrackMode
 from workbench.pipelines.twr_params import RangeSource, TwrParams, TwrSolver
 from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 from workbench.solvers.twoanchor import HistoryConfig, solve_with_history
@@ -56,6 +57,7 @@ class TwrMethodSpec:
     summary: str
     layer: str
     params: TwrParams
+    track: TrackMode = TrackMode.OFF
 
 
 def twr_methods() -> list[TwrMethodSpec]:
@@ -72,7 +74,11 @@ def twr_methods() -> list[TwrMethodSpec]:
         TwrMethodSpec("twr-lsq", "DS-TWR ranges, least squares (TRF) on the range cost; two-anchor "
                       "mode with bounds and history", "radio", replace(p, solver=TwrSolver.TRF)),
         TwrMethodSpec("twr-ekf", "DS-TWR or logged ranges, constant-velocity EKF over single "
-                      "ranges with the tag's range bias, Huber-weighted and gated", "radio", replace(p, solver=TwrSolver.EKF)),
+                      "ranges with the tag's range bias, Huber-weighted and gated", "radio",
+                      replace(p, solver=TwrSolver.EKF)),
+        TwrMethodSpec("twr-smooth", "DS-TWR or logged ranges, the twr-ekf track RTS-smoothed "
+                      "over the whole log (offline)", "radio", replace(p, solver=TwrSolver.EKF),
+                      TrackMode.SMOOTH),
         TwrMethodSpec("twr-meas", "logged ranges (imported data): each anchor's latest range in "
                       "a window, batched least squares", "ranges",
                       replace(p, solver=TwrSolver.BATCHED, source=RangeSource.RANGES)),
@@ -152,11 +158,11 @@ def _empty(n: int) -> FixBatch:
 
 
 def _solve_tag(e: Epochs, anchors_m: np.ndarray, dims: int, params: TwrParams,
-               bounds: Bounds | None) -> FixBatch:
+               bounds: Bounds | None, smooth: bool = False) -> FixBatch:
     """Return one fix per epoch of one tag by the configured solver or tracker."""
     sigma = np.sqrt(e.var_m2)
     if TwrSolver(params.solver) is TwrSolver.EKF:
-        return _track(e, anchors_m, dims, params)
+        return _track(e, anchors_m, dims, params, smooth)
     solver = Solver(TwrSolver(params.solver).value)
     if params.history:
         start = np.array(params.start_m) if params.start_m else None
@@ -166,8 +172,10 @@ def _solve_tag(e: Epochs, anchors_m: np.ndarray, dims: int, params: TwrParams,
                  min_meas=None)
 
 
-def _track(e: Epochs, anchors_m: np.ndarray, dims: int, params: TwrParams) -> FixBatch:
-    """Return the EKF's state per epoch, started at the first windowed fix that solves."""
+def _track(e: Epochs, anchors_m: np.ndarray, dims: int, params: TwrParams,
+           smooth: bool = False) -> FixBatch:
+    """Return the EKF's state per epoch (RTS-smoothed with ``smooth``), started at the first
+    windowed fix that solves."""
     full = np.flatnonzero(np.isfinite(e.range_m).sum(axis=1) >= dims + 1)[:20]
     first = solve_batched(anchors_m, e.range_m[full], dims=dims, sigma_m=np.sqrt(e.var_m2[full]))
     ok = np.flatnonzero(first.ok)
@@ -180,7 +188,7 @@ def _track(e: Epochs, anchors_m: np.ndarray, dims: int, params: TwrParams) -> Fi
                     huber_k=params.huber_k)
     r, v = e.arriving()
     track = run_ekf(anchors_m, e.t_ns[i0:], e.trigger[i0:], r[i0:], v[i0:], first.xyz_m[ok[0]],
-                    dims=dims, cfg=cfg)
+                    dims=dims, cfg=cfg, smooth=smooth)
     fb = track.fixes
     if cfg.has_bias:
         log.info("twr-ekf: tag %s range bias %+.3f +- %.3f m at the end", e.tag[0],
@@ -210,9 +218,10 @@ def _measurements(ep: Epochs, fb: FixBatch, anchors_m: np.ndarray, dims: int,
 
 
 def run_twr(log_: Any, params: TwrParams, survey: Survey, tag: str | None = None,
-            progress: Progress | None = None) -> PipelineOutput:
+            progress: Progress | None = None, smooth: bool = False) -> PipelineOutput:
     """Return the fixes of a TWR method with ``params`` over the log's tables (one per epoch).
 
+    ``smooth``: the EKF's track is RTS-smoothed (twr-smooth).
     ``log_`` needs rx and tx (exchanges) or ranges; raises MethodError when it has neither,
     when a range names an anchor missing from the survey, or when too few anchors remain.
     """
@@ -231,7 +240,7 @@ def run_twr(log_: Any, params: TwrParams, survey: Survey, tag: str | None = None
     tags = pd.unique(ep.tag)
     for k, name in enumerate(tags):
         rows = np.flatnonzero(ep.tag == name)
-        one = _solve_tag(ep.select(rows), anchors_m, dims, params, bounds)
+        one = _solve_tag(ep.select(rows), anchors_m, dims, params, bounds, smooth)
         for f, arr in parts.items():
             arr[rows] = getattr(one, f)
         if progress is not None:

@@ -46,6 +46,8 @@ BASE_COLUMNS = (
 COV_Z_COLUMNS = ("cov_xz_m2", "cov_yz_m2", "cov_zz_m2")
 TAIL_COLUMNS = ("n_anchors", "residual_rms_m", "status")
 TRUTH_COLUMNS = ("truth_x_m", "truth_y_m", "truth_z_m", "err_m")
+#: Columns of a track's estimates (after the tail columns): its velocity.
+VELOCITY_COLUMNS = ("vx_mps", "vy_mps", "vz_mps")
 
 
 class EstimatesFormatError(WorkbenchError, ValueError):
@@ -157,6 +159,8 @@ def estimates_frame(out: PipelineOutput, label: str, truth: pd.DataFrame | None)
         residual_rms_m=f.residual_rms_m,
         status=str_categorical(f.status),
     )
+    if out.velocity_mps is not None:
+        cols.update(zip(VELOCITY_COLUMNS, out.velocity_mps.T))
     if truth is not None and len(truth):
         p = truth_at(truth, out.t_ns, cols["tag"])
         d = f.xyz_m[:, : out.dims] - p[:, : out.dims]

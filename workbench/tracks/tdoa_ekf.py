@@ -27,9 +27,10 @@ Robustness, per scalar update:
   left (a late reference would bias every pair of the frame).
 
 The track starts from a snapshot fix (the caller's per-epoch least-squares fixes), is lost
-after ``reset_after`` rejected measurements in a row or when its position sigma exceeds
-``lost_sigma_m``, and then reacquires from the newest snapshot fix no older than
-``reacquire_age_s`` (else it reopens its position covariance). A gap over ``max_dt_s``
+after ``reset_after`` rejected measurements in a row, when it disagrees with ``reset_after``
+snapshot fixes in a row (by ``snapshot_gate_sigma``), when it leaves the bounds, or when its
+position sigma exceeds ``lost_sigma_m``, and then reacquires from the newest snapshot fix no
+older than ``reacquire_age_s`` (else it reopens its position covariance). A gap over ``max_dt_s``
 restarts the velocity. Each reacquisition starts a new segment, over which the smoother
 (workbench/tracks/rts.py) does not reach.
 
@@ -54,7 +55,7 @@ class TrackConfig:
     model: MotionModel = MotionModel.CV
     #: Spectral density of the driving noise: m^2/s^3 (white acceleration, CV) or m^2/s^5
     #: (white jerk, CA).
-    psd: float = 2.0
+    psd: float = 5.0
     gate_sigma: float = 4.0
     #: Huber's constant on the normalized residual; 0: every ungated measurement at full weight.
     huber_k: float = 1.345
@@ -62,6 +63,9 @@ class TrackConfig:
     #: One-sided per-anchor NLOS gate of a frame, in predicted sigmas; 0: off.
     nlos_sigma: float = 3.0
     reset_after: int = 10
+    #: A track farther from the snapshot fixes than this many sigmas (their covariance and
+    #: its own), at reset_after snapshot fixes in a row, is lost; 0: off.
+    snapshot_gate_sigma: float = 5.0
     lost_sigma_m: float = 3.0
     reacquire_age_s: float = 1.0
     init_vel_sigma_m_s: float = 1.0
@@ -76,7 +80,7 @@ class TrackConfig:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise TrackError(f"track: {name} must be a positive number, got {value!r}")
-        for name in ("huber_k", "nlos_sigma"):
+        for name in ("huber_k", "nlos_sigma", "snapshot_gate_sigma"):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise TrackError(f"track: {name} must be a number >= 0, got {value!r}")
@@ -163,6 +167,7 @@ class _State:
     t_last: np.ndarray  # (T,)
     gated_run: np.ndarray  # (T,) int
     lost: np.ndarray  # (T,) int
+    apart_run: np.ndarray  # (T,) int: snapshot fixes in a row the track disagreed with
 
 
 def _initial_cov(var_pos: float, dims: int, cfg: TrackConfig) -> np.ndarray:
@@ -196,6 +201,7 @@ def _acquire(st: _State, need: np.ndarray, t: np.ndarray, snaps: Snapshots, dims
         st.live[i] = True
         st.t_last[i] = t[i]
         st.gated_run[i] = 0
+        st.apart_run[i] = 0
         started[i] = True
     return started
 
@@ -208,10 +214,8 @@ def _predict(st: _State, dt: np.ndarray, dims: int, cfg: TrackConfig) -> None:
         st.x[long_gap, v] = 0.0
         st.p[long_gap, v, :] = 0.0
         st.p[long_gap, :, v] = 0.0
-        init = _initial_cov(1.0, dims, cfg)
-        st.p[np.ix_(long_gap, range(dims, st.x.shape[1]), range(dims, st.x.shape[1]))] = init[
-            dims:, dims:
-        ]
+        rest = np.arange(dims, st.x.shape[1])
+        st.p[np.ix_(long_gap, rest, rest)] = _initial_cov(1.0, dims, cfg)[dims:, dims:]
     f, q = transition(np.minimum(dt, cfg.max_dt_s), dims, cfg.model, cfg.psd)
     st.x = (f @ st.x[:, :, None])[:, :, 0]
     p = f @ st.p @ f.transpose(0, 2, 1) + q
@@ -320,23 +324,58 @@ def _validate(anchors_m: np.ndarray, t_s: np.ndarray, snaps: Snapshots, dims: in
     return a[:, :dims]
 
 
+def _snapshot_at_epochs(t_s: np.ndarray, snaps: Snapshots, dims: int
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Return (xyz (T, E, dims), var (T, E)) of the snapshot fix made at each epoch (NaN: none)."""
+    xyz = np.full(t_s.shape + (dims,), np.nan)
+    var = np.full(t_s.shape, np.nan)
+    for i in range(len(t_s)):
+        ts = snaps.t_s[i]
+        n = int(np.isfinite(ts).sum())
+        if not n:
+            continue
+        j = np.clip(np.searchsorted(ts[:n], t_s[i], side="left"), 0, n - 1)
+        same = np.abs(ts[j] - t_s[i]) < 1e-6
+        xyz[i, same] = snaps.xyz_m[i, j[same], :dims]
+        var[i, same] = snaps.var_m2[i, j[same]]
+    return xyz, var
+
+
+def _apart(st: _State, snap_xyz: np.ndarray, snap_var: np.ndarray, live: np.ndarray,
+           dims: int, cfg: TrackConfig) -> None:
+    """Count the snapshot fixes in a row the live tracks disagree with."""
+    if cfg.snapshot_gate_sigma <= 0:
+        return
+    fresh = live & np.isfinite(snap_var)
+    d = st.x[:, :dims] - np.nan_to_num(snap_xyz)
+    var = st.p.diagonal(axis1=1, axis2=2)[:, :dims].sum(1) + dims * np.nan_to_num(snap_var)
+    far = fresh & ((d * d).sum(1) > cfg.snapshot_gate_sigma**2 * var)
+    st.apart_run = np.where(fresh, np.where(far, st.apart_run + 1, 0), st.apart_run)
+
+
 def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Snapshots,
-              *, dims: int = 3, cfg: TrackConfig | None = None) -> TrackResult:
+              *, dims: int = 3, cfg: TrackConfig | None = None,
+              bounds_m: tuple[np.ndarray, np.ndarray] | None = None) -> TrackResult:
     """Return the causal track of T tags over their epochs (see the module docstring).
 
     anchors_m (K, 3) metres; ``epochs`` one sample or one frame per epoch; ``snaps`` the
-    snapshot fixes to start and reacquire from.
+    snapshot fixes to start and reacquire from; ``bounds_m`` (low (3,), high (3,)): a
+    track that leaves them is lost.
     """
     cfg = cfg or TrackConfig()
     anchors = _validate(anchors_m, epochs.t_s, snaps, dims)
     t_count, e_count = epochs.t_s.shape
     k_count = len(anchors)
-    frames = isinstance(epochs, FrameEpochs)
-    m = max(k_count - 1, 1) if frames else 1
+    frames = epochs if isinstance(epochs, FrameEpochs) else None
+    pairs = epochs if isinstance(epochs, PairEpochs) else None
+    m = max(k_count - 1, 1) if frames is not None else 1
     nx = order(cfg.model) * dims
     st = _State(np.zeros((t_count, nx)), np.tile(np.eye(nx), (t_count, 1, 1)),
                 np.zeros(t_count, bool), np.full(t_count, np.nan), np.zeros(t_count, np.int64),
-                np.zeros(t_count, np.int64))
+                np.zeros(t_count, np.int64), np.zeros(t_count, np.int64))
+    snap_xyz, snap_var = _snapshot_at_epochs(epochs.t_s, snaps, dims)
+    low = np.asarray(bounds_m[0], float)[:dims] if bounds_m is not None else np.full(dims, -np.inf)
+    high = np.asarray(bounds_m[1], float)[:dims] if bounds_m is not None else np.full(dims, np.inf)
     out_x, out_xp = np.full((t_count, e_count, nx), np.nan), np.full((t_count, e_count, nx), np.nan)
     out_p = np.full((t_count, e_count, nx, nx), np.nan)
     out_pp = np.full_like(out_p, np.nan)
@@ -346,17 +385,18 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
     innov, sig = np.full((t_count, e_count, m), np.nan), np.full((t_count, e_count, m), np.nan)
     rej = np.zeros((t_count, e_count, m), bool)
     eye_k = np.eye(k_count)
-    if not frames:
-        ok = ((epochs.a >= 0) & (epochs.b >= 0) & np.isfinite(epochs.z_m)
-              & np.isfinite(epochs.var_m2) & (epochs.var_m2 > 0))
-        pair_a, pair_b = np.where(ok, epochs.a, 0), np.where(ok, epochs.b, 0)
-        pair_z, pair_var = np.where(ok, epochs.z_m, 0.0), np.where(ok, epochs.var_m2, 1.0)
+    if pairs is not None:
+        ok = ((pairs.a >= 0) & (pairs.b >= 0) & np.isfinite(pairs.z_m)
+              & np.isfinite(pairs.var_m2) & (pairs.var_m2 > 0))
+        pair_a, pair_b = np.where(ok, pairs.a, 0), np.where(ok, pairs.b, 0)
+        pair_z, pair_var = np.where(ok, pairs.z_m, 0.0), np.where(ok, pairs.var_m2, 1.0)
     for k in range(e_count):
         t = epochs.t_s[:, k]
         present = np.isfinite(t)
         pos_var = st.p.diagonal(axis1=1, axis2=2)[:, :dims].sum(1)
-        need = present & (~st.live | (st.gated_run >= cfg.reset_after)
-                          | (pos_var > cfg.lost_sigma_m**2))
+        outside = ((st.x[:, :dims] < low) | (st.x[:, :dims] > high)).any(1)
+        need = present & (~st.live | (st.gated_run >= cfg.reset_after) | outside
+                          | (st.apart_run >= cfg.reset_after) | (pos_var > cfg.lost_sigma_m**2))
         if need.any():
             segment[:, k] = _acquire(st, need, t, snaps, dims, cfg)
         live = present & st.live
@@ -365,8 +405,8 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
         dt = np.where(live, t - np.where(np.isfinite(st.t_last), st.t_last, t), 0.0)
         _predict(st, dt, dims, cfg)
         out_xp[:, k], out_pp[:, k], dt_all[:, k] = st.x, st.p, dt
-        if frames:
-            toa, var = epochs.toa_m[:, k], epochs.var_m2[:, k]
+        if frames is not None:
+            toa, var = frames.toa_m[:, k], frames.var_m2[:, k]
             heard = live[:, None] & np.isfinite(toa)
             keep = _nlos_keep(st, anchors, np.nan_to_num(toa), var, heard, dims, cfg)
             coef_w, z_w, valid, ref, b, coef, z, var_pair = _frame_measurements(
@@ -394,7 +434,7 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
                 if slot.size:
                     pa[i, k, slot[0]], pb[i, k, slot[0]] = max(int(ref[i]), 0), c
                     rej[i, k, slot[0]] = True
-                    z_late = epochs.toa_m[i, k, c] - epochs.toa_m[i, k, max(int(ref[i]), 0)]
+                    z_late = frames.toa_m[i, k, c] - frames.toa_m[i, k, max(int(ref[i]), 0)]
                     r_i, _ = _ranges(out_xp[i, k][None], anchors, dims)
                     innov[i, k, slot[0]] = z_late - (r_i[0, c] - r_i[0, max(int(ref[i]), 0)])
         else:
@@ -408,6 +448,7 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
             rej[:, k, 0] = g
             gated_any = g
         st.gated_run = np.where(used_any, 0, st.gated_run + (gated_any & ~used_any))
+        _apart(st, snap_xyz[:, k], snap_var[:, k], live, dims, cfg)
         st.t_last = np.where(live, t, st.t_last)
         out_x[:, k], out_p[:, k] = st.x, st.p
         live_all[:, k] = live

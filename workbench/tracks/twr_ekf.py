@@ -21,6 +21,8 @@ gate pulls the track by a bounded amount. After ``reset_after`` rejections in a 
 position covariance is reopened (the tag was lost) and the next ``reset_after`` ranges are
 taken ungated at full weight while the track reacquires.
 The filter is per event by nature; the matrices are at most 7 x 7, so plain numpy.
+``smooth=True`` runs the RTS smoother (workbench/tracks/rts.py) over the whole track
+afterwards; a reacquisition or a velocity restart is a boundary it does not cross.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import numpy as np
 
 from workbench.model.errors import TwrError
 from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
+from workbench.tracks.rts import rts_smooth
 
 
 @dataclass(frozen=True, slots=True)
@@ -152,13 +155,15 @@ def run_ekf(
     *,
     dims: int = 2,
     cfg: EkfConfig | None = None,
+    smooth: bool = False,
 ) -> EkfTrack:
     """Return the track of one tag: a fix per range, the filter's state after that range.
 
     anchors_m (K, 3); t_ns (n,) int64 ascending; anchor_idx (n,) column into anchors_m;
     range_m, var_m2 (n,); x0_m (3,) the starting position (the filter starts at rest, with
     zero range bias, at t_ns[0]). A rejected range gives status "residual_gate" and no
-    position; after a gap over ``max_dt_s`` the velocity is reset to rest.
+    position; after a gap over ``max_dt_s`` the velocity is reset to rest. ``smooth``: the
+    fixes are the RTS-smoothed states.
     """
     cfg = cfg or EkfConfig()
     a = np.asarray(anchors_m, dtype=np.float64)[:, :dims]
@@ -176,8 +181,14 @@ def run_ekf(
     h = np.zeros(nx)
     if cfg.has_bias:
         h[-1] = 1.0
+    hist = _History(n, nx) if smooth else None
     for i in range(n):
-        x, p = _predict(x, p, (int(t[i]) - int(t[i - 1])) * 1e-9 if i else 0.0, dims, cfg)
+        dt_s = (int(t[i]) - int(t[i - 1])) * 1e-9 if i else 0.0
+        if hist is not None:
+            hist.before(i, x, p, dt_s, dims, cfg)
+        x, p = _predict(x, p, dt_s, dims, cfg)
+        if hist is not None:
+            hist.predicted(i, x, p)
         diff = x[:dims] - a[anchor_idx[i]]
         dist = max(float(np.sqrt(diff @ diff)), 1e-9)
         h[:dims] = diff / dist
@@ -186,6 +197,8 @@ def run_ekf(
         innov[i] = abs(y)
         if gated_run >= cfg.reset_after:  # lost: reopen the position, reacquire
             p = _reopened(p, dims, cfg)
+            if hist is not None:
+                hist.boundary[i] = True
             s = float(h @ p @ h) + float(var_m2[i])
             reacquire = cfg.reset_after
         if reacquire:  # the next reset_after ranges are taken ungated, at full weight
@@ -195,18 +208,58 @@ def run_ekf(
             gated_run += 1
             status[i] = FixStatus.RESIDUAL_GATE.value
             bias[i], bias_sd[i] = _bias_of(x, p, cfg)
+            if hist is not None:
+                hist.filtered(i, x, p)
             continue
         else:
             z = abs(y) / np.sqrt(s)
         gated_run = 0
         var = _huber_var(float(var_m2[i]), s, z, cfg.huber_k)
         x, p = _update(x, p, h, y, var)
+        if hist is not None:
+            hist.filtered(i, x, p)
         xyz[i, :dims] = x[:dims]
         cov[i, :dims, :dims] = p[:dims, :dims]
         bias[i], bias_sd[i] = _bias_of(x, p, cfg)
     n_meas = (status == FixStatus.OK.value).astype(np.int64)
+    if hist is not None:
+        xs, ps = hist.smoothed()
+        ok = status == FixStatus.OK.value
+        xyz[ok, :dims], cov[ok, :dims, :dims] = xs[ok, :dims], ps[ok, :dims, :dims]
+        bias = np.where(ok, xs[:, -1], bias) if cfg.has_bias else bias
     fixes = FixBatch(xyz, cov, np.where(n_meas == 1, innov, np.nan), n_meas, status)
     return EkfTrack(fixes, bias, bias_sd)
+
+
+class _History:
+    """The filter's predictions and posteriors per range, for the RTS smoother."""
+
+    def __init__(self, n: int, nx: int) -> None:
+        self.x_p, self.x_f = np.zeros((1, n, nx)), np.zeros((1, n, nx))
+        self.p_p, self.p_f = np.zeros((1, n, nx, nx)), np.zeros((1, n, nx, nx))
+        self.f, self.q = np.tile(np.eye(nx), (1, n, 1, 1)), np.zeros((1, n, nx, nx))
+        self.boundary = np.zeros(n, dtype=bool)
+        self.boundary[0] = True
+
+    def before(self, i: int, x: np.ndarray, p: np.ndarray, dt_s: float, d: int,
+               cfg: EkfConfig) -> None:
+        """Record the transition into range i (a velocity restart is a boundary)."""
+        if dt_s > cfg.max_dt_s:
+            self.boundary[i] = True
+        elif dt_s > 0:
+            self.f[0, i], self.q[0, i] = _transition(dt_s, d, cfg)
+
+    def predicted(self, i: int, x: np.ndarray, p: np.ndarray) -> None:
+        self.x_p[0, i], self.p_p[0, i] = x, p
+
+    def filtered(self, i: int, x: np.ndarray, p: np.ndarray) -> None:
+        self.x_f[0, i], self.p_f[0, i] = x, p
+
+    def smoothed(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return (x (n, nx), p (n, nx, nx)) smoothed."""
+        xs, ps = rts_smooth(self.x_f, self.p_f, self.x_p, self.p_p, self.f, self.q,
+                            self.boundary[None])
+        return xs[0], ps[0]
 
 
 def _bias_of(x: np.ndarray, p: np.ndarray, cfg: EkfConfig) -> tuple[float, float]:

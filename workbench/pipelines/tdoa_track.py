@@ -1,0 +1,342 @@
+"""The track stage of the TDoA methods: snapshot fixes -> EKF over single measurements [-> RTS].
+
+``tdoa-track`` / ``tdoa-smooth`` (radio events): the raw pipeline up to its per-frame
+fixes (epochs, clock model, TDoA batch, least squares); each frame's mapped arrivals and
+their variances (clock model + timestamp noise) become one epoch of the EKF
+(workbench/tracks/tdoa_ekf.py), which whitens the frame's reference pairs; the snapshot
+fixes start and reacquire the track. ``tdoa-meas-track`` / ``tdoa-meas-smooth`` (the
+tdoa table): each logged sample is one epoch; the windowed ``tdoa-meas`` fixes start the
+track. ``[track] mode = "smooth"`` runs RTS over the whole track afterwards.
+
+Output: one row per frame (per sample), or per tag at ``[track] rate_hz`` from its first to
+its last tracked epoch, with the state's position covariance and its velocity. The
+measurement details hold, per epoch per pair, the innovation against the prediction
+(``residual_m``), its predicted sigma and whether the gates rejected it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pandas as pd
+
+from workbench.epochs.tdoa import Epochs, assemble_epochs
+from workbench.measurements.tdoa import anchor_variances_m2
+from workbench.model.survey import Survey
+from workbench.pipelines.config import MethodConfig
+from workbench.pipelines.output import (
+    PipelineOutput,
+    StageTimer,
+    concat_outputs,
+    measurement_frame,
+)
+from workbench.pipelines.solve import Progress
+from workbench.pipelines.tdoa_meas import run_measurements, tdoa_samples
+from workbench.pipelines.tdoa_raw import arrivals_m, solve_epochs
+from workbench.pipelines.track_params import TrackMode, TrackParams
+from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
+from workbench.solvers.tdoa import gate_physical
+from workbench.tracks.motion import transition
+from workbench.tracks.rts import rts_smooth, smooth_at
+from workbench.tracks.tdoa_ekf import (
+    FrameEpochs,
+    PairEpochs,
+    Snapshots,
+    TrackConfig,
+    TrackResult,
+    run_track,
+)
+
+log = logging.getLogger(__name__)
+
+#: A track farther than this outside the infrastructure's bounding box is lost, metres.
+LOST_MARGIN_M = 2.0
+
+
+@dataclass(frozen=True)
+class Lockstep:
+    """Rows of a time-ordered table laid out per tag: idx (T, E) row numbers, -1 padding."""
+
+    tags: np.ndarray
+    idx: np.ndarray
+
+    @property
+    def present(self) -> np.ndarray:
+        """Return (T, E) True where an epoch exists."""
+        return self.idx >= 0
+
+    def take(self, values: np.ndarray, fill: float | int) -> np.ndarray:
+        """Return values[idx] (T, E, ...) with ``fill`` on padding."""
+        out = np.asarray(values)[np.maximum(self.idx, 0)]
+        pad = ~self.present
+        if out.ndim > 2:
+            pad = pad.reshape(pad.shape + (1,) * (out.ndim - 2))
+        return np.where(pad, fill, out)
+
+
+def lockstep(tag: np.ndarray, t_ns: np.ndarray) -> Lockstep:
+    """Return the per-tag layout of rows with tags ``tag`` (n,) and times ``t_ns`` (n,)."""
+    tags, codes = np.unique(np.asarray(tag).astype(str), return_inverse=True)
+    order_ = np.lexsort((np.asarray(t_ns), codes))
+    counts = np.bincount(codes, minlength=len(tags))
+    starts = np.cumsum(counts) - counts
+    sorted_codes = codes[order_]
+    pos = np.arange(len(order_)) - starts[sorted_codes]
+    idx = np.full((len(tags), int(counts.max(initial=0))), -1, dtype=np.int64)
+    idx[sorted_codes, pos] = order_
+    return Lockstep(tags, idx)
+
+
+def snapshots(layout: Lockstep, t_s: np.ndarray, fixes: FixBatch, tag: np.ndarray, dims: int
+              ) -> Snapshots:
+    """Return the ok snapshot fixes per tag of ``layout``, with their per-axis variance."""
+    ok = fixes.ok & np.isfinite(fixes.xyz_m[:, :dims]).all(1)
+    cov = np.nan_to_num(fixes.cov_m2[:, :dims, :dims])
+    var = np.trace(cov, axis1=1, axis2=2) / dims
+    rows = [np.flatnonzero(ok & (np.asarray(tag).astype(str) == name)) for name in layout.tags]
+    width = max((len(r) for r in rows), default=0)
+    ts, xyz = np.full((len(rows), width), np.nan), np.full((len(rows), width, dims), np.nan)
+    vs = np.full((len(rows), width), np.nan)
+    for i, r in enumerate(rows):
+        r = r[np.argsort(t_s[r], kind="stable")]
+        ts[i, : len(r)], xyz[i, : len(r)], vs[i, : len(r)] = t_s[r], fixes.xyz_m[r, :dims], var[r]
+    return Snapshots(ts, xyz, vs)
+
+
+def _fq(res: TrackResult, dims: int, cfg: TrackConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Return (F, Q) (T, E, nx, nx) of the filter's prediction into each epoch."""
+    t_count, e_count = res.dt_s.shape
+    f, q = transition(np.minimum(res.dt_s.ravel(), cfg.max_dt_s), dims, cfg.model, cfg.psd)
+    nx = f.shape[-1]
+    return f.reshape(t_count, e_count, nx, nx), q.reshape(t_count, e_count, nx, nx)
+
+
+def _boundary(res: TrackResult, cfg: TrackConfig) -> np.ndarray:
+    """Return (T, E) True where an epoch does not follow its predecessor by the motion model."""
+    return res.segment | ~res.live | (res.dt_s > cfg.max_dt_s)
+
+
+def smoothed(res: TrackResult, dims: int, cfg: TrackConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Return (x, p) of the RTS-smoothed track, (T, E, nx) and (T, E, nx, nx)."""
+    f, q = _fq(res, dims, cfg)
+    return rts_smooth(res.x, res.p, res.x_pred, res.p_pred, f, q, _boundary(res, cfg))
+
+
+def _at_rate(res: TrackResult, x: np.ndarray, p: np.ndarray, t_s: np.ndarray, rate_hz: float,
+             smooth: bool, dims: int, cfg: TrackConfig
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return (tag index (m,), tau (m,) s, x (m, nx), p (m, nx, nx)) on a fixed-rate grid."""
+    tags: list[np.ndarray] = []
+    taus: list[np.ndarray] = []
+    ks: list[np.ndarray] = []
+    for i in range(len(t_s)):
+        live = np.flatnonzero(res.live[i])
+        if not live.size:
+            continue
+        grid = np.arange(t_s[i, live[0]], t_s[i, live[-1]] + 0.5 / rate_hz, 1.0 / rate_hz)
+        tags.append(np.full(len(grid), i))
+        taus.append(grid)
+        ks.append(live[np.maximum(np.searchsorted(t_s[i, live], grid, side="right") - 1, 0)])
+    ti = np.concatenate(tags) if tags else np.empty(0, np.int64)
+    tau = np.concatenate(taus) if taus else np.empty(0)
+    k = np.concatenate(ks) if ks else np.empty(0, np.int64)
+    f_to, q_to = transition(np.minimum(tau - t_s[ti, k], cfg.max_dt_s), dims, cfg.model, cfg.psd)
+    e_count = res.live.shape[1]
+    nxt = np.minimum(k + 1, e_count - 1)
+    has_next = smooth & (k + 1 < e_count) & ~_boundary(res, cfg)[ti, nxt]
+    f_from, q_from = transition(np.where(has_next, t_s[ti, nxt] - tau, 0.0), dims, cfg.model,
+                                cfg.psd)
+    xs, ps = smooth_at(res.x[ti, k] if smooth else x[ti, k], res.p[ti, k] if smooth else p[ti, k],
+                       res.x_pred[ti, nxt], res.p_pred[ti, nxt], x[ti, nxt], p[ti, nxt],
+                       f_to, q_to, f_from, q_from, has_next)
+    return ti, tau, xs, ps
+
+
+def _fix_batch(x: np.ndarray, p: np.ndarray, live: np.ndarray, n_meas: np.ndarray,
+               rms: np.ndarray, dims: int) -> tuple[FixBatch, np.ndarray]:
+    """Return (FixBatch, velocity (n, 3)) of states x (n, nx), p (n, nx, nx)."""
+    n = len(x)
+    xyz, cov, vel = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
+    xyz[live, :dims] = x[live, :dims]
+    cov[live, :dims, :dims] = p[live, :dims, :dims]
+    vel[live, :dims] = x[live, dims : 2 * dims]
+    status = np.where(live, FixStatus.OK.value, FixStatus.TOO_FEW_MEASUREMENTS.value)
+    return FixBatch(xyz, cov, rms, n_meas, status.astype(STATUS_DTYPE)), vel
+
+
+@dataclass(frozen=True)
+class _Source:
+    """The rows the epochs came from: host time, tag, seq, and names of the anchor columns."""
+
+    t_ns: np.ndarray
+    tag: np.ndarray
+    seq: np.ndarray
+    anchor_names: tuple[str, ...]
+    t0_ns: int
+
+
+def track_output(res: TrackResult, layout: Lockstep, src: _Source, ddiff_m: np.ndarray,
+                 params: TrackParams, dims: int, counts: dict[str, int]) -> PipelineOutput:
+    """Return the PipelineOutput of a track: per source row, or at ``params.rate_hz``.
+
+    ``ddiff_m`` (T, E, M): the measured difference of each pair slot (for the details).
+    """
+    cfg = params.filter_config()
+    smooth = params.mode is TrackMode.SMOOTH
+    x, p = smoothed(res, dims, cfg) if smooth else (res.x, res.p)
+    used = (res.pair_a >= 0) & ~res.rejected
+    n_used = used.sum(-1)
+    sq = np.where(used, res.innovation_m, 0.0) ** 2
+    rms = np.where(n_used > 0, np.sqrt(sq.sum(-1) / np.maximum(n_used, 1)), np.nan)
+    t_s = layout.take((src.t_ns - src.t0_ns) * 1e-9, np.nan)
+    if params.rate_hz > 0:
+        ti, tau, xr, pr = _at_rate(res, x, p, t_s, params.rate_hz, smooth, dims, cfg)
+        n = len(tau)
+        fixes, vel = _fix_batch(xr, pr, np.ones(n, bool), np.zeros(n, np.int64),
+                                np.full(n, np.nan), dims)
+        t_ns = src.t0_ns + np.round(tau * 1e9).astype(np.int64)
+        tag, seq = layout.tags[ti].astype(object), np.full(n, -1, np.int64)
+        # each epoch's measurements belong to the first output row at or after it
+        row_of = np.full(layout.idx.shape, -1)
+        for i in range(len(layout.tags)):
+            mine = np.flatnonzero(ti == i)
+            if mine.size:
+                at = np.searchsorted(tau[mine], t_s[i], side="left")
+                row_of[i] = np.where(np.isfinite(t_s[i]), mine[np.minimum(at, mine.size - 1)], -1)
+    else:
+        n = len(src.t_ns)
+        rows = layout.idx[layout.present]
+        xs, ps = np.full((n, x.shape[-1]), np.nan), np.full((n,) + p.shape[-2:], np.nan)
+        live, n_meas, rms_rows = np.zeros(n, bool), np.zeros(n, np.int64), np.full(n, np.nan)
+        xs[rows], ps[rows] = x[layout.present], p[layout.present]
+        live[rows], n_meas[rows], rms_rows[rows] = (res.live[layout.present],
+                                                    n_used[layout.present], rms[layout.present])
+        fixes, vel = _fix_batch(xs, ps, live, n_meas, rms_rows, dims)
+        t_ns, tag, seq = src.t_ns, src.tag, src.seq
+        row_of = layout.idx
+    details = _details(res, row_of, ddiff_m, src.anchor_names)
+    counts = {**counts, "measurements_rejected": int(res.rejected.sum()),
+              "track_lost": int(res.lost.sum())}
+    return PipelineOutput(dims, t_ns, tag, seq, fixes, fixes.n_meas.copy(), details,
+                          pd.DataFrame(), counts, velocity_mps=vel)
+
+
+def _details(res: TrackResult, row_of: np.ndarray, ddiff_m: np.ndarray,
+             names: tuple[str, ...]) -> pd.DataFrame:
+    """Return a row per epoch per pair: fix (output row), pair, ddiff, sigma, gated, innovation."""
+    keep = (res.pair_a >= 0) & (row_of[..., None] >= 0)
+    fix = np.broadcast_to(row_of[..., None], keep.shape)[keep]
+    order_ = np.argsort(fix, kind="stable")
+    a, b = res.pair_a[keep][order_], res.pair_b[keep][order_]
+    frame = measurement_frame(names, a[:, None], b[:, None], ddiff_m[keep][order_][:, None],
+                              res.sigma_m[keep][order_][:, None],
+                              res.rejected[keep][order_][:, None],
+                              res.innovation_m[keep][order_][:, None])
+    return frame.assign(fix=fix[order_])
+
+
+def _t0(t_ns: np.ndarray) -> int:
+    return int(np.min(t_ns)) if len(t_ns) else 0
+
+
+def run_meas_track(tdoa: pd.DataFrame, survey: Survey, config: MethodConfig,
+                   tag: str | None = None, progress: Progress | None = None) -> PipelineOutput:
+    """Return the track of every tag over the logged TDoA samples (one epoch per sample)."""
+    timer = StageTimer()
+    anchors = tuple(survey.anchors)
+    anchors_m, dims = survey.positions(list(anchors)), survey.dimensions
+    with timer.stage("snapshots"):
+        snap = run_measurements(tdoa, survey, replace(config, track=TrackParams()), tag, progress)
+    with timer.stage("samples"):
+        df, unsurveyed = tdoa_samples(tdoa, survey, tag)
+        a, b = df["a"].to_numpy(), df["b"].to_numpy()
+        z = df["ddiff_m"].to_numpy()
+        gated = np.zeros(len(df), bool)
+        if config.gating.physical:
+            gated = ~gate_physical(anchors_m, a[:, None], b[:, None], z[:, None],
+                                   config.gating.physical_margin_m, dims=dims)[:, 0]
+        var = df["var_m2"].to_numpy()
+        default = config.track.sigma_m or config.window.sigma_m
+        var = np.where(np.isfinite(var) & (var > 0) & (config.track.sigma_m == 0), var,
+                       default**2)
+        t_ns = df["t_ns"].to_numpy(np.int64)
+        layout = lockstep(df["tag"].to_numpy(), t_ns)
+        t0 = _t0(t_ns)
+        t_s = (t_ns - t0) * 1e-9
+        epochs = PairEpochs(layout.take(t_s, np.nan), layout.take(np.where(gated, -1, a), -1),
+                            layout.take(b, -1), layout.take(z, np.nan), layout.take(var, np.nan))
+        snaps = snapshots(layout, (snap.t_ns - t0) * 1e-9, snap.fixes, snap.tag, dims)
+    with timer.stage("track"):
+        res = run_track(anchors_m, epochs, snaps, dims=dims, cfg=config.track.filter_config(),
+                        bounds_m=survey.bounds_m(LOST_MARGIN_M))
+    counts = {"tdoa_samples": len(df), "tdoa_samples_unsurveyed": unsurveyed,
+              "samples_gated_physical": int(gated.sum())}
+    with timer.stage("output"):
+        src = _Source(t_ns, df["tag"].to_numpy(dtype=object), np.full(len(df), -1, np.int64),
+                      anchors, t0)
+        out = track_output(res, layout, src, layout.take(z, np.nan)[..., None], config.track,
+                           dims, counts)
+    _log_track(out, res)
+    return replace(out, timings_s=timer.seconds)
+
+
+def _frame_ddiff(res: TrackResult, layout: Lockstep, toa: np.ndarray) -> np.ndarray:
+    """Return (T, E, M) toa[b] - toa[a] of each pair slot of the track (NaN where none)."""
+    t = layout.take(toa, np.nan)
+    ti = np.arange(t.shape[0])[:, None, None]
+    ei = np.arange(t.shape[1])[None, :, None]
+    a, b = np.maximum(res.pair_a, 0), np.maximum(res.pair_b, 0)
+    dd = t[ti, ei, b] - t[ti, ei, a]
+    return np.where(res.pair_a >= 0, dd, np.nan)
+
+
+def _track_epochs(ep: Epochs, survey: Survey, config: MethodConfig, timer: StageTimer,
+                  progress: Progress | None, t0: int) -> PipelineOutput:
+    """Return the track of the frames of one sync-node time base."""
+    snap, est, batch = solve_epochs(ep, survey, config, timer, progress)
+    with timer.stage("track"):
+        toa = arrivals_m(est, batch)
+        var = anchor_variances_m2(est.var_ticks2, config.clock.rx_var_ticks2,
+                                  config.measurements.clock_variance)
+        f = ep.frames
+        layout = lockstep(f.tag, f.t_ns)
+        t_s = (f.t_ns - t0) * 1e-9
+        epochs = FrameEpochs(layout.take(t_s, np.nan), layout.take(toa, np.nan),
+                             layout.take(var, np.nan))
+        snaps = snapshots(layout, t_s, snap.fixes, f.tag, ep.dims)
+        res = run_track(ep.anchors_m, epochs, snaps, dims=ep.dims,
+                        cfg=config.track.filter_config(),
+                        bounds_m=survey.bounds_m(LOST_MARGIN_M))
+        src = _Source(f.t_ns, f.tag, f.seq, ep.syncs.anchors, t0)
+        out = track_output(res, layout, src, _frame_ddiff(res, layout, toa), config.track,
+                           ep.dims, snap.counts)
+    _log_track(out, res)
+    return replace(out, clock_traces=snap.clock_traces)
+
+
+def run_radio_track(rx: pd.DataFrame, tx: pd.DataFrame, survey: Survey, config: MethodConfig,
+                    tag: str | None = None, progress: Progress | None = None,
+                    boot: pd.DataFrame | None = None) -> PipelineOutput:
+    """Return the track of every tag over the RANGE frames of the RX/TX tables."""
+    timer = StageTimer()
+    with timer.stage("epochs"):
+        parts, counts = assemble_epochs(rx, tx, survey, config.epochs, tag, boot,
+                                        config.gating.nlos_gap_db)
+    t0 = min((_t0(p.frames.t_ns) for p in parts if len(p.frames.t_ns)), default=0)
+    outs = [_track_epochs(ep, survey, config, timer, progress, t0) for ep in parts]
+    out = concat_outputs(outs, survey.dimensions)
+    for o in outs:
+        for key, value in o.counts.items():
+            counts[key] = counts.get(key, 0) + value
+    return replace(out, counts=counts, timings_s=timer.seconds)
+
+
+def _log_track(out: PipelineOutput, res: TrackResult) -> None:
+    log.info("track: %d rows, %d ok, %d measurements rejected, lost %d times",
+             len(out.t_ns), int(out.fixes.ok.sum()), int(res.rejected.sum()), int(res.lost.sum()))
+
+
+__all__ = ["Lockstep", "lockstep", "run_meas_track", "run_radio_track", "smoothed",
+           "snapshots", "track_output"]
