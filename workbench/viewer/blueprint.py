@@ -32,6 +32,8 @@ ANCHORS_USED = "anchors used"
 SKEW = "clock skew (ppm)"
 OFFSET = "clock offset residual (ns)"
 INNOVATION = "KF innovation (ns)"
+TRACK_INNOVATION = "track innovation (m)"
+TRACK_GATE = "track gate (sigma)"
 HEALTH = "gateway health (cumulative)"
 REJECTIONS = "rejected fixes"
 
@@ -149,7 +151,8 @@ def build_blueprint(layout: Layout) -> rrb.Blueprint:
     )
     right_parts = [
         _stack([_series_view(layout, ERROR), _series_view(layout, RESIDUAL)]),
-        _stack([_series_view(layout, p) for p in (SKEW, OFFSET, INNOVATION)], tabs=True),
+        _stack([_series_view(layout, p) for p in (SKEW, OFFSET, INNOVATION, TRACK_INNOVATION,
+                                                   TRACK_GATE)], tabs=True),
         _stack([_series_view(layout, p) for p in (RATE, ANCHORS_USED, HEALTH)], tabs=True),
     ]
     right = _stack(right_parts)

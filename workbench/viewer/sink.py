@@ -41,6 +41,7 @@ from workbench.viewer.entities import (
     sync_map,
     trace_of,
 )
+from workbench.viewer.tracks import track_items
 
 __all__ = ["DEFAULT_CONNECT_URL", "DEFAULT_THIN_HYPERBOLAE_MAX", "MethodTrace", "RerunSinkError",
            "SinkReport", "add_rerun_arguments", "default_rrd_path", "log_replay",
@@ -149,7 +150,7 @@ def _items(traces: list[MethodTrace], log_: Any, survey: Survey,
     steps: dict[str, int] = {}
     for k, tr in enumerate(traces):
         more, steps[tr.method] = method_items(tr, k, tr.survey or survey, thin_max)
-        items += more
+        items += more + track_items(tr, k)
     items += gateway_items(getattr(log_, "status", None), sync_map(traces[0].clock))
     return items, steps
 
