@@ -20,13 +20,14 @@ $(STAMP): pyproject.toml
 
 DEMO_LOG := data_samples/drone-flight.mcap
 
+# The paper's method (tdoa-kf) beside the best offline one (tdoa-smooth) in one summary and one .rrd.
 demo: $(STAMP)
 	@mkdir -p $(OUT)
-	$(BIN)/uwb-replay $(DEMO_LOG) --method tdoa-kf \
-		--estimates $(OUT)/drone-flight.tdoa-kf.parquet --rrd $(OUT)/drone-flight.tdoa-kf.rrd
+	$(BIN)/uwb-replay $(DEMO_LOG) --method tdoa-kf,tdoa-smooth \
+		--estimates $(OUT)/drone-flight.parquet --rrd $(OUT)/drone-flight.rrd
 	@echo
-	@echo "Output is in $(OUT)/: the fixes table drone-flight.tdoa-kf.parquet and the Rerun recording"
-	@echo "drone-flight.tdoa-kf.rrd. Open the recording with:  $(BIN)/rerun $(OUT)/drone-flight.tdoa-kf.rrd"
+	@echo "Output is in $(OUT)/: the estimates of both methods drone-flight.parquet and the Rerun recording"
+	@echo "drone-flight.rrd. Open the recording with:  $(BIN)/rerun $(OUT)/drone-flight.rrd"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
@@ -42,6 +43,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_replay.py
 	$(BIN)/python benchmarks/bench_rerun.py
 	$(BIN)/python benchmarks/bench_twr.py
+	$(BIN)/python benchmarks/bench_track.py
 	$(BIN)/python benchmarks/bench_record.py
 
 # The README picture: tdoa and tdoa-kf over the paper room at 300 ms, rendered headless

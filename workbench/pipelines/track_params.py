@@ -41,7 +41,7 @@ class TrackParams:
     gate_sigma: float = 4.0
     huber_k: float = 1.345
     huber_iters: int = 3
-    nlos_sigma: float = 3.0
+    nlos_sigma: float = 5.0
     reset_after: int = 10
     snapshot_gate_sigma: float = 5.0
     lost_sigma_m: float = 3.0

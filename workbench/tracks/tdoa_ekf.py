@@ -61,7 +61,7 @@ class TrackConfig:
     huber_k: float = 1.345
     huber_iters: int = 3
     #: One-sided per-anchor NLOS gate of a frame, in predicted sigmas; 0: off.
-    nlos_sigma: float = 3.0
+    nlos_sigma: float = 5.0
     reset_after: int = 10
     #: A track farther from the snapshot fixes than this many sigmas (their covariance and
     #: its own), at reset_after snapshot fixes in a row, is lost; 0: off.

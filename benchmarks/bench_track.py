@@ -1,0 +1,127 @@
+"""Track benchmark: TDoA measurements per second through the EKF, and the track methods' RMSE
+against their snapshot counterparts on moving-tag sessions.
+
+    .venv/bin/python benchmarks/bench_track.py [--quick]
+
+Part 1 runs the lockstep EKF (workbench/tracks/tdoa_ekf.py) over seeded streams of single
+TDoA samples (6 anchors, 400 Hz per tag, 0.1 m noise, 2 % wrap outliers) for 1, 10 and 50
+tags at once and prints measurements per CPU second (process time; the machine is shared).
+Part 2 replays the bundled drone flight and the two scenarios of benchmarks/scenarios
+(simulated here into a temporary directory) with tdoa-kf / tdoa-track and tdoa-rts /
+tdoa-smooth. RMSE is printed over the frames both methods of a pair fixed ("common": a
+snapshot method cannot fix a frame with too few anchors, a track reports every frame) and
+over every row of the track; the ratio is the common one. Part 3: the final fix of the
+static Crazyflie recording (log05) with tdoa-meas-track.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from workbench.importers.crazyflie import import_crazyflie
+from workbench.logformat.reader import read_log
+from workbench.replay.run import replay
+from workbench.sim.scenario import load_scenario
+from workbench.sim.session import deliver_world, write_log
+from workbench.sim.world import simulate
+from workbench.tracks.tdoa_ekf import PairEpochs, Snapshots, run_track
+
+ROOT = Path(__file__).resolve().parent.parent
+ANCHORS = np.array([[0, 0, 0.3], [12, 0, 3.5], [12, 10, 0.3], [0, 10, 3.5], [6, 0, 2],
+                    [6, 10, 2.0]])
+PAIRS = (("tdoa-kf", "tdoa-track", 0.8), ("tdoa-rts", "tdoa-smooth", 0.6))
+
+
+def _stream(tags: int, n: int, seed: int = 1) -> tuple[PairEpochs, Snapshots]:
+    rng = np.random.default_rng(seed)
+    t = np.tile(np.arange(n) / 400.0, (tags, 1))
+    phase = rng.uniform(0, 6, (tags, 1))
+    w = 2 * np.pi / 10.0
+    truth = np.stack([6 + 3 * np.cos(w * t + phase), 5 + 3 * np.sin(w * t + phase),
+                      1.5 + 0.5 * np.sin(t)], -1)
+    a = rng.integers(0, 6, (tags, n))
+    b = (a + rng.integers(1, 6, (tags, n))) % 6
+    z = (np.linalg.norm(truth - ANCHORS[b], axis=-1) - np.linalg.norm(truth - ANCHORS[a], axis=-1)
+         + 0.1 * rng.standard_normal((tags, n)))
+    bad = rng.random((tags, n)) < 0.02
+    z[bad] += rng.uniform(20, 60, bad.sum())
+    return (PairEpochs(t, a, b, z, np.full((tags, n), 0.01)),
+            Snapshots(t[:, :1], truth[:, :1], np.full((tags, 1), 0.05)))
+
+
+def throughput(quick: bool) -> None:
+    print("EKF throughput (CV, 3-D, one logged sample per epoch, lockstep over tags)")
+    print(f"{'tags':>5} {'measurements':>13} {'CPU s':>7} {'meas/s':>9}")
+    for tags in (1, 10, 50):
+        n = 1000 if quick else 4000
+        epochs, snaps = _stream(tags, n)
+        start = time.process_time()
+        run_track(ANCHORS, epochs, snaps, dims=3)
+        cpu = time.process_time() - start
+        print(f"{tags:>5} {tags * n:>13} {cpu:>7.2f} {tags * n / cpu:>9.0f}")
+
+
+def _sessions(tmp: Path, quick: bool) -> dict[str, Path]:
+    out = {"drone-flight": ROOT / "data_samples" / "drone-flight.mcap"}
+    if quick:
+        return out
+    for toml in sorted((ROOT / "benchmarks" / "scenarios").glob("*.toml")):
+        path = tmp / f"{toml.stem}.mcap"
+        world = simulate(load_scenario(toml))
+        write_log(path, world, deliver_world(world))
+        out[toml.stem] = path
+    return out
+
+
+def _rmse(err: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(err**2)))
+
+
+def accuracy(tmp: Path, quick: bool) -> None:
+    print("\nRMSE (m) on moving-tag sessions; ratio over the frames both methods fixed")
+    print(f"{'session':<14} {'snapshot':<9} {'common':>7} {'track':<12} {'common':>7} "
+          f"{'all rows':>8} {'ratio':>6} {'target':>7}")
+    for name, path in _sessions(tmp, quick).items():
+        log = read_log(path)
+        for snap_m, track_m, target in PAIRS:
+            a, b = replay(log, snap_m).estimates, replay(log, track_m).estimates
+            both = (a["status"] == "ok").to_numpy() & (b["status"] == "ok").to_numpy()
+            ra, rb = _rmse(a["err_m"].to_numpy()[both]), _rmse(b["err_m"].to_numpy()[both])
+            rall = _rmse(b["err_m"].to_numpy()[(b["status"] == "ok").to_numpy()])
+            mark = "met" if rb / ra <= target else "NOT met"
+            print(f"{name:<14} {snap_m:<9} {ra:>7.3f} {track_m:<12} {rb:>7.3f} {rall:>8.3f} "
+                  f"{rb / ra:>6.2f} {'<= ' + str(target):>7} {mark}")
+
+
+def static_log05(tmp: Path) -> None:
+    data = ROOT / "data_samples" / "real" / "crazyflie-log05"
+    path = tmp / "cf05.mcap"
+    import_crazyflie(data / "log05", data / "anchor_positions.yaml", path)
+    for method in ("tdoa-meas", "tdoa-meas-track", "tdoa-meas-smooth"):
+        e = replay(read_log(path), method).estimates
+        e = e[e["status"] == "ok"]
+        final = e[["x_m", "y_m", "z_m"]].to_numpy()[-1]
+        print(f"log05 {method:<17} final fix ({final[0]:.3f}, {final[1]:.3f}, {final[2]:.3f}) m, "
+              f"{np.linalg.norm(final):.3f} m from the origin (target <= 0.30)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="short streams, bundled log only")
+    args = parser.parse_args()
+    warnings.simplefilter("ignore", RuntimeWarning)
+    throughput(args.quick)
+    with tempfile.TemporaryDirectory() as tmp:
+        accuracy(Path(tmp), args.quick)
+        print()
+        static_log05(Path(tmp))
+
+
+if __name__ == "__main__":
+    main()
