@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tests.support.paths import REAL
-from tests.support.tdoa_synth import SQUARE_ANCHORS, SYNC_M, make_log
+from tests.support.tdoa_synth import SQUARE_ANCHORS, make_log
 from tests.workbench.pipelines.test_tdoa_meas import TAG_M, make_tdoa_log
 from workbench.importers.labyrinth import import_labyrinth
 from workbench.logformat.reader import read_log

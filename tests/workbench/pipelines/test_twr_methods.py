@@ -44,8 +44,9 @@ def _nees(out, xy: tuple[float, float]) -> np.ndarray:
     return np.einsum("ni,nij,nj->n", e, np.linalg.inv(out.fixes.cov_m2[ok, :2, :2]), e)
 
 
-def test_registry_names_the_six_methods() -> None:
-    assert list(SPECS) == ["twr-closed", "twr-powell", "twr-bfgs", "twr-lsq", "twr-ekf", "twr-meas"]
+def test_registry_names_the_seven_methods() -> None:
+    assert list(SPECS) == ["twr-closed", "twr-powell", "twr-bfgs", "twr-lsq", "twr-ekf",
+                           "twr-smooth", "twr-meas"]
     assert all(s.summary for s in SPECS.values())
     assert SPECS["twr-meas"].layer == "ranges"
 

@@ -17,7 +17,8 @@ from workbench.tracks.tdoa_ekf import (
     run_track,
 )
 
-ANCHORS = np.array([[0, 0, 0.3], [12, 0, 3.5], [12, 10, 0.3], [0, 10, 3.5], [6, 0, 2], [6, 10, 2.0]])
+ANCHORS = np.array([[0, 0, 0.3], [12, 0, 3.5], [12, 10, 0.3], [0, 10, 3.5], [6, 0, 2],
+                    [6, 10, 2.0]])
 SIGMA_M = 0.1
 
 
