@@ -33,6 +33,8 @@ ANCHORS_USED = "anchors used"
 SKEW = "clock skew (ppm)"
 OFFSET = "clock offset residual (ns)"
 INNOVATION = "KF innovation (ns)"
+TRACK_INNOVATION = "track innovation (m)"
+TRACK_GATE = "track gate (sigma)"
 HEALTH = "gateway health (cumulative)"
 REJECTIONS = "rejected fixes"
 ALLAN = "Allan deviation (log10 tau s across, log10 adev up)"
@@ -159,7 +161,8 @@ def build_blueprint(layout: Layout) -> rrb.Blueprint:
     )
     right_parts = [
         _stack([_series_view(layout, ERROR), _series_view(layout, RESIDUAL)]),
-        _stack([*(_series_view(layout, p) for p in (SKEW, OFFSET, INNOVATION)),
+        _stack([*(_series_view(layout, p) for p in (SKEW, OFFSET, INNOVATION, TRACK_INNOVATION,
+                                                   TRACK_GATE)),
                 _allan_view(layout)], tabs=True),
         _stack([_series_view(layout, p) for p in (RATE, ANCHORS_USED, HEALTH)], tabs=True),
     ]
