@@ -26,7 +26,8 @@ import pandas as pd
 
 from workbench.model.events import Role
 from workbench.model.survey import Survey, SurveyNode
-from workbench.viewer.sink import MethodTrace, log_replay
+from workbench.viewer.sink import log_replay
+from workbench.viewer.trace import MethodTrace
 
 T0_NS = 1_735_732_800_000_000_000
 

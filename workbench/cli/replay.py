@@ -18,21 +18,19 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-import pandas as pd
-
-from analyses.metrics.accuracy import summarize
 from workbench.cli.guard import guarded
 from workbench.model.errors import WorkbenchError
-from workbench.model.survey import load_survey
-from workbench.pipelines.clock_noise import noise_lines
-from workbench.pipelines.config import MethodConfig
-from workbench.pipelines.pool import warm
-from workbench.pipelines.registry import METHODS
-from workbench.replay.run import ReplayResult, estimates_format, replay, resolve, write_estimates
-from workbench.viewer.sink import add_rerun_arguments, default_rrd_path, run_sinks
+from workbench.pipelines.catalog import SUMMARIES, listing
+from workbench.viewer.options import add_rerun_arguments, default_rrd_path, run_sinks
+
+if TYPE_CHECKING:  # the pipelines, pandas and rerun load when a replay runs, not for --help
+    import numpy as np
+    import pandas as pd
+
+    from workbench.pipelines.config import MethodConfig
+    from workbench.replay.run import ReplayResult
 
 #: Show a progress bar once a log has at least this many fixes to solve.
 PROGRESS_MIN_FIXES = 5000
@@ -58,6 +56,10 @@ def _estimates_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _write_estimates(results: list[ReplayResult], args: argparse.Namespace) -> str:
+    import pandas as pd
+
+    from workbench.replay.run import write_estimates
+
     table = results[0].estimates
     if len(results) > 1:  # several methods: one table, told apart by its method column
         table = pd.concat([r.estimates for r in results], ignore_index=True)
@@ -93,12 +95,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def list_methods() -> str:
     """Return one line per registered method."""
-    width = max(len(n) for n in METHODS)
-    return "\n".join(f"{m.name:<{width}}  {m.summary}" for m in METHODS.values())
+    return listing()
 
 
 def summary_text(result: ReplayResult) -> str:
     """Return the replay summary: fixes, update rate, and accuracy where the log has truth."""
+    import numpy as np
+
+    from analyses.metrics.accuracy import summarize
+
     est = result.estimates
     ok = (est["status"] == "ok").to_numpy()
     t = est["t_ns"].to_numpy()
@@ -128,6 +133,8 @@ def summary_text(result: ReplayResult) -> str:
 
 def _clock_lines(lg: Any, result: ReplayResult) -> list[str]:
     """Return the identified clock table of a radio log (empty for other layers)."""
+    from workbench.pipelines.clock_noise import noise_lines
+
     if lg.rx is None or not len(lg.rx):
         return []
     return noise_lines(lg.rx, lg.tx, result.survey, result.config, getattr(lg, "boot", None))
@@ -135,6 +142,8 @@ def _clock_lines(lg: Any, result: ReplayResult) -> list[str]:
 
 def _split_3d(est: pd.DataFrame, ok: np.ndarray) -> list[str]:
     """Return horizontal and vertical RMSE lines for a 3-D log (none in 2-D)."""
+    import numpy as np
+
     if "cov_zz_m2" not in est.columns or not ok.any():
         return []
     d = est.loc[ok, ["x_m", "y_m", "z_m"]].to_numpy() - est.loc[
@@ -219,11 +228,17 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.log is None or args.method is None:
         raise WorkbenchError("give a LOG and --method NAME (or --list-methods)")
-    from workbench.logformat.reader import read_log
-
     names = [n.strip() for n in args.method.split(",") if n.strip()]
     if not names:
         raise WorkbenchError("--method needs at least one method name")
+    unknown = [n for n in names if n not in SUMMARIES]
+    if unknown:  # before the pipelines load: a misspelt name answers at once
+        raise WorkbenchError(f"unknown method {unknown[0]!r}; methods: {', '.join(SUMMARIES)}")
+    from workbench.logformat.reader import read_log
+    from workbench.model.survey import load_survey
+    from workbench.pipelines.pool import warm
+    from workbench.replay.run import estimates_format, replay, resolve
+
     # bad inputs fail before a long run
     resolved = [_with_workers(resolve(name, args.config), args.workers) for name in names]
     if args.estimates is not None:

@@ -12,6 +12,7 @@ import pandas as pd
 from workbench.clocks.registry import ClockModel
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
+from workbench.pipelines.catalog import SUMMARIES
 from workbench.pipelines.config import (
     GateParams,
     LossKind,
@@ -62,11 +63,11 @@ class LogTables(Protocol):
     def tdoa(self) -> pd.DataFrame: ...
 
 
-def _radio(name: str, summary: str, clock: ClockModel, solver: SolverKind,
+def _radio(name: str, clock: ClockModel, solver: SolverKind,
            track: TrackMode = TrackMode.OFF) -> Method:
     config = MethodConfig(clock_model=clock, solver=SolverParams(kind=solver),
                           track=TrackParams(mode=track))
-    return Method(name, summary, Layer.RADIO, config)
+    return Method(name, SUMMARIES[name], Layer.RADIO, config)
 
 
 _MEAS_DEFAULTS = MethodConfig(
@@ -82,71 +83,64 @@ METHODS: dict[str, Method] = {
     for m in (
         _radio(
             "tdoa",
-            "two-SYNC skew + least squares: the paper's 'no filter'",
             ClockModel.TWO_SYNC,
             SolverKind.GN,
         ),
         _radio(
             "tdoa-kf",
-            "Kalman clock [offset, skew] + least squares: the paper's 'with filter'",
             ClockModel.KF,
             SolverKind.GN,
         ),
         _radio(
             "tdoa-kf-trf",
-            "Kalman clock + scipy least_squares TRF per fix (reference for tdoa-kf; slow)",
             ClockModel.KF,
             SolverKind.TRF,
         ),
         _radio(
             "tdoa-rts",
-            "RTS-smoothed clock (SYNCs on both sides, offline) + least squares",
             ClockModel.RTS,
             SolverKind.GN,
         ),
         _radio(
             "tdoa-lps",
-            "Bitcraze LPS clock-ratio estimator + least squares (peer baseline)",
             ClockModel.LPS,
             SolverKind.GN,
         ),
-        _radio("tdoa-chan", "Kalman clock + Chan & Ho closed form", ClockModel.KF, SolverKind.CHAN),
+        _radio("tdoa-chan", ClockModel.KF, SolverKind.CHAN),
         Method(
             "tdoa-meas",
-            "logged TDoA differences: windowed pairs per tag, soft-L1 TRF, gated",
+            SUMMARIES["tdoa-meas"],
             Layer.TDOA,
             _MEAS_DEFAULTS,
         ),
         _radio(
             "tdoa-track",
-            "Kalman clock + EKF over single TDoA pairs (whitened per frame), Huber, gated",
             ClockModel.KF,
             SolverKind.GN,
             TrackMode.FILTER,
         ),
         _radio(
             "tdoa-smooth",
-            "RTS-smoothed clock + EKF over single TDoA pairs + RTS track smoother (offline)",
             ClockModel.RTS,
             SolverKind.GN,
             TrackMode.SMOOTH,
         ),
         Method(
             "tdoa-meas-track",
-            "logged TDoA differences: EKF over single samples, Huber, gated",
+            SUMMARIES["tdoa-meas-track"],
             Layer.TDOA,
             replace(_MEAS_DEFAULTS, track=TrackParams(mode=TrackMode.FILTER)),
         ),
         Method(
             "tdoa-meas-smooth",
-            "logged TDoA differences: EKF over single samples + RTS track smoother (offline)",
+            SUMMARIES["tdoa-meas-smooth"],
             Layer.TDOA,
             replace(_MEAS_DEFAULTS, track=TrackParams(mode=TrackMode.SMOOTH)),
         ),
         *(
             Method(
                 s.name,
-                s.summary,
+                SUMMARIES[s.name],
                 Layer.RANGES if s.layer == "ranges" else Layer.TWR,
                 MethodConfig(twr=s.params, track=TrackParams(mode=s.track)),
             )

@@ -47,14 +47,14 @@ Progress = Callable[[str, int, int], None]
 
 @dataclass(frozen=True, slots=True)
 class TwrMethodSpec:
-    """A registry entry: name, one line on what it is, its entry layer, its default params.
+    """A registry entry: name, entry layer and default params (its summary is in the
+    catalogue, :mod:`workbench.pipelines.catalog`).
 
     ``layer`` is "radio" (DS-TWR exchanges, or ranges when the log has none) or "ranges"
     (the log's ranges table only).
     """
 
     name: str
-    summary: str
     layer: str
     params: TwrParams
     track: TrackMode = TrackMode.OFF
@@ -64,23 +64,13 @@ def twr_methods() -> list[TwrMethodSpec]:
     """Return the TWR methods' registry entries."""
     p = TwrParams()
     return [
-        TwrMethodSpec("twr-closed", "DS-TWR ranges, closed-form trilateration (3 anchors 2-D; "
-                      "linear least squares with more)", "radio",
-                      replace(p, solver=TwrSolver.CLOSED)),
-        TwrMethodSpec("twr-powell", "DS-TWR ranges, Powell on the range cost; two-anchor mode with "
-                      "bounds and history", "radio", replace(p, solver=TwrSolver.POWELL)),
-        TwrMethodSpec("twr-bfgs", "DS-TWR ranges, BFGS on the range cost; two-anchor mode with "
-                      "history", "radio", replace(p, solver=TwrSolver.BFGS)),
-        TwrMethodSpec("twr-lsq", "DS-TWR ranges, least squares (TRF) on the range cost; two-anchor "
-                      "mode with bounds and history", "radio", replace(p, solver=TwrSolver.TRF)),
-        TwrMethodSpec("twr-ekf", "DS-TWR or logged ranges, constant-velocity EKF over single "
-                      "ranges with the tag's range bias, Huber-weighted and gated", "radio",
-                      replace(p, solver=TwrSolver.EKF)),
-        TwrMethodSpec("twr-smooth", "DS-TWR or logged ranges, the twr-ekf track RTS-smoothed "
-                      "over the whole log (offline)", "radio", replace(p, solver=TwrSolver.EKF),
-                      TrackMode.SMOOTH),
-        TwrMethodSpec("twr-meas", "logged ranges (imported data): each anchor's latest range in "
-                      "a window, batched least squares", "ranges",
+        TwrMethodSpec("twr-closed", "radio", replace(p, solver=TwrSolver.CLOSED)),
+        TwrMethodSpec("twr-powell", "radio", replace(p, solver=TwrSolver.POWELL)),
+        TwrMethodSpec("twr-bfgs", "radio", replace(p, solver=TwrSolver.BFGS)),
+        TwrMethodSpec("twr-lsq", "radio", replace(p, solver=TwrSolver.TRF)),
+        TwrMethodSpec("twr-ekf", "radio", replace(p, solver=TwrSolver.EKF)),
+        TwrMethodSpec("twr-smooth", "radio", replace(p, solver=TwrSolver.EKF), TrackMode.SMOOTH),
+        TwrMethodSpec("twr-meas", "ranges",
                       replace(p, solver=TwrSolver.BATCHED, source=RangeSource.RANGES)),
     ]
 

@@ -8,7 +8,6 @@ talk to Rerun.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import logging
 import os
@@ -35,20 +34,14 @@ from workbench.viewer import blueprint as bp
 from workbench.viewer.allan import allan_frame, allan_items
 from workbench.viewer.columns import Item
 from workbench.viewer.entities import method_items, survey_items
+from workbench.viewer.options import DEFAULT_CONNECT_URL, DEFAULT_THIN_HYPERBOLAE_MAX
 from workbench.viewer.series import gateway_items
 from workbench.viewer.trace import MethodTrace, sync_map, trace_of
 from workbench.viewer.tracks import track_items
 
-__all__ = ["DEFAULT_CONNECT_URL", "DEFAULT_THIN_HYPERBOLAE_MAX", "MethodTrace", "RerunSinkError",
-           "SinkReport", "add_rerun_arguments", "default_rrd_path", "log_replay",
-           "recording_id_for", "run_sinks", "save_screenshot", "trace_of"]
-
 log = logging.getLogger(__name__)
 
 APP_ID = "uwb-workbench"
-DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
-#: At most this many fixes per (method, tag) get hyperbolae; see ``hyperbola_step``.
-DEFAULT_THIN_HYPERBOLAE_MAX = 2000
 #: The headless viewer's start-up notices stay on screen about this long, s.
 _NOTICE_S = 6.0
 _FLUSH_TIMEOUT_S = 120.0
@@ -249,53 +242,6 @@ def _open_sinks(rec: rr.RecordingStream, rrd_path: Path | None, connect_url: str
 
 
 # --------------------------------------------------------------------------- CLI helpers
-
-
-def _count(text: str) -> int:
-    """Return ``text`` as an integer >= 0 (an argparse type)."""
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
-def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the Rerun options: --rrd, --connect [URL], --spawn, --no-rerun, --thin-hyperbolae."""
-    g = parser.add_argument_group(
-        "Rerun output", "with none of --rrd/--connect/--spawn: LOG-stem.METHOD.rrd beside the "
-        "estimates (or the log)")
-    g.add_argument("--rrd", type=Path, metavar="OUT.rrd", help="write the recording to this file")
-    g.add_argument("--connect", nargs="?", const=DEFAULT_CONNECT_URL, default=None, metavar="URL",
-                   help=f"stream to a running Rerun viewer (default {DEFAULT_CONNECT_URL})")
-    g.add_argument("--spawn", action="store_true", help="start a local Rerun viewer, stream to it")
-    g.add_argument("--no-rerun", action="store_true", help="write no Rerun recording at all")
-    g.add_argument("--thin-hyperbolae", type=_count, default=DEFAULT_THIN_HYPERBOLAE_MAX,
-                   metavar="N", help="at most N fixes per tag get hyperbolae, evenly spaced "
-                   f"(default {DEFAULT_THIN_HYPERBOLAE_MAX}; 0: all); fixes are never thinned")
-
-
-def default_rrd_path(log_path: str | Path, methods: Sequence[str],
-                     beside: str | Path | None = None) -> Path:
-    """Return ``LOG-stem.METHOD.rrd`` (methods joined by '+') beside ``beside``, else the log."""
-    p = Path(log_path)
-    directory = Path(beside).parent if beside is not None else p.parent
-    return directory / f"{p.stem}.{'+'.join(methods)}.rrd"
-
-
-def run_sinks(args: argparse.Namespace, results: Sequence[Any] | Any, log_: Any,
-              default_path: str | Path) -> Path | None:
-    """Return the .rrd path written (None: only streamed, or --no-rerun) after logging results.
-
-    With no sink named on the command line the recording goes to ``default_path``.
-    """
-    if args.no_rerun:
-        return None
-    rrd = args.rrd
-    if rrd is None and args.connect is None and not args.spawn:
-        rrd = Path(default_path)
-    report = log_replay(results, log_, rrd_path=rrd, connect_url=args.connect, spawn=args.spawn,
-                        thin_hyperbolae_max=args.thin_hyperbolae or None)
-    return report.rrd_path
 
 
 # --------------------------------------------------------------------------- headless viewer

@@ -12,7 +12,7 @@ PROBE = """
 import sys
 from workbench.cli.{command} import main
 try:
-    main(["--help"])
+    main({args!r})
 except SystemExit:
     pass
 print("loaded:" + ",".join(m for m in {heavy!r} if m in sys.modules))
@@ -20,8 +20,14 @@ print("loaded:" + ",".join(m for m in {heavy!r} if m in sys.modules))
 
 
 @pytest.mark.parametrize(
-    "command", ["sim", "calibrate", "importing", "table2", "record", "compare"])
-def test_help_loads_none_of_the_numeric_stack(command: str) -> None:
-    out = subprocess.run([sys.executable, "-c", PROBE.format(command=command, heavy=HEAVY)],
-                         capture_output=True, text=True, check=True, timeout=60)
+    ("command", "args"),
+    [(c, ["--help"]) for c in ("sim", "calibrate", "importing", "table2", "record", "compare",
+                               "replay")]
+    + [("replay", ["--list-methods"]), ("replay", ["x.mcap", "--method", "tdoa-kf,nope"])],
+)
+def test_help_and_argument_errors_load_none_of_the_numeric_stack(command: str,
+                                                                 args: list[str]) -> None:
+    probe = PROBE.format(command=command, args=args, heavy=HEAVY)
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True, timeout=60)
     assert out.stdout.splitlines()[-1] == "loaded:"

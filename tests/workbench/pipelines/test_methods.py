@@ -9,6 +9,7 @@ import pytest
 from workbench.clocks.base import KfBackend
 from workbench.clocks.registry import ClockModel
 from workbench.model.errors import MethodError
+from workbench.pipelines.catalog import CATALOG, listing
 from workbench.pipelines.config import LossKind, SolverKind
 from workbench.pipelines.registry import METHODS, Layer, configure, get_method, method_label
 
@@ -19,6 +20,11 @@ def test_the_required_methods_are_registered_with_a_summary() -> None:
     assert required <= set(METHODS)
     for m in METHODS.values():
         assert m.summary and "\n" not in m.summary
+
+
+def test_the_catalogue_lists_every_registered_method_in_order() -> None:
+    assert [name for name, _ in CATALOG] == list(METHODS)
+    assert listing().splitlines()[1].split()[0] == "tdoa-kf"
 
 
 def test_methods_pick_their_layers() -> None:

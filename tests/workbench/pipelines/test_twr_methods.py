@@ -15,6 +15,7 @@ from workbench.logformat.reader import read_log
 from workbench.logformat.tables import empty_table
 from workbench.measurements.calibration import calibrated_survey, fit_line
 from workbench.model.errors import MethodError
+from workbench.pipelines.catalog import SUMMARIES
 from workbench.pipelines.twr import run_twr, twr_methods
 from workbench.pipelines.twr_params import TwrParams, TwrSolver, apply_twr_overrides
 from workbench.replay.run import estimates_frame
@@ -47,7 +48,7 @@ def _nees(out, xy: tuple[float, float]) -> np.ndarray:
 def test_registry_names_the_seven_methods() -> None:
     assert list(SPECS) == ["twr-closed", "twr-powell", "twr-bfgs", "twr-lsq", "twr-ekf",
                            "twr-smooth", "twr-meas"]
-    assert all(s.summary for s in SPECS.values())
+    assert all(SUMMARIES[s.name] for s in SPECS.values())
     assert SPECS["twr-meas"].layer == "ranges"
 
 

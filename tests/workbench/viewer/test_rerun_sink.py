@@ -31,17 +31,14 @@ from workbench.viewer.geometry import (
     hyperbola_step,
     range_circles,
 )
+from workbench.viewer.options import add_rerun_arguments, default_rrd_path, run_sinks
 from workbench.viewer.sink import (
-    MethodTrace,
     RerunSinkError,
-    add_rerun_arguments,
-    default_rrd_path,
     log_replay,
     recording_id_for,
     rerun_binary,
-    run_sinks,
 )
-from workbench.viewer.trace import sync_map
+from workbench.viewer.trace import MethodTrace, sync_map
 
 T0_NS = 1_735_732_800_000_000_000
 ANCHORS = {"A1": (0.0, 0.0), "A2": (6.0, 0.0), "A3": (6.0, 5.0), "A4": (0.0, 5.0)}
