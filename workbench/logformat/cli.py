@@ -16,6 +16,7 @@ import pandas as pd
 
 from workbench.logformat.reader import Log, read_log
 from workbench.logformat.recover import recover
+from workbench.logformat.schema import SENSOR_TABLES, TABLES
 from workbench.model.events import Frame, Role
 from workbench.terminal.guard import guarded
 
@@ -43,6 +44,7 @@ class LogSummary:
     rejects: dict[str, int]  # reason -> count
     truth_tags: tuple[str, ...]
     survey_name: str | None
+    sensor_rates_hz: dict[str, float]  # sensor table with rows -> mean rate over its span
 
 
 def _value_counts(col: pd.Series) -> dict[str, int]:
@@ -50,8 +52,12 @@ def _value_counts(col: pd.Series) -> dict[str, int]:
     return {str(k): int(v) for k, v in sorted(counts.items())}
 
 
+#: Tables whose times say how long a log lasts (status and rejects follow the others).
+_TIMED = ("rx", "tx", "boot", "hb", "truth", "ranges", "tdoa", *SENSOR_TABLES)
+
+
 def _duration_s(log: Log) -> float:
-    times = [df["t_ns"] for df in (log.rx, log.tx, log.boot, log.hb, log.truth) if len(df)]
+    times = [df["t_ns"] for df in map(log.table, _TIMED) if len(df)]
     if not times:
         return 0.0
     t = pd.concat(times)
@@ -100,14 +106,20 @@ def summarize(log: Log) -> LogSummary:
         gateways=dict(log.gateways),
         gateway_counters=counters,
         nodes=_roles(log),
-        rows={name: len(log.table(name)) for name in
-              ("rx", "tx", "boot", "hb", "truth", "ranges", "tdoa", "status", "rejects")},
+        rows={name: len(log.table(name)) for name in TABLES},
         rx_frames=_value_counts(log.rx["frame"]),
         tx_frames=_value_counts(log.tx["frame"]),
         rejects=_value_counts(log.rejects["reason"]),
         truth_tags=tuple(sorted(set(log.truth["tag"].astype(str)))),
         survey_name=None if log.survey is None else log.survey.name,
+        sensor_rates_hz={t: _rate_hz(log.table(t)) for t in SENSOR_TABLES if len(log.table(t))},
     )
+
+
+def _rate_hz(df: pd.DataFrame) -> float:
+    """Return the mean sample rate of a table over its span (0 for a single row)."""
+    span_ns = int(df["t_ns"].max() - df["t_ns"].min())
+    return (len(df) - 1) / span_ns * 1e9 if span_ns > 0 else 0.0
 
 
 def _pairs(counts: dict[str, int]) -> str:
@@ -136,6 +148,8 @@ def format_summary(s: LogSummary) -> str:
         f"rejects    {_pairs(s.rejects)}",
         "truth      " + (f"{s.rows['truth']} rows, tags {', '.join(s.truth_tags)}"
                          if s.truth_tags else "none"),
+        "sensors    " + (", ".join(f"{t} {s.rows[t]} ({hz:.1f} Hz)"
+                                   for t, hz in s.sensor_rates_hz.items()) or "none"),
     ]
     return "\n".join(lines)
 

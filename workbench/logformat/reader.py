@@ -7,7 +7,7 @@ import logging
 import warnings
 from collections.abc import Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
@@ -198,6 +198,12 @@ class Log:
     status: pd.DataFrame
     rejects: pd.DataFrame
     truncated: bool = False
+    # The sensor tables (SENSOR_TABLES) of an imported flight; empty in radio logs.
+    accel: pd.DataFrame = field(default_factory=lambda: empty_table("accel"))
+    gyro: pd.DataFrame = field(default_factory=lambda: empty_table("gyro"))
+    tof: pd.DataFrame = field(default_factory=lambda: empty_table("tof"))
+    flow: pd.DataFrame = field(default_factory=lambda: empty_table("flow"))
+    baro: pd.DataFrame = field(default_factory=lambda: empty_table("baro"))
 
     def table(self, name: str) -> pd.DataFrame:
         """Return the table ``name`` (one of TABLES)."""

@@ -38,7 +38,16 @@ TABLES: dict[str, tuple[tuple[str, ColumnType], ...]] = {
     "status": (("t_ns", _I), ("gateway", _S), ("port", _S), ("connected", _B),
                *((c, _I) for c in _STATUS_COUNTS)),
     "rejects": (("t_ns", _I), ("gateway", _S), ("reason", _S), ("line", _Y)),
+    # The vehicle's own sensors, as an imported flight logged them (docs/log-format.md).
+    "accel": (("t_ns", _I), ("tag", _S), ("ax_g", _F), ("ay_g", _F), ("az_g", _F)),
+    "gyro": (("t_ns", _I), ("tag", _S), ("wx_dps", _F), ("wy_dps", _F), ("wz_dps", _F)),
+    "tof": (("t_ns", _I), ("tag", _S), ("range_m", _F)),
+    "flow": (("t_ns", _I), ("tag", _S), ("dx_px", _F), ("dy_px", _F)),
+    "baro": (("t_ns", _I), ("tag", _S), ("asl_m", _F)),
 }
+#: The sensor tables: IMU (accelerometer in g, gyroscope in deg/s), downward ToF range,
+#: optical flow (pixel counts per frame) and barometric height above sea level.
+SENSOR_TABLES = ("accel", "gyro", "tof", "flow", "baro")
 #: Tables whose batches belong to one gateway: ``gateway`` is a scalar of the message.
 _PER_GATEWAY = {*TABLE_OF_KIND.values(), "rejects"}
 #: Columns a batch may omit when every row would be -1 (RX extras of other frames).

@@ -35,6 +35,7 @@ from workbench.logformat.schema import (
     RAW_ENCODING,
     RAW_TOPIC_PREFIX,
     SCENARIO_ATTACHMENT,
+    SENSOR_TABLES,
     SURVEY_ATTACHMENT,
     TABLES,
     _message_columns,
@@ -250,6 +251,14 @@ class LogWriter:
     def write_tdoa(self, df: pd.DataFrame) -> None:
         """Write a TDoA table (columns t_ns, tag, anchor_a, anchor_b, ddiff_m, var_m2)."""
         self._write_table("tdoa", _frame_columns("tdoa", df))
+
+    def write_sensor(self, table: str, df: pd.DataFrame) -> None:
+        """Write a sensor table (one of SENSOR_TABLES, with its columns: t_ns, tag, values)."""
+        if table not in SENSOR_TABLES:
+            raise LogFormatError(
+                f"{table!r} is not a sensor table; sensor tables are {', '.join(SENSOR_TABLES)}"
+            )
+        self._write_table(table, _frame_columns(table, df))
 
     def set_survey(self, survey: Survey) -> None:
         """Store ``survey`` in the log; the last one stored is the one the reader returns."""

@@ -478,3 +478,54 @@ def test_uwb_log_info_summarises_and_recover_fixes(log_path: Path, tmp_path: Pat
     assert log_main(["recover", str(cut), str(tmp_path / "ok.mcap")]) == 0
     assert log_main(["info", str(tmp_path / "nothing.mcap")]) == 2
     assert capsys.readouterr().err.startswith("error: ")
+
+
+def _sensor_frames(rng: np.random.Generator) -> dict[str, pd.DataFrame]:
+    """Return one frame per sensor table: 1 kHz IMU, 40 Hz ToF and flow, 20 Hz barometer."""
+    rates = {"accel": 1000, "gyro": 1000, "tof": 40, "flow": 40, "baro": 20}
+    out = {}
+    for table, hz in rates.items():
+        n = 2 * hz  # two seconds
+        cols: dict[str, object] = {"t_ns": T0_NS + np.arange(n) * (10**9 // hz), "tag": "T1"}
+        for name, _ in TABLES[table][2:]:
+            cols[name] = rng.standard_normal(n)
+        out[table] = pd.DataFrame(cols)
+    return out
+
+
+def test_sensor_tables_round_trip_and_info_lists_them(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    frames = _sensor_frames(np.random.default_rng(5))
+    path = tmp_path / "flight.mcap"
+    with LogWriter(path, source="test") as w:
+        for table, df in frames.items():
+            w.write_sensor(table, df)
+    back = read_log(path)
+    for table, df in frames.items():
+        got = back.table(table)
+        np.testing.assert_array_equal(got["t_ns"].to_numpy(), df["t_ns"].to_numpy())
+        for name, _ in TABLES[table][2:]:
+            np.testing.assert_array_equal(got[name].to_numpy(), df[name].to_numpy())
+        assert set(got["tag"].astype(str)) == {"T1"}
+    assert back.rx.empty and back.tdoa.empty
+    assert log_main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "sensors    accel 2000 (1000.0 Hz), gyro 2000 (1000.0 Hz), tof 80 (40.0 Hz)" in out
+    assert "duration   1.999 s" in out  # the sensor tables alone say how long the log lasts
+
+
+def test_a_radio_log_has_empty_sensor_tables(log_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    log = read_log(log_path)
+    assert log.accel.empty and log.baro.empty
+    assert log_main(["info", str(log_path)]) == 0
+    assert "sensors    none" in capsys.readouterr().out
+
+
+def test_write_sensor_refuses_other_tables(tmp_path: Path) -> None:
+    with LogWriter(tmp_path / "a.mcap", source="t") as w:
+        with pytest.raises(LogFormatError, match="'tdoa' is not a sensor table"):
+            w.write_sensor("tdoa", pd.DataFrame({"t_ns": [1]}))
+        with pytest.raises(LogFormatError, match="accel table lacks column"):
+            w.write_sensor("accel", pd.DataFrame({"t_ns": [1], "tag": ["T1"]}))
