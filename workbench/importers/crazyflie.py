@@ -1,368 +1,267 @@
-"""Import a Crazyflie uSD event log (Loco Positioning TDoA3) into a log at the TDoA layer.
+"""Import a Crazyflie uSD event log (Loco Positioning TDoA2 or TDoA3) into a log at the TDoA layer.
 
-The file format (version 2, little endian; data_samples/real/README.md): magic 0xBC, u16 version,
-u16 number of event types; per type u16 id, NUL-terminated name, u16 number of variables and
-per variable a NUL-terminated ``name(t)`` whose ``t`` is a Python struct code; then events
-(u16 id, u64 timestamp_us, the packed variables) up to the last 4 bytes, a CRC-32 (zlib) of
-everything before them.
+The file format is :mod:`workbench.importers.usdlog`'s; the tables, the time base and the
+anchor naming are :mod:`workbench.importers.flight`'s. What each event type becomes:
 
-Mapping to the workbench: ``estTDOA(idA, idB, distanceDiff)`` becomes a tdoa row with
-anchor_a = "A{idA}", anchor_b = "A{idB}" and ddiff_m = distanceDiff (= |p - b| - |p - a|);
-``lhPosition(x, y, z)`` (a Lighthouse reference) becomes the truth table; the tag is ``T1``.
-``t_ns = t0_ns + timestamp_us * 1000`` with the fixed default epoch ``T0_NS``
-(2021-01-01T00:00:00Z): the log holds time since the drone booted, not a wall clock.
-The anchors come from ``anchor_positions.yaml`` into a 3-D survey.
+==================  =================================================  =====================
+event type          variables (any ``group.`` prefix accepted)          becomes
+==================  =================================================  =====================
+estTDOA             idA, idB, distanceDiff (m)                          tdoa (required)
+estDistance         id, distance (m)                                    ranges
+lhPosition          x, y, z (m)                                         truth (lighthouse)
+estPose             locSrv.x/y/z (m), locSrv.qx/qy/qz/qw                truth (mocap)
+estPosition         locSrv.x/y/z (m)                                    truth (mocap)
+estAcceleration     acc.x/y/z (g)                                       accel
+estGyroscope        gyro.x/y/z (deg/s)                                  gyro
+estTOF              range.zrange (mm), or distance (m)                  tof (m)
+estFlow             motion.deltaX, motion.deltaY (pixels)               flow
+estBarometer        baro.asl (m)                                        baro
+==================  =================================================  =====================
+
+TDoA2 and TDoA3 firmware log the same estTDOA event; distanceDiff is
+``|p - anchor[idB]| - |p - anchor[idA]|``. Other event types are skipped (logged). A
+variable is found by its full name, else by its last dotted part when only one variable
+of the event has it (``x`` finds ``locSrv.x``); an event with two candidates (``ext.x``
+and ``stateEstimate.x``) must be named in full.
+
+Truth: ``auto`` takes the first of lhPosition, estPose, estPosition that has events;
+``lighthouse`` takes lhPosition and ``mocap`` estPose, else estPosition; ``none`` imports
+no truth, with a warning. A lever arm needs estPose's quaternion.
 """
 
 from __future__ import annotations
 
+import enum
 import logging
-import re
-import struct
-import zlib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
-from workbench.logformat.writer import LogWriter
+from workbench.importers.anchors import read_anchors
+from workbench.importers.flight import (
+    DEFAULT_TAG,
+    TDOA_SIGMA_M,
+    Flight,
+    FlightColumns,
+    Pose,
+    build_flight,
+    t_ns_of_us,
+    write_flight,
+)
+from workbench.importers.usdlog import UsdLog, read_usd_log
 from workbench.model.errors import ImportFormatError
-from workbench.model.events import Role
-from workbench.model.survey import Survey, SurveyNode
 
 log = logging.getLogger(__name__)
 
-MAGIC = 0xBC
-VERSION = 2
-#: Default epoch added to the log's microseconds since boot: 2021-01-01T00:00:00Z in ns.
-T0_NS = 1_609_459_200_000_000_000
-TAG = "T1"
-#: The Loco Positioning filter's TDoA standard deviation (RADIO.md), metres.
-DEFAULT_SIGMA_M = 0.15
 TDOA_EVENT = "estTDOA"
-TRUTH_EVENT = "lhPosition"
-_VAR_RE = re.compile(r"(?P<name>[^()]+)\((?P<code>[a-zA-Z?])\)\Z")
-#: struct codes (standard sizes, as '<' gives them) and their numpy equivalents.
-_NUMPY_OF_CODE = {
-    "b": "i1", "B": "u1", "h": "<i2", "H": "<u2", "i": "<i4", "I": "<u4", "l": "<i4",
-    "L": "<u4", "q": "<i8", "Q": "<u8", "e": "<f2", "f": "<f4", "d": "<f8", "?": "?",
-}  # fmt: skip
-_EVENT_HEAD = struct.Struct("<HQ")
+DISTANCE_EVENT = "estDistance"
+LIGHTHOUSE_EVENT = "lhPosition"
+POSE_EVENT = "estPose"
+POSITION_EVENT = "estPosition"
+_XYZ = ("x", "y", "z")
+_QUAT = ("qx", "qy", "qz", "qw")
+
+
+class TruthChoice(enum.Enum):
+    """Where the truth comes from (``--truth``)."""
+
+    AUTO = "auto"
+    LIGHTHOUSE = "lighthouse"
+    MOCAP = "mocap"
+    NONE = "none"
+
+
+#: The truth events each choice tries, in order.
+_TRUTH_EVENTS = {
+    TruthChoice.AUTO: (LIGHTHOUSE_EVENT, POSE_EVENT, POSITION_EVENT),
+    TruthChoice.LIGHTHOUSE: (LIGHTHOUSE_EVENT,),
+    TruthChoice.MOCAP: (POSE_EVENT, POSITION_EVENT),
+    TruthChoice.NONE: (),
+}
+_SPELLED = {LIGHTHOUSE_EVENT: "lhPosition(x, y, z)",
+            POSE_EVENT: "estPose(locSrv.x/y/z/qx/qy/qz/qw)",
+            POSITION_EVENT: "estPosition(locSrv.x/y/z)"}
+#: Sensor table -> (event, alternatives of (value column -> variable names, scale)).
+_SENSORS: dict[str, tuple[str, tuple[tuple[dict[str, tuple[str, ...]], float], ...]]] = {
+    "accel": ("estAcceleration",
+              (({"ax_g": ("acc.x",), "ay_g": ("acc.y",), "az_g": ("acc.z",)}, 1.0),)),
+    "gyro": ("estGyroscope",
+             (({"wx_dps": ("gyro.x",), "wy_dps": ("gyro.y",), "wz_dps": ("gyro.z",)}, 1.0),)),
+    "tof": ("estTOF", (({"range_m": ("range.zrange", "zrange")}, 1e-3),
+                       ({"range_m": ("distance",)}, 1.0))),
+    "flow": ("estFlow",
+             (({"dx_px": ("motion.deltaX", "deltaX"), "dy_px": ("motion.deltaY", "deltaY")},
+               1.0),)),
+    "baro": ("estBarometer", (({"asl_m": ("baro.asl", "asl")}, 1.0),)),
+}
 
 
 @dataclass(frozen=True)
-class EventType:
-    """One event type of the log: its id, name, variable names and struct codes."""
+class Crazyflie(Flight):
+    """A Crazyflie recording in the workbench's tables, with the decoded uSD log."""
 
-    id: int
-    name: str
-    variables: tuple[str, ...]
-    codes: str
-
-    @property
-    def size(self) -> int:
-        """Return the packed size of one event of this type in bytes, header included."""
-        return _EVENT_HEAD.size + struct.calcsize("<" + self.codes)
-
-
-@dataclass(frozen=True)
-class UsdLog:
-    """A decoded uSD event log: the event types and, per type name, columns of its events.
-
-    ``events[name]`` maps ``"timestamp_us"`` (uint64) and each variable name to an array.
-    """
-
-    version: int
-    types: tuple[EventType, ...]
-    events: dict[str, dict[str, np.ndarray]]
-
-    def count(self, name: str) -> int:
-        """Return the number of events of type ``name`` (0 when the type is absent)."""
-        cols = self.events.get(name)
-        return 0 if cols is None else int(cols["timestamp_us"].size)
-
-
-class _Reader:
-    """Cursor over the header bytes that names the offset of any truncation."""
-
-    def __init__(self, data: bytes, source: str) -> None:
-        self.data, self.pos, self.source = data, 0, source
-
-    def take(self, fmt: str, what: str) -> tuple[int, ...]:
-        size = struct.calcsize(fmt)
-        if self.pos + size > len(self.data):
-            raise ImportFormatError(f"{self.source}: truncated header: {what} at byte {self.pos}")
-        out = struct.unpack_from(fmt, self.data, self.pos)
-        self.pos += size
-        return out
-
-    def cstring(self, what: str) -> str:
-        end = self.data.find(b"\0", self.pos)
-        if end < 0:
-            raise ImportFormatError(f"{self.source}: truncated header: {what} at byte {self.pos}")
-        raw = self.data[self.pos : end]
-        self.pos = end + 1
-        try:
-            return raw.decode("ascii")
-        except UnicodeDecodeError:
-            raise ImportFormatError(
-                f"{self.source}: {what} at byte {self.pos} is not ASCII"
-            ) from None
-
-
-def _event_type(rd: _Reader) -> EventType:
-    (type_id,) = rd.take("<H", "event type id")
-    name = rd.cstring("event type name")
-    (n_vars,) = rd.take("<H", f"variable count of {name}")
-    names, codes = [], []
-    for _ in range(n_vars):
-        spec = rd.cstring(f"a variable of {name}")
-        m = _VAR_RE.match(spec)
-        if m is None or m["code"] not in _NUMPY_OF_CODE:
-            raise ImportFormatError(
-                f"{rd.source}: variable {spec!r} of {name} is not 'name(t)' with a struct code"
-            )
-        names.append(m["name"])
-        codes.append(m["code"])
-    return EventType(type_id, name, tuple(names), "".join(codes))
-
-
-def _header(data: bytes, source: str) -> tuple[dict[int, EventType], int]:
-    """Return the event types by id and the offset of the first event."""
-    rd = _Reader(data, source)
-    (magic,) = rd.take("<B", "magic")
-    if magic != MAGIC:
-        raise ImportFormatError(
-            f"{source}: not a Crazyflie uSD event log (magic 0x{magic:02X}, expected 0x{MAGIC:02X})"
-        )
-    (version,) = rd.take("<H", "version")
-    if version != VERSION:
-        raise ImportFormatError(f"{source}: unsupported uSD log version {version} (need {VERSION})")
-    (n_types,) = rd.take("<H", "event type count")
-    types: dict[int, EventType] = {}
-    for _ in range(n_types):
-        et = _event_type(rd)
-        if et.id in types:
-            raise ImportFormatError(f"{source}: event type id {et.id} is defined twice")
-        types[et.id] = et
-    return types, rd.pos
-
-
-def _event_offsets(data: bytes, start: int, end: int, types: dict[int, EventType],
-                   source: str) -> dict[int, list[int]]:
-    """Return the byte offsets of the events of each type id; raises on truncation."""
-    sizes = {tid: et.size for tid, et in types.items()}
-    offsets: dict[int, list[int]] = {tid: [] for tid in types}
-    pos = start
-    while pos < end:
-        if pos + 2 > end:
-            raise ImportFormatError(f"{source}: truncated: a partial event id at byte {pos}")
-        (tid,) = struct.unpack_from("<H", data, pos)
-        size = sizes.get(tid)
-        if size is None:
-            raise ImportFormatError(
-                f"{source}: unknown event type id {tid} at byte {pos} (corrupt or truncated file)"
-            )
-        if pos + size > end:
-            raise ImportFormatError(
-                f"{source}: truncated: the {types[tid].name} event at byte {pos} needs {size} "
-                f"bytes, {end - pos} remain before the CRC"
-            )
-        offsets[tid].append(pos)
-        pos += size
-    return offsets
-
-
-def _columns(buf: np.ndarray, offsets: list[int], et: EventType) -> dict[str, np.ndarray]:
-    """Return the columns of the events of one type, decoded at once with a packed dtype."""
-    fields = [("id", "<u2"), ("timestamp_us", "<u8")]
-    fields += [(f"v{i}", _NUMPY_OF_CODE[c]) for i, c in enumerate(et.codes)]
-    dtype = np.dtype(fields)
-    idx = np.asarray(offsets, dtype=np.int64)[:, None] + np.arange(dtype.itemsize)
-    rec = buf[idx].reshape(-1).view(dtype) if offsets else np.zeros(0, dtype)
-    cols = {"timestamp_us": rec["timestamp_us"].copy()}
-    cols.update({name: rec[f"v{i}"].copy() for i, name in enumerate(et.variables)})
-    return cols
-
-
-def parse_usd_log(data: bytes, source: str = "<usd log>") -> UsdLog:
-    """Return the decoded uSD event log in ``data``; raises ImportFormatError when it is not one.
-
-    The structure is checked (magic, version, header, every event complete) before the CRC, so a
-    cut file is reported as truncated rather than as a CRC mismatch.
-    """
-    if len(data) < 9:
-        raise ImportFormatError(f"{source}: truncated: {len(data)} bytes is too short for a log")
-    types, start = _header(data, source)
-    end = len(data) - 4
-    if start > end:
-        raise ImportFormatError(f"{source}: truncated: the header runs into the CRC")
-    offsets = _event_offsets(data, start, end, types, source)
-    (stored,) = struct.unpack_from("<I", data, end)
-    computed = zlib.crc32(data[:end])
-    if stored != computed:
-        raise ImportFormatError(
-            f"{source}: CRC-32 mismatch (stored 0x{stored:08X}, computed 0x{computed:08X}): "
-            "the file is corrupt"
-        )
-    buf = np.frombuffer(data, dtype=np.uint8)
-    events = {et.name: _columns(buf, offsets[tid], et) for tid, et in types.items()}
-    return UsdLog(VERSION, tuple(types.values()), events)
-
-
-def read_usd_log(path: str | Path) -> UsdLog:
-    """Return the decoded uSD event log at ``path``."""
-    p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise ImportFormatError(f"{p} does not exist") from None
-    except OSError as err:
-        raise ImportFormatError(f"cannot read {p}: {err.strerror}") from err
-    return parse_usd_log(data, str(p))
-
-
-_YAML_KEY = re.compile(r"(?P<id>\d{1,3})\s*:\s*(#.*)?\Z")
-_YAML_AXIS = re.compile(r"\s+(?P<axis>[xyz])\s*:\s*(?P<value>\S+)\s*(#.*)?\Z")
-
-
-def parse_anchor_positions(
-    text: str, source: str = "<anchor_positions.yaml>"
-) -> dict[int, tuple[float, float, float]]:
-    """Return anchor id -> (x, y, z) metres from the simple YAML of anchor_positions.yaml.
-
-    Only that file's shape is accepted (an integer key per anchor, then indented ``x:``, ``y:``
-    and ``z:`` numbers); anything else raises ImportFormatError naming the line, so no YAML
-    library is needed.
-    """
-    anchors: dict[int, dict[str, float]] = {}
-    current: int | None = None
-    for no, line in enumerate(text.splitlines(), start=1):
-        where = f"{source}:{no}"
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        key, axis = _YAML_KEY.match(line), _YAML_AXIS.match(line)
-        if key is not None:
-            current = int(key["id"])
-            if current > 255 or current in anchors:
-                raise ImportFormatError(f"{where}: anchor id {current} is repeated or above 255")
-            anchors[current] = {}
-        elif axis is not None and current is not None:
-            try:
-                value = float(axis["value"])
-            except ValueError:
-                raise ImportFormatError(f"{where}: {axis['axis']} is not a number") from None
-            if not np.isfinite(value) or axis["axis"] in anchors[current]:
-                raise ImportFormatError(f"{where}: {axis['axis']} is repeated or not finite")
-            anchors[current][axis["axis"]] = value
-        else:
-            raise ImportFormatError(f"{where}: expected 'N:' or an indented 'x|y|z: number'")
-    if not anchors:
-        raise ImportFormatError(f"{source}: no anchors")
-    for aid, xyz in anchors.items():
-        if set(xyz) != {"x", "y", "z"}:
-            lack = sorted({"x", "y", "z"} - set(xyz))
-            raise ImportFormatError(f"{source}: anchor {aid} lacks {', '.join(lack)}")
-    return {aid: (xyz["x"], xyz["y"], xyz["z"]) for aid, xyz in sorted(anchors.items())}
-
-
-def anchor_id(firmware_id: int) -> str:
-    """Return the survey id of a Loco Positioning anchor id: 3 -> "A3"."""
-    return f"A{firmware_id}"
-
-
-def crazyflie_survey(anchors: dict[int, tuple[float, float, float]], name: str) -> Survey:
-    """Return the 3-D survey of the anchors (ids "A0".., in id order)."""
-    nodes = tuple(SurveyNode(anchor_id(i), Role.ANCHOR, xyz) for i, xyz in sorted(anchors.items()))
-    return Survey(name=name, frame="lps", dimensions=3, nodes=nodes)
-
-
-@dataclass(frozen=True)
-class Crazyflie:
-    """A Crazyflie recording in the workbench's tables: tdoa, truth, the survey, the raw log."""
-
-    tdoa: pd.DataFrame
-    truth: pd.DataFrame
-    survey: Survey
     usd: UsdLog
 
 
-def _require(
-    usd: UsdLog, name: str, variables: tuple[str, ...], source: str
-) -> dict[str, np.ndarray]:
-    cols = usd.events.get(name)
-    missing = [] if cols is None else [v for v in variables if v not in cols]
-    if cols is None or missing:
-        raise ImportFormatError(
-            f"{source}: the log has no {name}({', '.join(variables)}) events to import"
-        )
-    return cols
-
-
-def tdoa_table(usd: UsdLog, anchors: dict[int, tuple[float, float, float]], *, t0_ns: int,
-               sigma_m: float, source: str = "<usd log>") -> pd.DataFrame:
-    """Return the tdoa table (t_ns, tag, anchor_a, anchor_b, ddiff_m, var_m2) of estTDOA."""
-    cols = _require(usd, TDOA_EVENT, ("idA", "idB", "distanceDiff"), source)
-    ida, idb = cols["idA"].astype(np.int64), cols["idB"].astype(np.int64)
-    unknown = sorted(set(np.unique(np.concatenate([ida, idb])).tolist()) - set(anchors))
-    if unknown:
-        raise ImportFormatError(
-            f"{source}: {TDOA_EVENT} names anchor(s) {unknown} that the anchor positions lack"
-        )
-    names = np.array([anchor_id(i) for i in range(256)], dtype=object)
-    n = ida.size
-    return pd.DataFrame({
-        "t_ns": t0_ns + cols["timestamp_us"].astype(np.int64) * 1000,
-        "tag": np.full(n, TAG, dtype=object),
-        "anchor_a": names[ida],
-        "anchor_b": names[idb],
-        "ddiff_m": cols["distanceDiff"].astype(np.float64),
-        "var_m2": np.full(n, sigma_m**2),
-    })
-
-
-def truth_table(usd: UsdLog, *, t0_ns: int, source: str = "<usd log>") -> pd.DataFrame:
-    """Return the truth table (t_ns, tag, x_m, y_m, z_m) of the lhPosition events."""
-    cols = _require(usd, TRUTH_EVENT, ("x", "y", "z"), source)
-    n = cols["x"].size
-    return pd.DataFrame({
-        "t_ns": t0_ns + cols["timestamp_us"].astype(np.int64) * 1000,
-        "tag": np.full(n, TAG, dtype=object),
-        **{f"{v}_m": cols[v].astype(np.float64) for v in ("x", "y", "z")},
-    })
-
-
-def read_crazyflie(log_path: str | Path, anchors_yaml: str | Path, *, t0_ns: int = T0_NS,
-                   sigma_m: float = DEFAULT_SIGMA_M) -> Crazyflie:
-    """Return the recording at ``log_path`` with the anchors of ``anchors_yaml`` as tables."""
-    if not (np.isfinite(sigma_m) and sigma_m > 0):
-        raise ImportFormatError(f"sigma_m must be finite and > 0, got {sigma_m!r}")
-    usd = read_usd_log(log_path)
-    ypath = Path(anchors_yaml)
+def truth_choice(truth: TruthChoice | str) -> TruthChoice:
+    """Return the TruthChoice named ``truth`` (auto, lighthouse, mocap or none)."""
+    if isinstance(truth, TruthChoice):
+        return truth
     try:
-        text = ypath.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ImportFormatError(f"{ypath} does not exist") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ImportFormatError(f"cannot read {ypath}: {err}") from err
-    anchors = parse_anchor_positions(text, str(ypath))
-    src = str(log_path)
-    return Crazyflie(
-        tdoa=tdoa_table(usd, anchors, t0_ns=t0_ns, sigma_m=sigma_m, source=src),
-        truth=truth_table(usd, t0_ns=t0_ns, source=src),
-        survey=crazyflie_survey(anchors, Path(log_path).name),
-        usd=usd,
+        return TruthChoice(truth)
+    except ValueError:
+        raise ImportFormatError(f"--truth must be one of {', '.join(c.value for c in TruthChoice)},"
+                                f" got {truth!r}") from None
+
+
+def variable(cols: dict[str, np.ndarray], names: tuple[str, ...], event: str,
+             source: str) -> np.ndarray | None:
+    """Return the first of ``names`` that the event's columns hold, else the one variable
+    whose last dotted part is a name's last part; None when there is none."""
+    for name in names:
+        if name in cols:
+            return cols[name]
+    for name in names:
+        short = name.rsplit(".", 1)[-1]
+        hits = [v for v in cols if v != "timestamp_us" and v.rsplit(".", 1)[-1] == short]
+        if len(hits) == 1:
+            return cols[hits[0]]
+        if hits:
+            raise ImportFormatError(
+                f"{source}: {event} has several {short} variables ({', '.join(hits)}); "
+                "none is named " + " or ".join(names)
+            )
+    return None
+
+
+def _present(usd: UsdLog, event: str) -> dict[str, np.ndarray] | None:
+    cols = usd.events.get(event)
+    return cols if cols is not None and cols["timestamp_us"].size else None
+
+
+def _required(usd: UsdLog, event: str, fields: dict[str, tuple[str, ...]],
+              source: str) -> dict[str, np.ndarray]:
+    """Return the event's timestamps and the variables of ``fields`` by field name."""
+    cols = _present(usd, event)
+    found = {} if cols is None else {f: variable(cols, names, event, source)
+                                     for f, names in fields.items()}
+    if cols is None or any(v is None for v in found.values()):
+        spelled = ", ".join(names[0] for names in fields.values())
+        raise ImportFormatError(f"{source}: the log has no {event}({spelled}) events to import")
+    out = {f: v for f, v in found.items() if v is not None}
+    out["timestamp_us"] = cols["timestamp_us"]
+    return out
+
+
+def _pose(usd: UsdLog, event: str, start_us: int, source: str) -> Pose | None:
+    """Return the truth samples of ``event`` (None when it has no events or no x, y, z)."""
+    cols = _present(usd, event)
+    if cols is None:
+        return None
+    prefix = "" if event == LIGHTHOUSE_EVENT else "locSrv."
+    xyz = [variable(cols, (prefix + a, a), event, source) for a in _XYZ]
+    quat = [variable(cols, (prefix + q, q), event, source) for q in _QUAT]
+    if any(v is None for v in xyz):
+        log.info("%s: %s has no x, y, z variables (%s)", source, event, ", ".join(cols))
+        return None
+    q = None
+    if all(v is not None for v in quat):
+        q = np.stack([np.asarray(v, dtype=np.float64) for v in quat if v is not None], axis=1)
+    return Pose(t_ns_of_us(cols["timestamp_us"], start_us),
+                np.stack([np.asarray(v, dtype=np.float64) for v in xyz if v is not None], axis=1),
+                q, event)
+
+
+def _truth(usd: UsdLog, choice: TruthChoice, start_us: int, source: str) -> Pose | None:
+    if choice is TruthChoice.NONE:
+        warnings.warn(f"{source}: --truth none: no truth table is written, so replays of the "
+                      "log report no error", stacklevel=3)
+        return None
+    for event in _TRUTH_EVENTS[choice]:
+        pose = _pose(usd, event, start_us, source)
+        if pose is not None:
+            return pose
+    names = " or ".join(_SPELLED[e] for e in _TRUTH_EVENTS[choice])
+    if choice is TruthChoice.AUTO:
+        warnings.warn(f"{source}: the log has no {names} events: no truth table is written",
+                      stacklevel=3)
+        return None
+    raise ImportFormatError(f"{source}: the log has no {names} events to import "
+                            f"(--truth {choice.value})")
+
+
+def _sensors(usd: UsdLog, start_us: int, source: str) -> dict[str, dict[str, np.ndarray]]:
+    out = {}
+    for table, (event, alternatives) in _SENSORS.items():
+        cols = _present(usd, event)
+        if cols is None:
+            continue
+        for fields, scale in alternatives:
+            found = {f: variable(cols, names, event, source) for f, names in fields.items()}
+            if all(v is not None for v in found.values()):
+                out[table] = {f: np.asarray(v, dtype=np.float64) * scale
+                              for f, v in found.items()}
+                out[table]["t_ns"] = t_ns_of_us(cols["timestamp_us"], start_us)
+                break
+        else:
+            warnings.warn(f"{source}: {event} has none of the variables of the {table} table "
+                          f"(it has {', '.join(v for v in cols if v != 'timestamp_us')}); "
+                          "its events are skipped", stacklevel=3)
+    return out
+
+
+def flight_columns(usd: UsdLog, truth: TruthChoice = TruthChoice.AUTO,
+                   source: str = "<usd log>") -> FlightColumns:
+    """Return the flight's columns from a decoded uSD log (the truth chosen by ``truth``)."""
+    tdoa = _required(usd, TDOA_EVENT, {"id_a": ("idA",), "id_b": ("idB",),
+                                       "ddiff_m": ("distanceDiff",)}, source)
+    start_us = usd.start_us
+    assert start_us is not None  # estTDOA has events
+    distances = None
+    if _present(usd, DISTANCE_EVENT) is not None:
+        d = _required(usd, DISTANCE_EVENT, {"id": ("id",), "range_m": ("distance",)}, source)
+        distances = {"t_ns": t_ns_of_us(d["timestamp_us"], start_us), "id": d["id"],
+                     "range_m": d["range_m"]}
+    used = {TDOA_EVENT, DISTANCE_EVENT, LIGHTHOUSE_EVENT, POSE_EVENT, POSITION_EVENT,
+            *(event for event, _ in _SENSORS.values())}
+    skipped = {t.name: usd.count(t.name) for t in usd.types if t.name not in used}
+    if skipped:
+        log.info("%s: skipped event types %s", source, skipped)
+    return FlightColumns(
+        tdoa={"t_ns": t_ns_of_us(tdoa["timestamp_us"], start_us), "id_a": tdoa["id_a"],
+              "id_b": tdoa["id_b"], "ddiff_m": tdoa["ddiff_m"]},
+        distances=distances,
+        pose=_truth(usd, truth, start_us, source),
+        sensors=_sensors(usd, start_us, source),
     )
 
 
-def import_crazyflie(log_path: str | Path, anchors_yaml: str | Path, out_mcap: str | Path, *,
-                     t0_ns: int = T0_NS, sigma_m: float = DEFAULT_SIGMA_M) -> Crazyflie:
-    """Return the recording after writing it to the log ``out_mcap`` (tdoa, truth, survey)."""
-    data = read_crazyflie(log_path, anchors_yaml, t0_ns=t0_ns, sigma_m=sigma_m)
-    with LogWriter(out_mcap, survey=data.survey, source=f"crazyflie uSD import of {log_path}") as w:
-        w.write_tdoa(data.tdoa)
-        w.write_truth_table(data.truth)
-    log.info("crazyflie: %d tdoa rows, %d truth rows, %d anchors", len(data.tdoa),
-             len(data.truth), len(data.survey.anchors))
+def read_crazyflie(log_path: str | Path, anchors_path: str | Path, *,
+                   truth: TruthChoice | str = TruthChoice.AUTO,
+                   lever_arm_m: tuple[float, float, float] | None = None,
+                   tag: str = DEFAULT_TAG, sigma_m: float = TDOA_SIGMA_M) -> Crazyflie:
+    """Return the recording at ``log_path`` with the anchors of ``anchors_path`` as tables.
+
+    ``anchors_path``: anchor_positions.yaml, a UTIL survey text or its .npz
+    (:func:`workbench.importers.anchors.read_anchors`).
+    """
+    choice = truth_choice(truth)
+    usd = read_usd_log(log_path)
+    anchors = read_anchors(anchors_path)
+    src = str(log_path)
+    flight = build_flight(flight_columns(usd, choice, src), anchors, name=Path(log_path).stem,
+                          tag=tag, lever_arm_m=lever_arm_m, sigma_m=sigma_m, source=src)
+    return Crazyflie(**vars(flight), usd=usd)
+
+
+def import_crazyflie(log_path: str | Path, anchors_path: str | Path, out_mcap: str | Path, *,
+                     truth: TruthChoice | str = TruthChoice.AUTO,
+                     lever_arm_m: tuple[float, float, float] | None = None,
+                     tag: str = DEFAULT_TAG, sigma_m: float = TDOA_SIGMA_M) -> Crazyflie:
+    """Return the recording after writing it to the log ``out_mcap``."""
+    data = read_crazyflie(log_path, anchors_path, truth=truth, lever_arm_m=lever_arm_m,
+                          tag=tag, sigma_m=sigma_m)
+    write_flight(data, out_mcap, f"crazyflie uSD import of {log_path}")
     return data

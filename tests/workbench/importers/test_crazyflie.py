@@ -10,14 +10,10 @@ import numpy as np
 import pytest
 
 from tests.support.paths import REAL
-from workbench.importers.crazyflie import (
-    T0_NS,
-    import_crazyflie,
-    parse_anchor_positions,
-    parse_usd_log,
-    read_crazyflie,
-    read_usd_log,
-)
+from workbench.importers.anchors import parse_anchor_positions
+from workbench.importers.crazyflie import import_crazyflie, read_crazyflie
+from workbench.importers.flight import T0_NS
+from workbench.importers.usdlog import parse_usd_log, read_usd_log
 from workbench.logformat.reader import read_log
 from workbench.model.errors import ImportFormatError
 from workbench.solvers.tdoa import gate_physical, solve_tdoa
@@ -82,7 +78,8 @@ def test_the_first_events_decode_to_their_bytes(raw: bytes) -> None:
 
 def test_timestamps_increase_and_truth_stays_at_the_origin(cf) -> None:
     assert np.all(np.diff(cf.tdoa["t_ns"].to_numpy()) >= 0)
-    assert cf.tdoa["t_ns"].iloc[0] == T0_NS + 135_863_044 * 1000
+    # The log starts at its first event (estGyroscope at 135_859_739 us since boot), at T0_NS.
+    assert cf.tdoa["t_ns"].iloc[0] == T0_NS + (135_863_044 - 135_859_739) * 1000
     xyz = cf.truth[["x_m", "y_m", "z_m"]].to_numpy()
     assert np.all(np.linalg.norm(xyz, axis=1) < 0.01)
 
@@ -100,10 +97,26 @@ def test_a_corrupted_crc_fails(raw: bytes) -> None:
         parse_usd_log(bad)
 
 
-@pytest.mark.parametrize("keep", [4, 100, 300_000, 579_401])
-def test_a_truncated_file_is_reported(raw: bytes, keep: int) -> None:
-    with pytest.raises(ImportFormatError, match="truncated|CRC-32 mismatch|unknown event type"):
+@pytest.mark.parametrize("keep", [4, 100])
+def test_a_file_cut_in_its_header_is_refused(raw: bytes, keep: int) -> None:
+    with pytest.raises(ImportFormatError, match="truncated"):
         parse_usd_log(raw[:keep])
+
+
+@pytest.mark.parametrize("keep", [300_000, 579_398, 579_401])
+def test_a_file_cut_after_its_header_reads_up_to_the_cut_with_a_warning(
+    raw: bytes, keep: int
+) -> None:
+    full = parse_usd_log(raw)
+    with pytest.warns(UserWarning, match="truncated"):
+        cut = parse_usd_log(raw[:keep])
+    for name, cols in cut.events.items():  # a prefix of each type's events
+        n = cut.count(name)
+        assert n <= full.count(name)
+        for var, values in cols.items():
+            np.testing.assert_array_equal(values, full.events[name][var][:n])
+    total = sum(cut.count(t.name) for t in cut.types)
+    assert total == 27093 if keep > 579_397 else 0 < total < 27093
 
 
 def test_a_cut_inside_an_event_says_truncated(raw: bytes) -> None:
