@@ -83,13 +83,14 @@ _TRUTH_EVENTS = {
 _SPELLED = {LIGHTHOUSE_EVENT: "lhPosition(x, y, z)",
             POSE_EVENT: "estPose(locSrv.x/y/z/qx/qy/qz/qw)",
             POSITION_EVENT: "estPosition(locSrv.x/y/z)"}
-#: Sensor table -> (event, alternatives of (value column -> variable names, scale)).
+#: Sensor table -> (event, alternatives of (value column -> variable names, divisor to the
+#: table's unit)).
 _SENSORS: dict[str, tuple[str, tuple[tuple[dict[str, tuple[str, ...]], float], ...]]] = {
     "accel": ("estAcceleration",
               (({"ax_g": ("acc.x",), "ay_g": ("acc.y",), "az_g": ("acc.z",)}, 1.0),)),
     "gyro": ("estGyroscope",
              (({"wx_dps": ("gyro.x",), "wy_dps": ("gyro.y",), "wz_dps": ("gyro.z",)}, 1.0),)),
-    "tof": ("estTOF", (({"range_m": ("range.zrange", "zrange")}, 1e-3),
+    "tof": ("estTOF", (({"range_m": ("range.zrange", "zrange")}, 1000.0),
                        ({"range_m": ("distance",)}, 1.0))),
     "flow": ("estFlow",
              (({"dx_px": ("motion.deltaX", "deltaX"), "dy_px": ("motion.deltaY", "deltaY")},
@@ -198,10 +199,10 @@ def _sensors(usd: UsdLog, start_us: int, source: str) -> dict[str, dict[str, np.
         cols = _present(usd, event)
         if cols is None:
             continue
-        for fields, scale in alternatives:
+        for fields, divisor in alternatives:
             found = {f: variable(cols, names, event, source) for f, names in fields.items()}
             if all(v is not None for v in found.values()):
-                out[table] = {f: np.asarray(v, dtype=np.float64) * scale
+                out[table] = {f: np.asarray(v, dtype=np.float64) / divisor
                               for f, v in found.items()}
                 out[table]["t_ns"] = t_ns_of_us(cols["timestamp_us"], start_us)
                 break

@@ -36,6 +36,7 @@ import io
 import logging
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -66,11 +67,16 @@ GROUPS: dict[str, tuple[str, ...]] = {
     "pose": ("t_pose", "pose_x", "pose_y", "pose_z", "pose_qx", "pose_qy", "pose_qz", "pose_qw"),
 }
 COLUMNS = tuple(c for cols in GROUPS.values() for c in cols)
-#: Sensor table -> its value columns from the CSV's, and the factor to the table's unit.
+#: pandas before 3 parses a printed double back exactly only when asked to; 3 always does,
+#: and deprecates the option. Exact parsing makes the CSV's tables equal the uSD log's.
+_EXACT: dict[str, Any] = (
+    {"float_precision": "round_trip"} if int(pd.__version__.split(".")[0]) < 3 else {}
+)
+#: Sensor table -> its value columns from the CSV's, and the divisor to the table's unit.
 _SENSORS: dict[str, tuple[dict[str, str], float]] = {
     "accel": ({"ax_g": "acc_x", "ay_g": "acc_y", "az_g": "acc_z"}, 1.0),
     "gyro": ({"wx_dps": "gyro_x", "wy_dps": "gyro_y", "wz_dps": "gyro_z"}, 1.0),
-    "tof": ({"range_m": "tof"}, 1e-3),
+    "tof": ({"range_m": "tof"}, 1000.0),
     "flow": ({"dx_px": "deltaX", "dy_px": "deltaY"}, 1.0),
     "baro": ({"asl_m": "baro"}, 1.0),
 }
@@ -124,7 +130,7 @@ def _numbers(data: bytes, header: list[str], rows: np.ndarray, source: str) -> p
     def read(dtype: type[str] | type[np.float64]) -> pd.DataFrame:
         return pd.read_csv(io.BytesIO(data), header=0, names=header, usecols=list(COLUMNS),
                            skip_blank_lines=True, engine="c", dtype=dtype,
-                           keep_default_na=dtype is not str, float_precision="round_trip")
+                           keep_default_na=dtype is not str, **_EXACT)
 
     try:
         df = read(np.float64)
@@ -168,8 +174,9 @@ def _group(df: pd.DataFrame, names: tuple[str, ...], rows: np.ndarray,
 def _anchor_ids(values: np.ndarray, name: str, rows: np.ndarray, source: str) -> np.ndarray:
     bad = np.flatnonzero((values != np.round(values)) | (values < 0) | (values > 255))
     if len(bad):
-        raise ImportFormatError(f"{source}:{rows[bad[0]]}: {name} {values[bad[0]]!r} is not an "
-                                "anchor id (an integer 0..255)")
+        value = float(values[bad[0]])
+        raise ImportFormatError(f"{source}:{rows[bad[0]]}: {name} {value!r} is not an anchor id "
+                                "(an integer 0..255)")
     return values.astype(np.int64)
 
 
@@ -191,10 +198,10 @@ def parse_util_csv(data: bytes, source: str = "<util csv>") -> FlightColumns:
                       stacklevel=3)
         truth = None
     sensors = {}
-    for table, (columns, scale) in _SENSORS.items():
+    for table, (columns, divisor) in _SENSORS.items():
         g, _ = groups[table]
         if len(g[GROUPS[table][0]]):
-            sensors[table] = {col: g[name] * scale for col, name in columns.items()}
+            sensors[table] = {col: g[name] / divisor for col, name in columns.items()}
             sensors[table]["t_ns"] = t_ns_of_s(g[GROUPS[table][0]])
     return FlightColumns(
         tdoa={"t_ns": t_ns_of_s(tdoa["t_tdoa"]),
