@@ -21,8 +21,9 @@ Older version-1 files (a u32 millisecond timestamp) are refused by name. Event t
 may be declared in any order and the events of many types interleave.
 
 A file cut short (battery out, card pulled) has no CRC: it reads up to the last
-complete event, with a warning. A file whose CRC matches must be exactly a header
-and whole events; anything else is corrupt and raises ImportFormatError.
+complete event, with a warning, also when blank bytes (all 0x00 or all 0xFF) follow
+it. A file whose CRC matches must be exactly a header and whole events; anything else
+is corrupt and raises ImportFormatError.
 
 The events are found without a loop per event: every byte position whose two bytes
 name a declared event type, whose event fits in the file and whose timestamp is
@@ -246,6 +247,9 @@ def _end_problem(data: bytes, e: int, end: int, types: dict[int, EventType]) -> 
     rest = end - e
     if rest < 2:
         return f"a partial event id at byte {e}", True
+    if data.count(data[e : e + 1], e, end) == rest and data[e] in (0x00, 0xFF):
+        # A card that lost power can leave the file's last block unwritten: all 0x00 or 0xFF.
+        return f"{rest} bytes of 0x{data[e]:02X} padding after the last event at byte {e}", True
     (tid,) = struct.unpack_from("<H", data, e)
     et = types.get(tid)
     if et is None and rest < 4:

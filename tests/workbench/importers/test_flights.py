@@ -310,3 +310,16 @@ def test_parse_usd_log_of_the_synthetic_flight_is_exact(streams: dict[str, cs.Ev
         for var, values in s.values.items():
             np.testing.assert_array_equal(usd.events[name][var], values)
     assert usd.truncated is None and usd.start_us == _start_us(streams)
+
+
+@pytest.mark.parametrize("blank", [b"\x00", b"\xff"])
+def test_a_cut_log_followed_by_blank_bytes_reads_with_a_warning(
+    blank: bytes, files: dict[str, Path], tmp_path: Path
+) -> None:
+    data = files["usd"].read_bytes()
+    keep = cs.usd_layout(cs.make_flight(1, duration_s=3.0))[2][1000]  # after event 1000
+    path = tmp_path / "blank"
+    path.write_bytes(data[:keep] + blank * 4096)
+    with pytest.warns(UserWarning, match="4096 bytes of 0x.. padding after the last event"):
+        usd = parse_usd_log(path.read_bytes())
+    assert sum(usd.count(t.name) for t in usd.types) == 1001
