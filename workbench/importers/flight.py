@@ -7,8 +7,8 @@ from either file.
 
 Time: the files count from the Crazyflie's boot (the uSD log, microseconds) or from the
 log's start (the CSV, seconds), never from a wall clock. A row's host time is
-``t_ns = T0_NS + (its time - the log's start)``, the start being the earliest event of
-any type in the log (what the CSV calls 0 s): ``T0_NS + (timestamp_us - start_us) * 1000``
+``t_ns = T0_NS + (its time - the log's start)``, the start being the earliest of the
+event types' first events (what the CSV calls 0 s): ``T0_NS + (timestamp_us - start_us) * 1000``
 for the uSD log and ``T0_NS + round(t_s * 1e6) * 1000`` for the CSV, whose times are
 microseconds printed as seconds. ``T0_NS`` is a fixed epoch, 2021-01-01T00:00:00Z.
 

@@ -106,8 +106,13 @@ class UsdLog:
 
     @property
     def start_us(self) -> int | None:
-        """Return the earliest timestamp of any event (the log's start), None without events."""
-        firsts = [int(c["timestamp_us"].min()) for c in self.events.values()
+        """Return the log's start: the earliest of the event types' first timestamps (None
+        without events).
+
+        Each type's events are in time order, so this is the earliest event; it is also
+        the UTIL dataset's definition of time 0 (its CSV counts from it).
+        """
+        firsts = [int(c["timestamp_us"][0]) for c in self.events.values()
                   if c["timestamp_us"].size]
         return min(firsts) if firsts else None
 
@@ -290,7 +295,7 @@ def parse_usd_log(data: bytes, source: str = "<usd log>") -> UsdLog:
         problem, cut = _end_problem(data, e, end, types)
         truncated = _classify(data, source, crc_ok, e, problem, cut, types)
     elif not crc_ok:
-        truncated = f"it ends after a whole event at byte {end}, without a CRC-32"
+        truncated = f"it ends at byte {end}, after the header or a whole event, without a CRC-32"
     events_at, event_ids = cand[chain], ids[chain]
     events = {et.name: _columns(buf, events_at[event_ids == tid], et) for tid, et in types.items()}
     if truncated is not None:
