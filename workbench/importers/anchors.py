@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.importers.files import read_input
 from workbench.model.errors import ImportFormatError
 from workbench.model.events import Role
 from workbench.model.survey import Survey, SurveyNode
@@ -161,12 +162,7 @@ def parse_anchor_npz(data: bytes, source: str = "<anchors.npz>") -> Anchors:
 def read_anchors(path: str | Path) -> Anchors:
     """Return the anchor positions in ``path``: a YAML, a UTIL survey text or a UTIL .npz."""
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise ImportFormatError(f"{p} does not exist") from None
-    except OSError as err:
-        raise ImportFormatError(f"cannot read {p}: {err.strerror}") from err
+    data = read_input(p)
     if data.startswith(_NPZ_MAGIC) or p.suffix.lower() == ".npz":
         return parse_anchor_npz(data, str(p))
     try:

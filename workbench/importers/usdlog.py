@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.importers.files import read_input
 from workbench.model.errors import ImportFormatError
 
 log = logging.getLogger(__name__)
@@ -331,10 +332,5 @@ def _classify(data: bytes, source: str, crc_ok: bool, e: int, problem: str, cut:
 def read_usd_log(path: str | Path) -> UsdLog:
     """Return the decoded uSD event log at ``path``."""
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise ImportFormatError(f"{p} does not exist") from None
-    except OSError as err:
-        raise ImportFormatError(f"cannot read {p}: {err.strerror}") from err
+    data = read_input(p)
     return parse_usd_log(data, str(p))

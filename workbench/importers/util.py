@@ -42,6 +42,7 @@ import numpy as np
 import pandas as pd
 
 from workbench.importers.anchors import read_anchors
+from workbench.importers.files import read_input
 from workbench.importers.flight import (
     DEFAULT_TAG,
     TDOA_SIGMA_M,
@@ -221,12 +222,7 @@ def read_util(csv_path: str | Path, survey_path: str | Path, *,
     ``survey_path``: the UTIL survey text, its .npz, or an anchor_positions.yaml.
     """
     p = Path(csv_path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise ImportFormatError(f"{p} does not exist") from None
-    except OSError as err:
-        raise ImportFormatError(f"cannot read {p}: {err.strerror}") from err
+    data = read_input(p)
     cols = parse_util_csv(data, str(p))
     anchors = read_anchors(survey_path)
     return build_flight(cols, anchors, name=p.stem, tag=tag, lever_arm_m=lever_arm_m,
