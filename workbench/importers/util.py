@@ -183,6 +183,7 @@ def _anchor_ids(values: np.ndarray, name: str, rows: np.ndarray, source: str) ->
 
 def parse_util_csv(data: bytes, source: str = "<util csv>") -> FlightColumns:
     """Return the flight's columns from the bytes of a UTIL CSV."""
+    data = data.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte order mark, as some editors save
     header, rows = _check_fields(data, source)
     df = _numbers(data, header, rows, source)
     groups = {group: _group(df, names, rows, source) for group, names in GROUPS.items()}

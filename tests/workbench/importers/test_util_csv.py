@@ -41,12 +41,13 @@ def test_the_groups_are_padded_to_the_longest(lines: list[str]) -> None:
     assert len(tables["tdoa"]) == 200 and len(tables["truth"]) == 50 and len(tables["tof"]) == 20
 
 
-def test_column_order_line_endings_and_nan_padding_do_not_matter(lines: list[str]) -> None:
+def test_column_order_line_endings_nan_padding_and_a_bom_do_not_matter(lines: list[str]) -> None:
     want = _tables(_csv(lines))
     order = list(reversed(range(len(cs.CSV_COLUMNS))))
     moved = [",".join(line.split(",")[i] for i in order) for line in lines]
     nan = [",".join(f if f else "nan" for f in line.split(",")) for line in lines]
-    for data in (_csv(moved), ("\n".join(lines) + "\n").encode(), _csv(nan)):
+    bom = b"\xef\xbb\xbf" + _csv(lines)
+    for data in (_csv(moved), ("\n".join(lines) + "\n").encode(), _csv(nan), bom):
         got = _tables(data)
         for name, df in want.items():
             pd.testing.assert_frame_equal(got[name], df, check_exact=True)
