@@ -221,10 +221,15 @@ def flight_columns(usd: UsdLog, truth: TruthChoice = TruthChoice.AUTO,
     start_us = usd.start_us
     assert start_us is not None  # estTDOA has events
     distances = None
-    if _present(usd, DISTANCE_EVENT) is not None:
-        d = _required(usd, DISTANCE_EVENT, {"id": ("id",), "range_m": ("distance",)}, source)
-        distances = {"t_ns": t_ns_of_us(d["timestamp_us"], start_us), "id": d["id"],
-                     "range_m": d["range_m"]}
+    cols = _present(usd, DISTANCE_EVENT)
+    if cols is not None:
+        ids, dist = (variable(cols, (n,), DISTANCE_EVENT, source) for n in ("id", "distance"))
+        if ids is None or dist is None:
+            warnings.warn(f"{source}: {DISTANCE_EVENT} lacks its id or distance variable; its "
+                          "events are skipped", stacklevel=2)
+        else:
+            distances = {"t_ns": t_ns_of_us(cols["timestamp_us"], start_us), "id": ids,
+                         "range_m": dist}
     used = {TDOA_EVENT, DISTANCE_EVENT, LIGHTHOUSE_EVENT, POSE_EVENT, POSITION_EVENT,
             *(event for event, _ in _SENSORS.values())}
     skipped = {t.name: usd.count(t.name) for t in usd.types if t.name not in used}

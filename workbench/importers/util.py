@@ -104,7 +104,7 @@ def _check_fields(data: bytes, source: str) -> tuple[list[str], np.ndarray]:
     starts, ends, number = _lines(data, source)
     high = np.flatnonzero(np.frombuffer(data, dtype=np.uint8) >= 0x80)
     if len(high):
-        line = int(number[np.searchsorted(ends, high[0])]) if len(ends) else 1
+        line = int(number[min(np.searchsorted(ends, high[0]), len(ends) - 1)]) if len(ends) else 1
         raise ImportFormatError(f"{source}:{line}: byte {high[0]} is not ASCII: not a UTIL CSV")
     if not len(starts):
         raise ImportFormatError(f"{source}: empty file, expected a UTIL CSV header")
