@@ -13,6 +13,7 @@ and exit 1; a warning (a truncated log, no truth) is one line ``warning: ...``.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -86,9 +87,25 @@ def _flight(args: argparse.Namespace) -> str:
     return f"{args.out}: {', '.join(parts)}, sensors: {sensors or 'none'}"
 
 
+def _attach_negative_values(argv: list[str]) -> list[str]:
+    """Return ``argv`` with ``--lever-arm -0.01,0,0.09`` spelled ``--lever-arm=-0.01,0,0.09``.
+
+    argparse takes a value that starts with ``-`` and is not a plain number for an option,
+    and a lever arm's first coordinate is often negative.
+    """
+    out: list[str] = []
+    for arg in argv:
+        if out and out[-1] == "--lever-arm" and re.match(r"-[0-9.]", arg):
+            out[-1] = f"--lever-arm={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``uwb-import``; returns the process exit status."""
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(_attach_negative_values(sys.argv[1:] if argv is None
+                                                             else argv))
 
     def run_and_print() -> int:
         print(run(args))

@@ -257,6 +257,17 @@ def test_the_command_line_prints_one_line_errors(
     assert re.search(match, err[0])
 
 
+def test_a_negative_lever_arm_may_follow_the_option_as_its_own_word(
+    files: dict[str, Path], tmp_path: Path
+) -> None:
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    for out, lever in ((a, ["--lever-arm", LEVER]), (b, [f"--lever-arm={LEVER}"])):
+        assert LEVER.startswith("-")
+        assert import_main(["util", str(files["csv"]), str(files["survey"]), "--out", str(out),
+                            *lever]) == 0
+    pd.testing.assert_frame_equal(read_log(a).truth, read_log(b).truth)
+
+
 def test_the_command_line_names_a_missing_file(files: dict[str, Path], tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
     assert import_main(["util", str(tmp_path / "nope.csv"), str(files["survey"]), "--out",
