@@ -250,8 +250,8 @@ class Recorder:
         except LogFormatError:
             _close_all([ser for ser, _ in first])
             raise
-        for spec in self.cfg.ports:
-            writer.add_gateway(spec.gateway, spec.url)
+        for spec, (ser, _) in zip(self.cfg.ports, first, strict=True):
+            writer.add_gateway(spec.gateway, spec.url, connected=ser is not None)
         self._writer = _WriterThread(writer, self._inbox, self.stop, self.cfg.flush_interval_s,
                                      self.cfg.coalesce_s, self.cfg.batch_s)
         self._writer.start()

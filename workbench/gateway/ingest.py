@@ -199,10 +199,10 @@ class _SeqCounts:
 class GatewayIngest:
     """Frames, parses and sequence-checks the byte stream of one gateway."""
 
-    def __init__(self, gateway: str, port: str) -> None:
+    def __init__(self, gateway: str, port: str, connected: bool = True) -> None:
         self._framer = LineFramer()
         self._nodes: dict[str, _NodeSeq] = {}
-        self._stats = GatewayStats(gateway=gateway, port=port)
+        self._stats = GatewayStats(gateway=gateway, port=port, connected=connected)
 
     @property
     def gateway(self) -> str:

@@ -157,8 +157,11 @@ class LogWriter:
         """Return the cumulative statistics of every gateway, by gateway id."""
         return {g: ing.stats for g, ing in self._ingests.items()}
 
-    def add_gateway(self, gateway: str, port: str) -> None:
-        """Register a gateway (its raw channel and its ingest); ``port`` is its pyserial URL."""
+    def add_gateway(self, gateway: str, port: str, connected: bool = True) -> None:
+        """Register a gateway (its raw channel and its ingest); ``port`` is its pyserial URL.
+
+        ``connected``: whether its port is open now (False: it has not opened yet, and its
+        status rows say so until it does)."""
         self._check_open()
         if gateway in self._ingests:
             raise LogFormatError(f"gateway {gateway!r} was already added to {self._path}")
@@ -167,7 +170,7 @@ class LogWriter:
                 RAW_TOPIC_PREFIX + gateway, RAW_ENCODING, 0,
                 {"gateway": gateway, "port": port},
             )
-        self._ingests[gateway] = GatewayIngest(gateway, port)
+        self._ingests[gateway] = GatewayIngest(gateway, port, connected)
 
     def write_raw(self, gateway: str, t_ns: int, data: bytes) -> Batch:
         """Return what was parsed now, after writing ``data`` (received at ``t_ns``) losslessly.

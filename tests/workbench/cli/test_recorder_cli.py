@@ -152,6 +152,7 @@ def test_a_port_that_never_opened_fails_the_session_but_the_log_is_valid(
     assert not log.truncated and log.gateways == {"nonexistent": str(missing)}
     assert set(log.status["gateway"]) == {"nonexistent"}
     assert (log.status["lines_ok"] == 0).all() and len(log.rx) == 0
+    assert not log.status["connected"].any()  # its status never claims an open port
 
 
 @pytest.mark.parametrize(("extra", "status"), [([], 3), (["--allow-absent"], 0)])
