@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import sys
 import textwrap
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TextIO
 
 from workbench.model.errors import WorkbenchError
@@ -16,14 +18,46 @@ def _warning_line(message: Warning | str, category: type[Warning], filename: str
     print(f"warning: {message}", file=sys.stderr if file is None else file)
 
 
+#: The packages whose logged warnings a command shows.
+_OWN_LOGGERS = ("workbench", "recorders", "analyses")
+
+
+class _WarningLines(logging.Handler):
+    """The packages' logged warnings as ``warning: ...`` lines on stderr, each text once."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self._seen: set[str] = set()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if not record.name.startswith(_OWN_LOGGERS):
+            return
+        line = f"{record.levelname.lower()}: {record.getMessage()}"
+        if line not in self._seen:  # one per cause, however many methods run into it
+            self._seen.add(line)
+            print(line, file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _logged_warnings() -> Iterator[None]:
+    root = logging.getLogger()
+    handler = _WarningLines()
+    root.addHandler(handler)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+
+
 def guarded(run: Callable[[], int], *, error_status: int = 1) -> int:
     """Return ``run()``'s exit status; a known error prints ``error: ...`` and returns
     ``error_status`` instead of a traceback, Ctrl-C prints ``error: interrupted`` (130).
 
-    Warnings the library raises meanwhile (a truncated log, say) print as one line
-    ``warning: ...`` instead of Python's two-line form with a source location.
+    Warnings the library raises or logs meanwhile (a truncated log, an anchor with too
+    few SYNCs) print as one line ``warning: ...``, each text once, instead of Python's
+    two-line form with a source location.
     """
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _logged_warnings():
         warnings.showwarning = _warning_line
         return _run(run, error_status)
 

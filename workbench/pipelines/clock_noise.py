@@ -124,8 +124,12 @@ def format_noise(table: pd.DataFrame) -> list[str]:
         f"{'clock':<10} {'syncs':>6} {'ts ps':>6} {'h0':>9} {'h-2':>9} "
         f"{'adev 0.1s':>9} {'adev 1s':>9}"
     ]
+    seen: dict[str, int] = {}
     for r in table.itertuples():
         name = "sync node" if r.common else str(r.anchor)
+        seen[name] = seen.get(name, 0) + 1
+        if seen[name] > 1:  # a reboot restarted the anchor's counter: a clock of its own
+            name = f"{name} #{seen[name]}"
         if not r.identified:
             lines.append(f"{name:<10} {r.n_syncs:>6} too few SYNCs: TCXO preset")
             continue

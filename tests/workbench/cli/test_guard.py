@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import warnings
 
 import pytest
@@ -38,6 +39,19 @@ def test_library_warnings_print_as_one_line(capsys: pytest.CaptureFixture[str]) 
 
     assert guarded(warn) == 0
     assert capsys.readouterr().err == "warning: log.mcap is truncated; read up to the cut\n"
+
+
+def test_logged_warnings_print_as_one_line_once(capsys: pytest.CaptureFixture[str]) -> None:
+    def warn_twice() -> int:
+        for _ in range(2):  # say, two methods over one log
+            logging.getLogger("workbench.clocks.noise").warning(
+                "anchor %s: %d SYNCs are too few to identify its clock", "A3", 0)
+        logging.getLogger("someone.else").warning("not ours")
+        return 0
+
+    assert guarded(warn_twice) == 0
+    assert capsys.readouterr().err == (
+        "warning: anchor A3: 0 SYNCs are too few to identify its clock\n")
 
 
 def test_an_unexpected_exception_is_not_swallowed() -> None:
