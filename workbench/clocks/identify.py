@@ -38,6 +38,7 @@ import pandas as pd
 from scipy.optimize import nnls
 
 from workbench.clocks.base import SyncTable
+from workbench.clocks.whittle import whittle_fit
 from workbench.model.constants import TICK_S
 
 log = logging.getLogger(__name__)
@@ -57,6 +58,12 @@ _MIN_PAIRS = 8
 #: tau share most of their data: a Monte Carlo over 40 seeds (4 TCXO anchors, 60-150 s)
 #: found the fit's errors 1.3-1.6x too small for h-2; reported errors are scaled by this.
 _SE_INFLATION = 1.6
+#: Refine the Allan fit by the Whittle likelihood of every SYNC (:mod:`workbench.clocks.whittle`).
+REFINE = True
+#: The Whittle stage fills lost SYNCs by interpolation, which flattens the stamps' noise there:
+#: a column that lost more than this share keeps its Allan figures (20 % loss cost a quarter
+#: of the stamps' variance).
+MAX_FILLED = 0.05
 #: Relative jitter of SYNC TX times on the SYNC grid that still counts as periodic.
 _GRID_TOL = 0.05
 
@@ -296,7 +303,7 @@ def _fit(
 def _fit_selecting_flicker(
     e: _Entries, k: int, with_common: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return (theta, se, se of the full model): flicker FM kept only where it is identifiable.
+    """Return (theta, se, terms kept): flicker FM kept only where it is identifiable.
 
     Flicker is nearly collinear with white and random-walk FM over a few decades of tau;
     fitted where it is not resolved it inflates the others' errors or takes their place. A
@@ -322,12 +329,12 @@ def _fit_selecting_flicker(
         share = model[:, 2] / np.maximum(model.sum(axis=1), 1e-300)
         chosen[b] = r_n[rows].sum() - r_f[rows].sum() > 9.0 and bool(np.any(share > 0.5))
     if chosen.all():
-        return theta_f, se_f, se_f
+        return theta_f, se_f, np.ones(4 * blocks, dtype=bool)
     keep[flick[chosen]] = True
     theta, se = _fit(e, k, with_common, keep) if chosen.any() else (theta_n, se_n)
     se = se.copy()
     se[flick[~chosen]] = se_f[flick[~chosen]]  # the bound of a dropped term: the full model's
-    return theta, se, se_f
+    return theta, se, keep
 
 
 def _upper_bounds(e: _Entries, sel: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -402,7 +409,8 @@ def identify_clocks(syncs: SyncTable, min_syncs: int = 50) -> ClockIdentificatio
     if not len(e.value):
         cols = tuple(_unidentified(a, c, int(n_ok[c])) for c, a in enumerate(syncs.anchors))
         return ClockIdentification(cols, None, period, _empty_allan())
-    theta, se, _ = _fit_selecting_flicker(e, k, with_common)
+    theta, se, keep = _fit_selecting_flicker(e, k, with_common)
+    theta, se = _refine(x, period, usable, theta, se, keep, k, with_common)
     sigma = _entry_sigma(e, theta, k, with_common)
     cols_out = []
     for c, name in enumerate(syncs.anchors):
@@ -420,6 +428,42 @@ def identify_clocks(syncs: SyncTable, min_syncs: int = 50) -> ClockIdentificatio
         common = _noise("sync", -1, int(len(index)), theta[4 * k :], se[4 * k :], env)
     allan = _allan_frame(syncs, tau, cov, count, theta, k, with_common)
     return ClockIdentification(tuple(cols_out), common, period, allan)
+
+
+def _refine(
+    x: np.ndarray,
+    period: float,
+    usable: np.ndarray,
+    theta: np.ndarray,
+    se: np.ndarray,
+    keep: np.ndarray,
+    k: int,
+    with_common: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (theta, se) of the Whittle stage (:mod:`workbench.clocks.whittle`) over the usable
+    columns, started from the Allan fit; a term the Allan fit left out keeps its bound's error."""
+    cols = np.flatnonzero(usable & (_interior_loss(x) <= MAX_FILLED))
+    if not REFINE or not len(cols) or (with_common and len(cols) < 2):
+        return theta, se
+    blocks = [*(range(4 * c, 4 * c + 4) for c in cols)]
+    if with_common:
+        blocks.append(range(4 * k, 4 * k + 4))
+    idx = np.array([i for b in blocks for i in b])
+    th, s = whittle_fit(x[:, cols], period, theta[idx], keep[idx], with_common)
+    out_t, out_s = theta.copy(), se.copy()
+    out_t[idx] = th
+    out_s[idx] = np.where(keep[idx], s, se[idx])
+    return out_t, out_s
+
+
+def _interior_loss(x: np.ndarray) -> np.ndarray:
+    """Return (K,) each column's share of lost SYNCs between its first and last reception."""
+    out = np.ones(x.shape[1])
+    for c in range(x.shape[1]):
+        ok = np.flatnonzero(~np.isnan(x[:, c]))
+        if len(ok):
+            out[c] = 1.0 - len(ok) / (ok[-1] - ok[0] + 1)
+    return out
 
 
 def _allan_frame(

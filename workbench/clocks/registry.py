@@ -50,5 +50,3 @@ def estimate_clocks(
     """Return the receptions ``query_ticks`` (n, K) mapped to sync-node time by ``model``."""
     fn, _ = CLOCK_MODELS[model]
     return fn(syncs, query_ticks, params)
-
-

@@ -1,0 +1,235 @@
+"""Second stage of the oscillator identification: the Whittle likelihood of every SYNC.
+
+The Allan fit (:mod:`workbench.clocks.identify`) sees the log through octave-spaced averaging
+times whose points share most of their data; its weights are approximate. This stage uses
+every SYNC instead. On the SYNC grid (period T) the second differences of the phase,
+d2_i = x_i+2 - 2 x_i+1 + x_i, are stationary for every noise type of the model, and for each
+term their spectrum per unit coefficient is known in closed form (omega in rad per sample):
+
+* white PM (sigma_x^2):  (2 sin(omega / 2))^4;
+* white FM (h0):         T (1 - cos omega);
+* random-walk FM (h-2):  (2 pi^2 / 3) T^3 (2 + cos omega);
+* flicker FM (h-1):      (2 sin(omega / 2))^4 pi T^2 sum_k |omega + 2 pi k|^-3 (aliased 1/f).
+
+(The first three are the exact lag-0..2 autocovariances of the two-state model of
+:func:`workbench.clocks.base.process_noise_ticks`, q1 = h0 / 2, q2 = 2 pi^2 h-2, plus white
+stamps; their lag-0 value over 2 T^2 is the Allan variance of the Allan fit at tau = T.)
+
+The K anchors' series form one vector process with spectral matrix
+S(omega) = diag(own_a(omega)) + common(omega) 1 1^T: each anchor's own oscillator and stamps,
+and the sync node's wander, which is in every anchor's offsets. The multivariate Whittle
+log-likelihood -sum_omega [log det S + tr(S^-1 I)] over the Fourier frequencies (I the cross-
+periodogram) is maximised by Fisher scoring; S is linear in the coefficients, so each step is
+a generalised least squares with weights S^-1, solved non-negatively. The inverse Fisher
+information is the estimate's covariance: no averaging-time overlap to correct for.
+
+Lost SYNCs: a missing second difference is a zero in the periodogram's input; the model's
+lag-h autocovariances are multiplied by the fraction of sample pairs h apart that both exist
+(exact for the three short-memory terms, and for flicker's long tail approximately, with the
+fraction at long lags).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.optimize import nnls
+
+#: Fisher-scoring steps from the Allan fit's start.
+_ITERATIONS = 6
+#: A parameter is not moved below this fraction of its start's total spectrum (keeps S proper).
+_FLOOR = 1e-6
+#: Share of a column's span tapered at each end.
+_TAPER = 0.1
+
+
+def term_spectra(omega: np.ndarray, period_s: float) -> np.ndarray:
+    """Return (4, F) the spectra of d2 per unit coefficient (white PM, h0, h-1, h-2) at ``omega``."""
+    t = period_s
+    s4 = (2.0 * np.sin(omega / 2.0)) ** 4
+    k = np.arange(-60, 61)[:, None]
+    alias = np.sum(np.abs(omega[None, :] + 2.0 * math.pi * k) ** -3.0, axis=0)
+    return np.stack(
+        [
+            s4,
+            t * (1.0 - np.cos(omega)),
+            s4 * math.pi * t * t * alias,
+            (2.0 * math.pi**2 / 3.0) * t**3 * (2.0 + np.cos(omega)),
+        ]
+    )
+
+
+def _short_lags(period_s: float) -> np.ndarray:
+    """Return (4, 3) the lag-0, 1, 2 autocovariances of d2 per unit coefficient of each term."""
+    grid = 2.0 * math.pi * (np.arange(1, 4097) - 0.5) / 4096.0 - math.pi  # midpoints on (-pi, pi)
+    spec = term_spectra(grid, period_s)
+    return np.stack([np.mean(spec * np.cos(h * grid), axis=1) for h in range(3)], axis=1)
+
+
+def _masked_spectra(omega: np.ndarray, mask: np.ndarray, period_s: float) -> np.ndarray:
+    """Return (4, F, K, K): the expected cross-periodogram per unit coefficient under the mask."""
+    n, k = mask.shape
+    m = mask.astype(float)
+    lags = _short_lags(period_s)
+    rho = np.empty((3, k, k))
+    for h in range(3):
+        r = m[h:].T @ m[: n - h] / n  # r[a, b] = mean m_a(t + h) m_b(t)
+        rho[h] = (r + r.T) / 2.0
+    p = m.mean(axis=0)
+    far = np.outer(p, p)
+    full = term_spectra(omega, period_s)  # (4, F)
+    cos = np.stack([np.ones_like(omega), 2.0 * np.cos(omega), 2.0 * np.cos(2.0 * omega)])  # (3, F)
+    short = lags[:, :, None] * cos[None]  # (4, 3, F)
+    rest = full - short.sum(axis=1)  # flicker's long tail (zero for the other terms)
+    out = np.einsum("thf,hab->tfab", short, rho) + rest[:, :, None, None] * far
+    return out
+
+
+def whittle_fit(
+    x: np.ndarray, period_s: float, theta0: np.ndarray, keep: np.ndarray, with_common: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (theta, se) of the Whittle fit of phases ``x`` (N, K) s (NaN: not heard).
+
+    ``theta0`` (4 (K + common),): the Allan fit's coefficients (own blocks of (sigma_x^2, h0,
+    h-1, h-2) per column, then the common block), the start; ``keep`` (bool, same shape): the
+    terms in the model. Every column of ``x`` must have enough second differences.
+    """
+    d0, weight = _tapered_differences(x)
+    n, k = d0.shape
+    spec = np.fft.rfft(d0, axis=0)[1 : (n + 1) // 2]  # 0 < omega < pi
+    omega = 2.0 * math.pi * np.arange(1, len(spec) + 1) / n
+    per = np.real(spec[:, :, None] * np.conj(spec[:, None, :])) / n  # (F, K, K)
+    g = _masked_spectra(omega, weight, period_s)  # (4, F, K, K)
+    gdiag = np.einsum("tfaa->tfa", g)  # (4, F, K)
+    blocks = k + (1 if with_common else 0)
+    keep = keep.copy()
+    theta = np.where(keep, theta0, 0.0)
+    scale = np.array([float(np.max(gdiag[t])) for t in range(4)])
+    for _ in range(_ITERATIONS):
+        theta = _floored(theta, keep, scale, k, blocks)
+        w = np.linalg.inv(_model(theta, gdiag, g, k, with_common))
+        fisher, rhs = _normal_equations(w, per, gdiag, g, k, with_common)
+        theta = _nonnegative_solve(fisher, rhs, keep)
+    w = np.linalg.inv(_model(_floored(theta, keep, scale, k, blocks), gdiag, g, k, with_common))
+    fisher, _ = _normal_equations(w, per, gdiag, g, k, with_common)
+    fisher = fisher * _efficiency(weight, k, with_common)
+    se = np.full(len(theta), np.nan)
+    used = keep & np.any(fisher != 0, axis=0)
+    cov = np.linalg.pinv(fisher[np.ix_(used, used)])
+    se[used] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return theta, se
+
+
+def _tapered_differences(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (d2 (n, K) tapered, zero outside each column's span; the weights (n, K)).
+
+    Interior lost SYNCs are filled by linear interpolation of the phase: a zero in the second
+    differences would leave the undifferenced stamp noise of both sides of the gap in the
+    sums (the telescoping remainder), a floor at low frequencies far above random-walk FM.
+    Each column's span gets a split cosine bell (:data:`_TAPER` of it at each end) for the same
+    reason at its ends.
+    """
+    n_x, k = x.shape
+    d0, weight = np.zeros((n_x - 2, k)), np.zeros((n_x - 2, k))
+    for c in range(k):
+        ok = np.flatnonzero(~np.isnan(x[:, c]))
+        if len(ok) < 8:
+            continue
+        lo, hi = ok[0], ok[-1]
+        span = np.arange(lo, hi + 1)
+        xc = np.interp(span, ok, x[ok, c])
+        d = xc[2:] - 2.0 * xc[1:-1] + xc[:-2]
+        w = _cosine_bell(len(d))
+        d0[lo : lo + len(d), c] = (d - np.sum(w * d) / np.sum(w)) * w
+        weight[lo : lo + len(d), c] = w
+    return d0, weight
+
+
+def _cosine_bell(n: int) -> np.ndarray:
+    """Return the split cosine bell taper (n,): 1 in the middle, :data:`_TAPER` of n rising."""
+    w = np.ones(n)
+    edge = max(1, int(_TAPER * n))
+    ramp = 0.5 * (1.0 - np.cos(math.pi * (np.arange(edge) + 0.5) / edge))
+    w[:edge], w[n - edge :] = ramp, ramp[::-1]
+    return w
+
+
+def _efficiency(weight: np.ndarray, k: int, with_common: bool) -> np.ndarray:
+    """Return (P, P) the factors on the Fisher information from each column's taper and span.
+
+    A tapered periodogram's ordinates are correlated over neighbouring frequencies: its
+    information is (sum w^2)^2 / (n sum w^4) of the untapered one's (also the covered share of
+    the grid for a column that spans part of it).
+    """
+    n = len(weight)
+    eff = np.sum(weight**2, axis=0) ** 2 / np.maximum(n * np.sum(weight**4, axis=0), 1e-300)
+    per_param = np.repeat(eff, 4)
+    if with_common:
+        per_param = np.concatenate([per_param, np.full(4, float(np.mean(eff)))])
+    return np.sqrt(np.outer(per_param, per_param))
+
+
+def _floored(
+    theta: np.ndarray, keep: np.ndarray, scale: np.ndarray, k: int, blocks: int
+) -> np.ndarray:
+    """Return ``theta`` with each own white-PM term at least a tiny share (S stays invertible)."""
+    th = theta.copy().reshape(blocks, 4)
+    total = float(np.sum(th * scale))
+    floor = _FLOOR * max(total, 1e-300) / max(scale[0], 1e-300) / blocks
+    th[:k, 0] = np.maximum(th[:k, 0], floor)
+    return th.ravel() * keep
+
+
+def _model(
+    theta: np.ndarray, gdiag: np.ndarray, g: np.ndarray, k: int, with_common: bool
+) -> np.ndarray:
+    """Return S (F, K, K) of coefficients ``theta``."""
+    own = theta[: 4 * k].reshape(k, 4)
+    s = np.zeros(g.shape[1:])
+    if with_common:
+        s += np.einsum("t,tfab->fab", theta[4 * k :], g)
+    idx = np.arange(k)
+    s[:, idx, idx] += np.einsum("at,tfa->fa", own, gdiag)
+    return s
+
+
+def _normal_equations(
+    w: np.ndarray, per: np.ndarray, gdiag: np.ndarray, g: np.ndarray, k: int, with_common: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (Fisher information, right-hand side) of the GLS step with weights ``w`` = S^-1.
+
+    Own term (a, t): A = e_a e_a^T gdiag_t,a; common term t: A = g_t. The information entry is
+    sum_omega tr(W A_i W A_j), the right-hand side sum_omega tr(W A_i W I).
+    """
+    wiw = w @ per @ w  # (F, K, K)
+    w2 = w * w  # (F, K, K): W_ab^2
+    wiw_d = np.einsum("faa->fa", wiw)
+    # own-own: sum_f gdiag[t,f,a] gdiag[u,f,b] W_ab^2
+    oo = np.einsum("tfa,fab,ufb->atbu", gdiag, w2, gdiag).reshape(4 * k, 4 * k)
+    ob = np.einsum("tfa,fa->at", gdiag, wiw_d).reshape(4 * k)
+    if not with_common:
+        return oo, ob
+    wgw = w[None] @ g @ w[None]  # (4, F, K, K)
+    wgw_d = np.einsum("tfaa->tfa", wgw)
+    oc = np.einsum("tfa,ufa->atu", gdiag, wgw_d).reshape(4 * k, 4)
+    cc = np.einsum("tfab,ufba->tu", wgw, g)
+    cb = np.einsum("tfab,fba->t", wgw, per)
+    fisher = np.block([[oo, oc], [oc.T, cc]])
+    return fisher, np.concatenate([ob, cb])
+
+
+def _nonnegative_solve(fisher: np.ndarray, rhs: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Return theta >= 0 minimising 1/2 theta^T F theta - rhs^T theta over the kept terms."""
+    idx = np.flatnonzero(keep & (np.diag(fisher) > 0))
+    theta = np.zeros(len(rhs))
+    if not len(idx):
+        return theta
+    f = fisher[np.ix_(idx, idx)]
+    d = np.sqrt(np.diag(f))
+    fs = f / np.outer(d, d)  # scaled: the terms differ by 30 orders of magnitude
+    lc = np.linalg.cholesky(fs + 1e-12 * np.eye(len(idx)))
+    target = np.linalg.solve(lc, rhs[idx] / d)
+    sol, _ = nnls(lc.T, target, maxiter=50 * len(idx))
+    theta[idx] = sol / d
+    return theta
