@@ -28,6 +28,7 @@ power-up is its own clock column, each sync-node power-up its own table).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import warnings
@@ -390,7 +391,38 @@ def identify_clocks(syncs: SyncTable, min_syncs: int = 50) -> ClockIdentificatio
 
     A column with fewer than ``min_syncs`` SYNC receptions (after the outlier gate) is not
     identified (``identified`` False); the caller falls back to its preset and warns.
+
+    A replay identifies its tables in the clock model, and the summary and the Rerun Allan
+    plot ask again for the same tables: the result is kept per table content (the last
+    :data:`_CACHE_SIZE` tables), so each is identified once.
     """
+    key = _table_key(syncs, min_syncs)
+    hit = _CACHE.pop(key, None)
+    if hit is None:
+        hit = _identify(syncs, min_syncs)
+    _CACHE[key] = hit  # most recent last
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.pop(next(iter(_CACHE)))
+    return hit
+
+
+#: Identifications kept by table content (:func:`identify_clocks`).
+_CACHE: dict[tuple[object, ...], ClockIdentification] = {}
+_CACHE_SIZE = 8
+
+
+def _table_key(syncs: SyncTable, min_syncs: int) -> tuple[object, ...]:
+    """Return a key of everything the identification reads from ``syncs``."""
+    h = hashlib.blake2b(digest_size=16)
+    for arr in (syncs.t_tx_ticks, syncs.rx_ticks, syncs.zeta_ticks):
+        a = np.ascontiguousarray(arr, dtype=float)
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return (syncs.anchors, h.hexdigest(), min_syncs, REFINE, MAX_FILLED)
+
+
+def _identify(syncs: SyncTable, min_syncs: int) -> ClockIdentification:
+    """Return the identification of :func:`identify_clocks`, computed."""
     k = syncs.n_anchors
     heard = (~np.isnan(syncs.rx_ticks)).sum(axis=0)
     grid = sync_grid(syncs.t_tx_ticks)

@@ -45,7 +45,7 @@ _TAPER = 0.1
 
 
 def term_spectra(omega: np.ndarray, period_s: float) -> np.ndarray:
-    """Return (4, F) the spectra of d2 per unit coefficient (white PM, h0, h-1, h-2) at ``omega``."""
+    """Return (4, F) spectra of d2 per unit coefficient (white PM, h0, h-1, h-2) at ``omega``."""
     t = period_s
     s4 = (2.0 * np.sin(omega / 2.0)) ** 4
     k = np.arange(-60, 61)[:, None]

@@ -105,3 +105,28 @@ def test_auto_is_the_default_and_explicit_figures_mean_manual() -> None:
     assert crystal.clock.noise is NoiseSource.CRYSTAL
     with pytest.raises(MethodError, match=r"clock\.noise = 'quartz': choose one of auto"):
         configure(method, {"clock": {"noise": "quartz"}})
+
+
+def test_a_replay_and_its_summary_identify_each_time_base_once(
+    rebooted_log: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from workbench.clocks import identify
+    from workbench.pipelines.clock_noise import noise_lines
+
+    calls = []
+    inner = identify._identify
+
+    def counting(syncs: object, min_syncs: int) -> object:
+        calls.append(min_syncs)
+        return inner(syncs, min_syncs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(identify, "_identify", counting)
+    monkeypatch.setattr(identify, "_CACHE", {})
+    lg = read_log(rebooted_log)
+    assert lg.survey is not None
+    result = replay(lg, get_method("tdoa-rts"))
+    n_after_replay = len(calls)
+    assert n_after_replay == 2  # two sync-node time bases
+    lines = noise_lines(lg.rx, lg.tx, result.survey, result.config, lg.boot)
+    noise_report(lg.rx, lg.tx, lg.survey, boot=lg.boot)  # what the Rerun Allan plot asks for
+    assert len(calls) == n_after_replay and len(lines) > 1
