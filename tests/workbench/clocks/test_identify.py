@@ -140,3 +140,19 @@ def test_irregular_syncs_are_not_identified() -> None:
     t = np.cumsum(rng.uniform(0.05, 0.15, 300)) / TICK_S
     ident = identify_clocks(SyncTable(s.anchors, t - t[0], s.rx_ticks, s.zeta_ticks, s.t_ns))
     assert not any(n.identified for n in ident.columns)
+
+
+def test_the_whittle_stage_reports_errors_that_match_its_scatter() -> None:
+    # 16 seeds of one TCXO anchor (the sync node near-ideal, so its own part is the table):
+    # if the reported standard errors are right, the standardized errors are N(0, 1) and
+    # their RMS over 16 seeds lies in [0.5, 1.55] with probability 0.998 (chi-square, 16 dof)
+    z: dict[str, list[float]] = {"h0": [], "hm2": []}
+    for seed in range(16):
+        s = _syncs(200 + seed, [TCXO], n_sync=1500, sync_noise=(1e-30, 1e-32))
+        n = identify_clocks(s).columns[0]
+        for name, fig, truth in (("h0", n.h0, TCXO[0]), ("hm2", n.hm2, TCXO[1])):
+            assert not fig.upper_bound
+            z[name].append((fig.value - truth) / fig.se)
+    for name, values in z.items():
+        rms = float(np.sqrt(np.mean(np.square(values))))
+        assert 0.5 <= rms <= 1.55, (name, rms, values)
