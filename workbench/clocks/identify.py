@@ -18,8 +18,9 @@ variance has beyond it. One weighted non-negative least-squares fit explains eve
 :func:`workbench.clocks.base.process_noise_ticks`), with weights from each entry's
 variance (its equivalent degrees of freedom, Howe's approximations), iterated on the
 model, then refined by the Whittle likelihood of every SYNC (:mod:`workbench.clocks.whittle`),
-whose inverse Fisher information gives the standard errors. A term that is not significant (fitted value under twice its standard error) is
-reported as an upper bound: the largest value any measured point allows.
+whose inverse Fisher information gives the standard errors. A term that is not significant
+(fitted value under twice its standard error) is reported as an upper bound: the largest
+value any measured point allows.
 
 Robustness: SYNC receptions far off a local line through their neighbours (NLOS delays,
 gross outliers) are dropped before the variances (a median-based gate); lost SYNCs are
