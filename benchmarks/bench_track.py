@@ -5,7 +5,9 @@ against their snapshot counterparts on moving-tag sessions.
 
 Part 1 runs the lockstep EKF (workbench/tracks/tdoa_ekf.py) over seeded streams of single
 TDoA samples (6 anchors, 400 Hz per tag, 0.1 m noise, 2 % wrap outliers) for 1, 10 and 50
-tags at once and prints measurements per CPU second (process time; the machine is shared).
+tags at once and prints measurements per CPU second (process time; the machine is shared),
+for the numpy lockstep loop and the compiled one (workbench/tracks/kernel.py), and the
+first call's wall time in a fresh process, with numba compiling and with its cache.
 Part 2 replays the bundled drone flight and the two scenarios of benchmarks/scenarios
 (simulated here into a temporary directory) with tdoa-kf / tdoa-track and tdoa-rts /
 tdoa-smooth. RMSE is printed over the frames both methods of a pair fixed ("common": a
@@ -17,6 +19,9 @@ static Crazyflie recording (log05) with tdoa-meas-track.
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
 import tempfile
 import time
 import warnings
@@ -55,16 +60,39 @@ def _stream(tags: int, n: int, seed: int = 1) -> tuple[PairEpochs, Snapshots]:
             Snapshots(t[:, :1], truth[:, :1], np.full((tags, 1), 0.05)))
 
 
+_FIRST_CALL = (
+    "import time, sys; sys.path.insert(0, {here!r}); import numba; "
+    "from bench_track import _stream, ANCHORS; from workbench.tracks.tdoa_ekf import run_track; "
+    "e, s = _stream(1, 10); t = time.perf_counter(); run_track(ANCHORS, e, s); "
+    "print(time.perf_counter() - t)")
+
+
+def first_call() -> None:
+    """Print the wall time of a fresh process's first compiled track: cold and cached."""
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        code = _FIRST_CALL.format(here=str(ROOT / "benchmarks"))
+        cold, warm = (float(subprocess.run([sys.executable, "-c", code], env=env, check=True,
+                                           capture_output=True, text=True).stdout)
+                      for _ in range(2))
+    print(f"first call in a fresh process (wall s, after the imports): {cold:.1f} compiling, "
+          f"{warm:.2f} from numba's cache")
+
+
 def throughput(quick: bool) -> None:
     print("EKF throughput (CV, 3-D, one logged sample per epoch, lockstep over tags)")
-    print(f"{'tags':>5} {'measurements':>13} {'CPU s':>7} {'meas/s':>9}")
-    for tags in (1, 10, 50):
-        n = 1000 if quick else 4000
-        epochs, snaps = _stream(tags, n)
-        start = time.process_time()
-        run_track(ANCHORS, epochs, snaps, dims=3)
-        cpu = time.process_time() - start
-        print(f"{tags:>5} {tags * n:>13} {cpu:>7.2f} {tags * n / cpu:>9.0f}")
+    print(f"{'loop':<9} {'tags':>5} {'measurements':>13} {'CPU s':>7} {'meas/s':>9}")
+    run_track(ANCHORS, *_stream(1, 10), dims=3)  # compile (or load) before timing
+    for compiled in (False, True):
+        for tags in (1, 10, 50):
+            n = (1000 if quick else 4000) * (10 if compiled and tags == 1 else 1)
+            epochs, snaps = _stream(tags, n)
+            start = time.process_time()
+            run_track(ANCHORS, epochs, snaps, dims=3, compiled=compiled)
+            cpu = time.process_time() - start
+            print(f"{'compiled' if compiled else 'numpy':<9} {tags:>5} {tags * n:>13} "
+                  f"{cpu:>7.2f} {tags * n / cpu:>9.0f}")
+    first_call()
 
 
 def _sessions(tmp: Path, quick: bool) -> dict[str, Path]:

@@ -38,7 +38,6 @@ from workbench.pipelines.tdoa_raw import arrivals_m, solve_epochs
 from workbench.pipelines.track_params import TrackMode, TrackParams
 from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 from workbench.solvers.tdoa import gate_physical
-from workbench.tracks.motion import transition
 from workbench.tracks.rts import rts_smooth, smooth_at
 from workbench.tracks.tdoa_ekf import (
     FrameEpochs,
@@ -108,7 +107,7 @@ def snapshots(layout: Lockstep, t_s: np.ndarray, fixes: FixBatch, tag: np.ndarra
 def _fq(res: TrackResult, dims: int, cfg: TrackConfig) -> tuple[np.ndarray, np.ndarray]:
     """Return (F, Q) (T, E, nx, nx) of the filter's prediction into each epoch."""
     t_count, e_count = res.dt_s.shape
-    f, q = transition(np.minimum(res.dt_s.ravel(), cfg.max_dt_s), dims, cfg.model, cfg.psd)
+    f, q = cfg.transition(np.minimum(res.dt_s.ravel(), cfg.max_dt_s), dims)
     nx = f.shape[-1]
     return f.reshape(t_count, e_count, nx, nx), q.reshape(t_count, e_count, nx, nx)
 
@@ -142,12 +141,11 @@ def _at_rate(res: TrackResult, x: np.ndarray, p: np.ndarray, t_s: np.ndarray, ra
     ti = np.concatenate(tags) if tags else np.empty(0, np.int64)
     tau = np.concatenate(taus) if taus else np.empty(0)
     k = np.concatenate(ks) if ks else np.empty(0, np.int64)
-    f_to, q_to = transition(np.minimum(tau - t_s[ti, k], cfg.max_dt_s), dims, cfg.model, cfg.psd)
+    f_to, q_to = cfg.transition(np.minimum(tau - t_s[ti, k], cfg.max_dt_s), dims)
     e_count = res.live.shape[1]
     nxt = np.minimum(k + 1, e_count - 1)
     has_next = smooth & (k + 1 < e_count) & ~_boundary(res, cfg)[ti, nxt]
-    f_from, q_from = transition(np.where(has_next, t_s[ti, nxt] - tau, 0.0), dims, cfg.model,
-                                cfg.psd)
+    f_from, q_from = cfg.transition(np.where(has_next, t_s[ti, nxt] - tau, 0.0), dims)
     xs, ps = smooth_at(res.x[ti, k] if smooth else x[ti, k], res.p[ti, k] if smooth else p[ti, k],
                        res.x_pred[ti, nxt], res.p_pred[ti, nxt], x[ti, nxt], p[ti, nxt],
                        f_to, q_to, f_from, q_from, has_next)

@@ -11,8 +11,25 @@ integrator chain driven by white noise of spectral density q on its highest deri
         Q = q [[dt^5/20, dt^4/8, dt^3/6], [dt^4/8, dt^3/3, dt^2/2], [dt^3/6, dt^2/2, dt]]
 
 per axis (Bar-Shalom, Li, Kirubarajan, "Estimation with Applications to Tracking and
-Navigation", 6.2 and 6.3). The functions take dt as an array, so all tracks of a lockstep
-step get their matrices in one call.
+Navigation", 6.2 and 6.3).
+
+Two refinements, both about what the track does while a direction is not observed:
+
+* ``vertical``: the vertical axis's spectral density as a fraction of the horizontal one
+  (ground robots and indoor drones change height far less than they move across the floor).
+* ``damping_s`` (CV only): the velocity is an Ornstein-Uhlenbeck process with correlation
+  time tau = damping_s, dv = -v / tau dt + dw (Singer's model one derivative down,
+  Bar-Shalom 8.2). With beta = 1 / tau, e = exp(-beta dt), per axis
+
+      F = [[1, (1 - e) / beta], [0, e]],
+      Q = q [[g3 / beta^3, (1 - e)^2 / (2 beta^2)], [., (1 - e^2) / (2 beta)]],
+      g3 = x - 2 (1 - e) + (1 - e^2) / 2,  x = beta dt
+
+  so an unobserved velocity decays to zero in a few tau instead of carrying the position
+  on; its stationary spread is sqrt(q tau / 2). As tau -> infinity it is the CV model.
+
+The functions take dt as an array, so all tracks of a lockstep step get their matrices in
+one call. workbench/tracks/kernel.py has the same formulas per scalar dt.
 """
 
 from __future__ import annotations
@@ -35,43 +52,72 @@ def order(model: MotionModel) -> int:
     return 2 if model is MotionModel.CV else 3
 
 
-def _bases(dims: int, model: MotionModel) -> tuple[np.ndarray, np.ndarray]:
-    """Return the bases (F_j (m, nx, nx), Q_j (2m, nx, nx)) of F = sum_j dt^j F_j and
-    Q / q = sum_j dt^j Q_j, m = order(model)."""
-    m = order(model)
-    eye = np.eye(dims)
-    shift = np.eye(m, k=1)
-    f_axis = [np.linalg.matrix_power(shift, j) / math.factorial(j) for j in range(m)]
-    # Q / q per axis: int_0^dt e^{S s} b b^T e^{S^T s} ds, b = e_m (noise on the last derivative)
-    q_axis = np.zeros((2 * m, m, m))
+def axis_psd(dims: int, psd: float, vertical: float = 1.0) -> np.ndarray:
+    """Return (dims,) the spectral density per axis: psd across, psd * vertical on z (3-D)."""
+    out = np.full(dims, float(psd))
+    if dims == 3:
+        out[2] = psd * vertical
+    return out
+
+
+def _g3(x: np.ndarray) -> np.ndarray:
+    """Return x - 2 (1 - e^-x) + (1 - e^-2x) / 2, by its series where it cancels."""
+    direct = x + 2.0 * np.expm1(-x) - 0.5 * np.expm1(-2.0 * x)
+    # g3 = sum_{n >= 3} (-1)^(n+1) (2^(n-1) - 2) x^n / n!; to n = 9 it is exact to 1e-13
+    series = sum((-1.0) ** (n + 1) * (2.0 ** (n - 1) - 2.0) / math.factorial(n) * x**n
+                 for n in range(3, 10))
+    return np.where(x < 1e-2, series, direct)
+
+
+def _axis(dt: np.ndarray, m: int, damping_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return per-axis (F (n, m, m), Q / q (n, m, m)) for intervals dt (n,)."""
+    n = len(dt)
+    f = np.zeros((n, m, m))
+    qn = np.zeros((n, m, m))
+    if damping_s > 0:  # m == 2, Ornstein-Uhlenbeck velocity
+        beta = 1.0 / damping_s
+        x = beta * dt
+        one_e = -np.expm1(-x)  # 1 - e
+        one_e2 = -np.expm1(-2.0 * x)  # 1 - e^2
+        f[:, 0, 0] = 1.0
+        f[:, 0, 1] = one_e / beta
+        f[:, 1, 1] = 1.0 - one_e
+        qn[:, 0, 0] = _g3(x) / beta**3
+        qn[:, 0, 1] = qn[:, 1, 0] = one_e**2 / (2.0 * beta**2)
+        qn[:, 1, 1] = one_e2 / (2.0 * beta)
+        return f, qn
+    for i in range(m):
+        for k in range(i, m):
+            f[:, i, k] = dt ** (k - i) / math.factorial(k - i)
     for i in range(m):
         for k in range(m):
-            # entry (i, k): s^(m-1-i) / (m-1-i)! * s^(m-1-k) / (m-1-k)!, integrated over s
+            # int_0^dt s^(m-1-i) / (m-1-i)! * s^(m-1-k) / (m-1-k)! ds
             power = (m - 1 - i) + (m - 1 - k)
             coef = 1.0 / (math.factorial(m - 1 - i) * math.factorial(m - 1 - k) * (power + 1))
-            q_axis[power + 1, i, k] = coef
-    f_b = np.stack([np.kron(fa, eye) for fa in f_axis])
-    q_b = np.stack([np.kron(qa, eye) for qa in q_axis])
-    return f_b, q_b
-
-
-_BASES: dict[tuple[int, MotionModel], tuple[np.ndarray, np.ndarray]] = {}
+            qn[:, i, k] = coef * dt ** (power + 1)
+    return f, qn
 
 
 def transition(
-    dt_s: np.ndarray, dims: int, model: MotionModel, psd: float
+    dt_s: np.ndarray, dims: int, model: MotionModel, psd: float, vertical: float = 1.0,
+    damping_s: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Return (F, Q), each (n, nx, nx) with nx = order * dims, for intervals dt_s (n,) seconds.
 
-    ``psd``: the spectral density of the driving noise (m^2/s^3 for CV, m^2/s^5 for CA).
-    The state is ordered [p (dims), v (dims)(, a (dims))].
+    ``psd``: the spectral density of the driving noise (m^2/s^3 for CV, m^2/s^5 for CA)
+    across; ``vertical`` its fraction on z; ``damping_s`` > 0: the CV velocity's correlation
+    time (module docstring). The state is ordered [p (dims), v (dims)(, a (dims))].
     """
-    key = (dims, model)
-    if key not in _BASES:
-        _BASES[key] = _bases(dims, model)
-    f_b, q_b = _BASES[key]
-    dt = np.asarray(dt_s, dtype=np.float64)
-    powers = dt[:, None] ** np.arange(len(q_b))[None, :]
-    f = np.tensordot(powers[:, : len(f_b)], f_b, axes=1)
-    q = np.tensordot(powers * psd, q_b, axes=1)
+    if damping_s > 0 and model is not MotionModel.CV:
+        raise ValueError("damping_s applies to the constant-velocity model only")
+    m = order(model)
+    dt = np.asarray(dt_s, dtype=np.float64).ravel()
+    f_ax, q_ax = _axis(dt, m, damping_s)
+    q_axes = axis_psd(dims, psd, vertical)
+    n, nx = len(dt), m * dims
+    f, q = np.zeros((n, nx, nx)), np.zeros((n, nx, nx))
+    for ax in range(dims):
+        idx = np.arange(m) * dims + ax
+        f[:, idx[:, None], idx[None, :]] = f_ax
+        q[:, idx[:, None], idx[None, :]] = q_ax * q_axes[ax]
     return f, q

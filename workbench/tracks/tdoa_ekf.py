@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from workbench.model.errors import TrackError
-from workbench.tracks.motion import MotionModel, order, transition
+from workbench.tracks.motion import MotionModel, axis_psd, order, transition
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +56,10 @@ class TrackConfig:
     #: Spectral density of the driving noise: m^2/s^3 (white acceleration, CV) or m^2/s^5
     #: (white jerk, CA).
     psd: float = 5.0
+    #: The vertical axis's spectral density as a fraction of ``psd`` (3-D; 1: the same).
+    vertical_psd_ratio: float = 1.0
+    #: CV only: the velocity's correlation time, s (Ornstein-Uhlenbeck); 0: undamped CV.
+    damping_s: float = 0.0
     gate_sigma: float = 4.0
     #: Huber's constant on the normalized residual; 0: every ungated measurement at full weight.
     huber_k: float = 1.345
@@ -80,12 +84,21 @@ class TrackConfig:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise TrackError(f"track: {name} must be a positive number, got {value!r}")
-        for name in ("huber_k", "nlos_sigma", "snapshot_gate_sigma"):
+        for name in ("huber_k", "nlos_sigma", "snapshot_gate_sigma", "vertical_psd_ratio",
+                     "damping_s"):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise TrackError(f"track: {name} must be a number >= 0, got {value!r}")
         if self.reset_after < 1 or self.huber_iters < 1:
             raise TrackError("track: reset_after and huber_iters must be >= 1")
+        if self.damping_s > 0 and self.model is not MotionModel.CV:
+            raise TrackError(f"track: damping_s applies to model \"cv\", not {self.model.value!r};"
+                             " set damping_s = 0")
+
+    def transition(self, dt_s: np.ndarray, dims: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return (F, Q) (n, nx, nx) of this configuration's motion model over dt_s (n,)."""
+        return transition(dt_s, dims, self.model, self.psd, self.vertical_psd_ratio,
+                          self.damping_s)
 
 
 @dataclass(frozen=True)
@@ -216,7 +229,7 @@ def _predict(st: _State, dt: np.ndarray, dims: int, cfg: TrackConfig) -> None:
         st.p[long_gap, :, v] = 0.0
         rest = np.arange(dims, st.x.shape[1])
         st.p[np.ix_(long_gap, rest, rest)] = _initial_cov(1.0, dims, cfg)[dims:, dims:]
-    f, q = transition(np.minimum(dt, cfg.max_dt_s), dims, cfg.model, cfg.psd)
+    f, q = cfg.transition(np.minimum(dt, cfg.max_dt_s), dims)
     st.x = (f @ st.x[:, :, None])[:, :, 0]
     p = f @ st.p @ f.transpose(0, 2, 1) + q
     st.p = 0.5 * (p + p.transpose(0, 2, 1))
@@ -353,17 +366,77 @@ def _apart(st: _State, snap_xyz: np.ndarray, snap_var: np.ndarray, live: np.ndar
     st.apart_run = np.where(fresh, np.where(far, st.apart_run + 1, 0), st.apart_run)
 
 
+def _bounds(bounds_m: tuple[np.ndarray, np.ndarray] | None, dims: int
+            ) -> tuple[np.ndarray, np.ndarray]:
+    if bounds_m is None:
+        return np.full(dims, -np.inf), np.full(dims, np.inf)
+    return np.asarray(bounds_m[0], float)[:dims], np.asarray(bounds_m[1], float)[:dims]
+
+
+def _pairs_ok(pairs: PairEpochs) -> np.ndarray:
+    """Return (T, E) True where a logged sample is usable (anchors, finite z, var > 0)."""
+    return ((pairs.a >= 0) & (pairs.b >= 0) & np.isfinite(pairs.z_m)
+            & np.isfinite(pairs.var_m2) & (pairs.var_m2 > 0))
+
+
+def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, dims: int,
+                    cfg: TrackConfig, bounds: tuple[np.ndarray, np.ndarray]) -> TrackResult:
+    """Return run_track's result over logged samples from the compiled loop (kernel.py)."""
+    from workbench.tracks import kernel  # imports numba: only when a track runs
+
+    t_count, e_count = pairs.t_s.shape
+    nx = order(cfg.model) * dims
+    ok = _pairs_ok(pairs)
+    at_xyz, at_var = _snapshot_at_epochs(pairs.t_s, snaps, dims)
+    fpar = np.zeros(10)
+    fpar[[kernel.F_GATE, kernel.F_HUBER_K, kernel.F_SNAP_GATE, kernel.F_LOST_VAR,
+          kernel.F_REACQ_AGE, kernel.F_VEL_VAR, kernel.F_ACC_VAR, kernel.F_REOPEN_VAR,
+          kernel.F_MAX_DT, kernel.F_DAMPING]] = (
+        cfg.gate_sigma, cfg.huber_k, cfg.snapshot_gate_sigma, cfg.lost_sigma_m**2,
+        cfg.reacquire_age_s, cfg.init_vel_sigma_m_s**2, cfg.init_acc_sigma_m_s2**2,
+        cfg.reopen_pos_sigma_m**2, cfg.max_dt_s, cfg.damping_s)
+    ipar = np.zeros(3, np.int64)
+    ipar[[kernel.I_ORDER, kernel.I_HUBER_ITERS, kernel.I_RESET_AFTER]] = (
+        order(cfg.model), cfg.huber_iters, cfg.reset_after)
+    out_x = np.full((t_count, e_count, nx), np.nan)
+    out_p = np.full((t_count, e_count, nx, nx), np.nan)
+    out_xp, out_pp = np.full_like(out_x, np.nan), np.full_like(out_p, np.nan)
+    dt_all = np.zeros((t_count, e_count))
+    segment, live = np.zeros((t_count, e_count), bool), np.zeros((t_count, e_count), bool)
+    innov, sig = np.full((t_count, e_count), np.nan), np.full((t_count, e_count), np.nan)
+    rej, lost = np.zeros((t_count, e_count), bool), np.zeros(t_count, np.int64)
+    f64 = np.ascontiguousarray
+    kernel.pair_track(
+        f64(anchors), f64(pairs.t_s, float), f64(np.where(ok, pairs.a, 0), np.int64),
+        f64(np.where(ok, pairs.b, 0), np.int64), f64(np.where(ok, pairs.z_m, 0.0), float),
+        f64(np.where(ok, pairs.var_m2, 1.0), float), f64(ok), f64(snaps.t_s, float),
+        f64(snaps.xyz_m[..., :dims], float), f64(snaps.var_m2, float), f64(at_xyz),
+        f64(at_var), *bounds, axis_psd(dims, cfg.psd, cfg.vertical_psd_ratio), fpar, ipar,
+        out_x, out_p, out_xp, out_pp, dt_all, segment, live, innov, sig, rej, lost)
+    valid = live & ok
+    return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live,
+                       np.where(valid, pairs.a, -1)[..., None],
+                       np.where(valid, pairs.b, -1)[..., None],
+                       np.where(valid, innov, np.nan)[..., None],
+                       np.where(valid, sig, np.nan)[..., None], (rej & valid)[..., None], lost)
+
+
 def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Snapshots,
               *, dims: int = 3, cfg: TrackConfig | None = None,
-              bounds_m: tuple[np.ndarray, np.ndarray] | None = None) -> TrackResult:
+              bounds_m: tuple[np.ndarray, np.ndarray] | None = None,
+              compiled: bool = True) -> TrackResult:
     """Return the causal track of T tags over their epochs (see the module docstring).
 
     anchors_m (K, 3) metres; ``epochs`` one sample or one frame per epoch; ``snaps`` the
     snapshot fixes to start and reacquire from; ``bounds_m`` (low (3,), high (3,)): a
-    track that leaves them is lost.
+    track that leaves them is lost. ``compiled``: logged samples run through the compiled
+    loop (workbench/tracks/kernel.py); False runs the numpy lockstep loop, its reference.
+    Frames always run the numpy loop.
     """
     cfg = cfg or TrackConfig()
     anchors = _validate(anchors_m, epochs.t_s, snaps, dims)
+    if compiled and isinstance(epochs, PairEpochs):
+        return _compiled_pairs(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims))
     t_count, e_count = epochs.t_s.shape
     k_count = len(anchors)
     frames = epochs if isinstance(epochs, FrameEpochs) else None
@@ -374,8 +447,7 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
                 np.zeros(t_count, bool), np.full(t_count, np.nan), np.zeros(t_count, np.int64),
                 np.zeros(t_count, np.int64), np.zeros(t_count, np.int64))
     snap_xyz, snap_var = _snapshot_at_epochs(epochs.t_s, snaps, dims)
-    low = np.asarray(bounds_m[0], float)[:dims] if bounds_m is not None else np.full(dims, -np.inf)
-    high = np.asarray(bounds_m[1], float)[:dims] if bounds_m is not None else np.full(dims, np.inf)
+    low, high = _bounds(bounds_m, dims)
     out_x, out_xp = np.full((t_count, e_count, nx), np.nan), np.full((t_count, e_count, nx), np.nan)
     out_p = np.full((t_count, e_count, nx, nx), np.nan)
     out_pp = np.full_like(out_p, np.nan)
@@ -386,8 +458,7 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
     rej = np.zeros((t_count, e_count, m), bool)
     eye_k = np.eye(k_count)
     if pairs is not None:
-        ok = ((pairs.a >= 0) & (pairs.b >= 0) & np.isfinite(pairs.z_m)
-              & np.isfinite(pairs.var_m2) & (pairs.var_m2 > 0))
+        ok = _pairs_ok(pairs)
         pair_a, pair_b = np.where(ok, pairs.a, 0), np.where(ok, pairs.b, 0)
         pair_z, pair_var = np.where(ok, pairs.z_m, 0.0), np.where(ok, pairs.var_m2, 1.0)
     for k in range(e_count):
@@ -452,6 +523,7 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
         st.t_last = np.where(live, t, st.t_last)
         out_x[:, k], out_p[:, k] = st.x, st.p
         live_all[:, k] = live
-    out_x[~live_all], out_p[~live_all] = np.nan, np.nan
+    for out in (out_x, out_p, out_xp, out_pp):
+        out[~live_all] = np.nan
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live_all, pa, pb, innov,
                        sig, rej, st.lost)

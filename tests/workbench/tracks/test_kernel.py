@@ -1,0 +1,61 @@
+"""The compiled loop of the TDoA EKF against its numpy reference, and what importing costs."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.workbench.tracks.test_tdoa_ekf import ANCHORS, _pair_stream
+from workbench.tracks.motion import MotionModel
+from workbench.tracks.tdoa_ekf import PairEpochs, Snapshots, TrackConfig, TrackResult, run_track
+
+CONFIGS = {
+    "cv": TrackConfig(),
+    "ca": TrackConfig(model=MotionModel.CA, psd=20.0),
+    "damped-vertical": TrackConfig(damping_s=1.0, vertical_psd_ratio=0.2),
+    "no-huber-no-snapshot-gate": TrackConfig(huber_k=0.0, snapshot_gate_sigma=0.0),
+}
+
+
+def _assert_same(a: TrackResult, b: TrackResult) -> None:
+    for name in a.__dataclass_fields__:
+        u, v = getattr(a, name), getattr(b, name)
+        if u.dtype.kind == "f":
+            np.testing.assert_allclose(u, v, rtol=0, atol=1e-12, err_msg=name)
+        else:
+            np.testing.assert_array_equal(u, v, err_msg=name)
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_compiled_loop_equals_the_numpy_loop(name: str) -> None:
+    epochs, snaps, _, _ = _pair_stream(11, tags=2, n=1500)
+    cfg = CONFIGS[name]
+    _assert_same(run_track(ANCHORS, epochs, snaps, cfg=cfg, compiled=True),
+                 run_track(ANCHORS, epochs, snaps, cfg=cfg, compiled=False))
+
+
+def test_compiled_loop_equals_the_numpy_loop_through_loss_gaps_and_padding() -> None:
+    epochs, _, truth, _ = _pair_stream(12, tags=2, n=1500)
+    t = epochs.t_s.copy()
+    t[:, 700:] += 3.0  # a gap over max_dt_s restarts the velocity
+    t[1, -200:] = np.nan  # the second tag's epochs end early (padding)
+    every = np.arange(0, 1500, 40)
+    xyz = truth[:, every] + 0.05
+    xyz[0, 0] += 6.0  # starts 6 m off: lost, then reacquired
+    snaps = Snapshots(t[:, every], xyz, np.full((2, len(every)), 0.01))
+    a = epochs.a.copy()
+    a[0, 100:110] = -1  # unusable samples
+    pairs = PairEpochs(t, a, epochs.b, epochs.z_m, epochs.var_m2)
+    bounds = (np.array([-1.0, -1.0, -1.0]), np.array([13.0, 11.0, 5.0]))
+    compiled = run_track(ANCHORS, pairs, snaps, bounds_m=bounds, compiled=True)
+    assert compiled.lost[0] >= 1 and compiled.segment.sum() >= 3
+    _assert_same(compiled, run_track(ANCHORS, pairs, snaps, bounds_m=bounds, compiled=False))
+
+
+def test_importing_the_pipelines_does_not_import_numba() -> None:
+    code = ("import sys, workbench.pipelines.tdoa_track, workbench.tracks.tdoa_ekf; "
+            "sys.exit('numba' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

@@ -1,0 +1,261 @@
+"""The compiled inner loop of the TDoA EKF over logged samples (one pair per epoch).
+
+The same filter as the numpy lockstep loop of workbench/tracks/tdoa_ekf.py (start,
+loss and reacquisition, prediction, Mahalanobis gate, Huber weights iterated within the
+update, snapshot disagreement), written per tag and per epoch for numba: the numpy loop
+pays about 150 us of call overhead per lockstep step, this one a few microseconds per
+sample. The numpy loop stays the reference; tests/workbench/tracks/test_kernel.py holds
+the two to 1e-12 m. The motion model's formulas are those of workbench/tracks/motion.py,
+here per scalar dt.
+
+Compiled on first call and cached beside this file (``cache=True``); importing this module
+imports numba, so the callers import it only when they run a track.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+#: Layout of the float parameters array (``fpar``).
+F_GATE, F_HUBER_K, F_SNAP_GATE, F_LOST_VAR, F_REACQ_AGE, F_VEL_VAR, F_ACC_VAR = range(7)
+F_REOPEN_VAR, F_MAX_DT, F_DAMPING = range(7, 10)
+#: Layout of the integer parameters array (``ipar``).
+I_ORDER, I_HUBER_ITERS, I_RESET_AFTER = range(3)
+
+
+@njit(cache=True)
+def _g3(x: float) -> float:
+    if x < 1e-2:
+        out = 0.0
+        fact = 2.0
+        for n in range(3, 10):
+            fact *= n
+            out += (-1.0) ** (n + 1) * (2.0 ** (n - 1) - 2.0) / fact * x**n
+        return out
+    return x + 2.0 * math.expm1(-x) - 0.5 * math.expm1(-2.0 * x)
+
+
+@njit(cache=True)
+def _axis(dt: float, m: int, damping_s: float, f: np.ndarray, qn: np.ndarray) -> None:
+    """Fill per-axis F (m, m) and Q / q (m, m) for interval dt (motion.py)."""
+    f[:] = 0.0
+    qn[:] = 0.0
+    if damping_s > 0:
+        beta = 1.0 / damping_s
+        x = beta * dt
+        one_e = -math.expm1(-x)
+        one_e2 = -math.expm1(-2.0 * x)
+        f[0, 0] = 1.0
+        f[0, 1] = one_e / beta
+        f[1, 1] = 1.0 - one_e
+        qn[0, 0] = _g3(x) / beta**3
+        qn[0, 1] = one_e**2 / (2.0 * beta**2)
+        qn[1, 0] = qn[0, 1]
+        qn[1, 1] = one_e2 / (2.0 * beta)
+        return
+    facts = np.array([1.0, 1.0, 2.0, 6.0, 24.0, 120.0])
+    for i in range(m):
+        for k in range(i, m):
+            f[i, k] = dt ** (k - i) / facts[k - i]
+    for i in range(m):
+        for k in range(m):
+            power = (m - 1 - i) + (m - 1 - k)
+            coef = 1.0 / (facts[m - 1 - i] * facts[m - 1 - k] * (power + 1))
+            qn[i, k] = coef * dt ** (power + 1)
+
+
+@njit(cache=True)
+def _predict(x: np.ndarray, p: np.ndarray, dt: float, dims: int, m: int, psd: np.ndarray,
+             fpar: np.ndarray, fa: np.ndarray, qa: np.ndarray, f: np.ndarray,
+             tmp: np.ndarray) -> None:
+    """Predict x (nx,), p (nx, nx) in place by dt; a gap over max_dt restarts the velocity."""
+    nx = m * dims
+    if dt > fpar[F_MAX_DT]:
+        for i in range(dims, nx):
+            x[i] = 0.0
+            for j in range(nx):
+                p[i, j] = 0.0
+                p[j, i] = 0.0
+        for i in range(dims, nx):
+            p[i, i] = fpar[F_VEL_VAR] if i < 2 * dims else fpar[F_ACC_VAR]
+        dt = fpar[F_MAX_DT]
+    _axis(dt, m, fpar[F_DAMPING], fa, qa)
+    f[:] = 0.0
+    for ax in range(dims):
+        for i in range(m):
+            for k in range(m):
+                f[i * dims + ax, k * dims + ax] = fa[i, k]
+    xn = np.zeros(nx)
+    for i in range(nx):
+        s = 0.0
+        for j in range(nx):
+            s += f[i, j] * x[j]
+        xn[i] = s
+    x[:] = xn
+    for i in range(nx):  # tmp = F P
+        for j in range(nx):
+            s = 0.0
+            for k in range(nx):
+                s += f[i, k] * p[k, j]
+            tmp[i, j] = s
+    for i in range(nx):  # P = tmp F^T + Q
+        for j in range(nx):
+            s = 0.0
+            for k in range(nx):
+                s += tmp[i, k] * f[j, k]
+            p[i, j] = s
+    for ax in range(dims):
+        for i in range(m):
+            for k in range(m):
+                p[i * dims + ax, k * dims + ax] += qa[i, k] * psd[ax]
+    for i in range(nx):
+        for j in range(i + 1, nx):
+            v = 0.5 * (p[i, j] + p[j, i])
+            p[i, j] = v
+            p[j, i] = v
+
+
+@njit(cache=True)
+def _update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, a: int, b: int, z: float,
+            var: float, dims: int, fpar: np.ndarray, ipar: np.ndarray,
+            pht: np.ndarray) -> tuple[float, float, bool]:
+    """Update with ddiff z = |p - b| - |p - a|; return (innovation, its variance, rejected)."""
+    nx = x.shape[0]
+    hp = np.zeros(dims)
+    ra = 0.0
+    rb = 0.0
+    for d in range(dims):
+        ra += (x[d] - anchors[a, d]) ** 2
+        rb += (x[d] - anchors[b, d]) ** 2
+    ra = math.sqrt(ra)
+    rb = math.sqrt(rb)
+    ca = -1.0 / max(ra, 1e-9)
+    cb = 1.0 / max(rb, 1e-9)
+    for d in range(dims):
+        hp[d] = ca * (x[d] - anchors[a, d]) + cb * (x[d] - anchors[b, d])
+    for i in range(nx):
+        s = 0.0
+        for d in range(dims):
+            s += p[i, d] * hp[d]
+        pht[i] = s
+    hph = 0.0
+    for d in range(dims):
+        hph += hp[d] * pht[d]
+    y = z - (rb - ra)
+    s_var = hph + var
+    if y * y > fpar[F_GATE] ** 2 * s_var:
+        return y, s_var, True
+    r = var
+    if fpar[F_HUBER_K] > 0:
+        k_sd = fpar[F_HUBER_K] * math.sqrt(var)
+        for _ in range(ipar[I_HUBER_ITERS]):
+            e = abs(y) * r / (hph + r)
+            w = min(1.0, k_sd / max(e, 1e-12))
+            r = var / w
+    g = 1.0 / (hph + r)
+    for i in range(nx):
+        x[i] += pht[i] * g * y
+    for i in range(nx):
+        for j in range(nx):
+            p[i, j] -= pht[i] * g * pht[j]
+    return y, s_var, False
+
+
+@njit(cache=True)
+def _acquire(x: np.ndarray, p: np.ndarray, t: float, live: bool, snap_t: np.ndarray,
+             snap_xyz: np.ndarray, snap_var: np.ndarray, n_snap: int, dims: int, m: int,
+             fpar: np.ndarray) -> int:
+    """Start or reacquire at time t; return 2 (from a fix), 1 (reopened) or 0 (no start)."""
+    j = np.searchsorted(snap_t[:n_snap], t, side="right") - 1
+    nx = m * dims
+    if j >= 0 and t - snap_t[j] <= fpar[F_REACQ_AGE]:
+        x[:] = 0.0
+        x[:dims] = snap_xyz[j, :dims]
+        p[:] = 0.0
+        for d in range(dims):
+            p[d, d] = max(snap_var[j], 1e-6)
+        for i in range(dims, nx):
+            p[i, i] = fpar[F_VEL_VAR] if i < 2 * dims else fpar[F_ACC_VAR]
+        return 2
+    if live:
+        for i in range(dims):
+            for k in range(nx):
+                p[i, k] = 0.0
+                p[k, i] = 0.0
+            p[i, i] = fpar[F_REOPEN_VAR]
+        return 1
+    return 0
+
+
+@njit(cache=True)
+def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarray,
+               z: np.ndarray, var: np.ndarray, ok: np.ndarray, snap_t: np.ndarray,
+               snap_xyz: np.ndarray, snap_var: np.ndarray, at_xyz: np.ndarray,
+               at_var: np.ndarray, low: np.ndarray, high: np.ndarray, psd: np.ndarray,
+               fpar: np.ndarray, ipar: np.ndarray, out_x: np.ndarray, out_p: np.ndarray,
+               out_xp: np.ndarray, out_pp: np.ndarray, out_dt: np.ndarray,
+               segment: np.ndarray, live_all: np.ndarray, innov: np.ndarray,
+               sig: np.ndarray, rej: np.ndarray, lost: np.ndarray) -> None:
+    """Run the track of T tags over E epochs; fill the (T, E, ...) outputs (NaN-initialised).
+
+    Arrays as in tdoa_ekf.run_track: t_s, a, b, z, var, ok (T, E); snap_t (T, F),
+    snap_xyz (T, F, dims), snap_var (T, F); at_xyz (T, E, dims), at_var (T, E) the snapshot
+    fix made at each epoch (NaN: none); psd (dims,) per axis.
+    """
+    dims = anchors.shape[1]
+    m = ipar[I_ORDER]
+    nx = m * dims
+    fa, qa = np.zeros((m, m)), np.zeros((m, m))
+    f, tmp, pht = np.zeros((nx, nx)), np.zeros((nx, nx)), np.zeros(nx)
+    for i in range(t_s.shape[0]):
+        x, p = np.zeros(nx), np.eye(nx)
+        live, t_last, gated_run, apart_run = False, np.nan, 0, 0
+        n_snap = 0
+        while n_snap < snap_t.shape[1] and np.isfinite(snap_t[i, n_snap]):
+            n_snap += 1
+        for k in range(t_s.shape[1]):
+            t = t_s[i, k]
+            if not np.isfinite(t):
+                continue
+            pos_var = 0.0
+            outside = False
+            for d in range(dims):
+                pos_var += p[d, d]
+                outside = outside or x[d] < low[d] or x[d] > high[d]
+            if (not live or gated_run >= ipar[I_RESET_AFTER] or outside
+                    or apart_run >= ipar[I_RESET_AFTER] or pos_var > fpar[F_LOST_VAR]):
+                if live:
+                    lost[i] += 1
+                got = _acquire(x, p, t, live, snap_t[i], snap_xyz[i], snap_var[i], n_snap,
+                               dims, m, fpar)
+                if got == 0:
+                    continue
+                live, t_last, gated_run, apart_run = True, t, 0, 0
+                segment[i, k] = True
+            dt = t - t_last
+            _predict(x, p, dt, dims, m, psd, fpar, fa, qa, f, tmp)
+            out_xp[i, k] = x
+            out_pp[i, k] = p
+            out_dt[i, k] = dt
+            if ok[i, k]:
+                y, s_var, gated = _update(x, p, anchors, a[i, k], b[i, k], z[i, k],
+                                          var[i, k], dims, fpar, ipar, pht)
+                innov[i, k] = y
+                sig[i, k] = math.sqrt(s_var)
+                rej[i, k] = gated
+                gated_run = gated_run + 1 if gated else 0
+            if fpar[F_SNAP_GATE] > 0 and np.isfinite(at_var[i, k]):
+                d2 = 0.0
+                v = 0.0
+                for d in range(dims):
+                    d2 += (x[d] - at_xyz[i, k, d]) ** 2
+                    v += p[d, d]
+                v += dims * at_var[i, k]
+                apart_run = apart_run + 1 if d2 > fpar[F_SNAP_GATE] ** 2 * v else 0
+            t_last = t
+            out_x[i, k] = x
+            out_p[i, k] = p
+            live_all[i, k] = True
