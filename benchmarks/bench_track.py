@@ -31,6 +31,7 @@ import numpy as np
 
 from workbench.importers.crazyflie import import_crazyflie
 from workbench.logformat.reader import read_log
+from workbench.pipelines.registry import LogTables
 from workbench.replay.run import replay
 from workbench.sim.scenario import load_scenario
 from workbench.sim.session import deliver_world, write_log
@@ -41,6 +42,8 @@ ROOT = Path(__file__).resolve().parent.parent
 ANCHORS = np.array([[0, 0, 0.3], [12, 0, 3.5], [12, 10, 0.3], [0, 10, 3.5], [6, 0, 2],
                     [6, 10, 2.0]])
 PAIRS = (("tdoa-kf", "tdoa-track", 0.8), ("tdoa-rts", "tdoa-smooth", 0.6))
+VARIANTS = {"defaults": None,
+            "level-flight": ROOT / "benchmarks" / "variants" / "level-flight.toml"}
 
 
 def _stream(tags: int, n: int, seed: int = 1) -> tuple[PairEpochs, Snapshots]:
@@ -112,31 +115,41 @@ def _rmse(err: np.ndarray) -> float:
 
 
 def accuracy(tmp: Path, quick: bool) -> None:
-    print("\nRMSE (m) on moving-tag sessions; ratio over the frames both methods fixed")
-    print(f"{'session':<14} {'snapshot':<9} {'common':>7} {'track':<12} {'common':>7} "
-          f"{'all rows':>8} {'ratio':>6} {'target':>7}")
-    for name, path in _sessions(tmp, quick).items():
-        log = read_log(path)
-        for snap_m, track_m, target in PAIRS:
-            a, b = replay(log, snap_m).estimates, replay(log, track_m).estimates
-            both = (a["status"] == "ok").to_numpy() & (b["status"] == "ok").to_numpy()
-            ra, rb = _rmse(a["err_m"].to_numpy()[both]), _rmse(b["err_m"].to_numpy()[both])
-            rall = _rmse(b["err_m"].to_numpy()[(b["status"] == "ok").to_numpy()])
-            mark = "met" if rb / ra <= target else "NOT met"
-            print(f"{name:<14} {snap_m:<9} {ra:>7.3f} {track_m:<12} {rb:>7.3f} {rall:>8.3f} "
-                  f"{rb / ra:>6.2f} {'<= ' + str(target):>7} {mark}")
+    sessions = _sessions(tmp, quick)
+    for variant, config in VARIANTS.items():
+        print(f"\nRMSE (m) on moving-tag sessions, [track] {variant}; ratio over the frames both "
+              "methods fixed")
+        print(f"{'session':<14} {'snapshot':<9} {'common':>7} {'track':<12} {'common':>7} "
+              f"{'all rows':>8} {'ratio':>6} {'target':>7}")
+        for name, path in sessions.items():
+            _accuracy_rows(name, read_log(path), config)
+
+
+def _accuracy_rows(name: str, log: LogTables, config: Path | None) -> None:
+    for snap_m, track_m, target in PAIRS:
+        a, b = replay(log, snap_m).estimates, replay(log, track_m, config=config).estimates
+        both = (a["status"] == "ok").to_numpy() & (b["status"] == "ok").to_numpy()
+        ra, rb = _rmse(a["err_m"].to_numpy()[both]), _rmse(b["err_m"].to_numpy()[both])
+        rall = _rmse(b["err_m"].to_numpy()[(b["status"] == "ok").to_numpy()])
+        mark = "met" if rb / ra <= target else "NOT met"
+        print(f"{name:<14} {snap_m:<9} {ra:>7.3f} {track_m:<12} {rb:>7.3f} {rall:>8.3f} "
+              f"{rb / ra:>6.2f} {'<= ' + str(target):>7} {mark}")
 
 
 def static_log05(tmp: Path) -> None:
     data = ROOT / "data_samples" / "real" / "crazyflie-log05"
     path = tmp / "cf05.mcap"
     import_crazyflie(data / "log05", data / "anchor_positions.yaml", path)
-    for method in ("tdoa-meas", "tdoa-meas-track", "tdoa-meas-smooth"):
-        e = replay(read_log(path), method).estimates
+    log = read_log(path)
+    for method, variant in (("tdoa-meas", "defaults"), ("tdoa-meas-track", "defaults"),
+                            ("tdoa-meas-smooth", "defaults"), ("tdoa-meas-track", "level-flight")):
+        e = replay(log, method, config=VARIANTS[variant]).estimates
         e = e[e["status"] == "ok"]
-        final = e[["x_m", "y_m", "z_m"]].to_numpy()[-1]
-        print(f"log05 {method:<17} final fix ({final[0]:.3f}, {final[1]:.3f}, {final[2]:.3f}) m, "
-              f"{np.linalg.norm(final):.3f} m from the origin (target <= 0.30)")
+        xyz = e[["x_m", "y_m", "z_m"]].to_numpy()
+        final, last_s = xyz[-1], xyz[(e["t_ns"] >= e["t_ns"].max() - 2e9).to_numpy()].mean(0)
+        print(f"log05 {method:<17} {variant:<13} final fix ({final[0]:.3f}, {final[1]:.3f}, "
+              f"{final[2]:.3f}) m, {np.linalg.norm(final):.3f} m from the origin (target <= "
+              f"0.30); mean of the last 2 s {np.linalg.norm(last_s):.3f} m")
 
 
 def main() -> None:

@@ -40,6 +40,7 @@ class TrackParams:
     psd: float = 5.0
     vertical_psd_ratio: float = 1.0
     damping_s: float = 0.0
+    vertical_damping_s: float = 0.0
     gate_sigma: float = 4.0
     huber_k: float = 1.345
     huber_iters: int = 3

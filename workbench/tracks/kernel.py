@@ -21,7 +21,7 @@ from numba import njit
 
 #: Layout of the float parameters array (``fpar``).
 F_GATE, F_HUBER_K, F_SNAP_GATE, F_LOST_VAR, F_REACQ_AGE, F_VEL_VAR, F_ACC_VAR = range(7)
-F_REOPEN_VAR, F_MAX_DT, F_DAMPING = range(7, 10)
+F_REOPEN_VAR, F_MAX_DT = range(7, 9)
 #: Layout of the integer parameters array (``ipar``).
 I_ORDER, I_HUBER_ITERS, I_RESET_AFTER = range(3)
 
@@ -69,8 +69,8 @@ def _axis(dt: float, m: int, damping_s: float, f: np.ndarray, qn: np.ndarray) ->
 
 @njit(cache=True)
 def _predict(x: np.ndarray, p: np.ndarray, dt: float, dims: int, m: int, psd: np.ndarray,
-             fpar: np.ndarray, fa: np.ndarray, qa: np.ndarray, f: np.ndarray,
-             tmp: np.ndarray) -> None:
+             damping: np.ndarray, fpar: np.ndarray, fa: np.ndarray, qa: np.ndarray,
+             f: np.ndarray, tmp: np.ndarray) -> None:
     """Predict x (nx,), p (nx, nx) in place by dt; a gap over max_dt restarts the velocity."""
     nx = m * dims
     if dt > fpar[F_MAX_DT]:
@@ -82,9 +82,9 @@ def _predict(x: np.ndarray, p: np.ndarray, dt: float, dims: int, m: int, psd: np
         for i in range(dims, nx):
             p[i, i] = fpar[F_VEL_VAR] if i < 2 * dims else fpar[F_ACC_VAR]
         dt = fpar[F_MAX_DT]
-    _axis(dt, m, fpar[F_DAMPING], fa, qa)
     f[:] = 0.0
     for ax in range(dims):
+        _axis(dt, m, damping[ax], fa, qa[ax])
         for i in range(m):
             for k in range(m):
                 f[i * dims + ax, k * dims + ax] = fa[i, k]
@@ -110,7 +110,7 @@ def _predict(x: np.ndarray, p: np.ndarray, dt: float, dims: int, m: int, psd: np
     for ax in range(dims):
         for i in range(m):
             for k in range(m):
-                p[i * dims + ax, k * dims + ax] += qa[i, k] * psd[ax]
+                p[i * dims + ax, k * dims + ax] += qa[ax, i, k] * psd[ax]
     for i in range(nx):
         for j in range(i + 1, nx):
             v = 0.5 * (p[i, j] + p[j, i])
@@ -195,20 +195,20 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
                z: np.ndarray, var: np.ndarray, ok: np.ndarray, snap_t: np.ndarray,
                snap_xyz: np.ndarray, snap_var: np.ndarray, at_xyz: np.ndarray,
                at_var: np.ndarray, low: np.ndarray, high: np.ndarray, psd: np.ndarray,
-               fpar: np.ndarray, ipar: np.ndarray, out_x: np.ndarray, out_p: np.ndarray,
-               out_xp: np.ndarray, out_pp: np.ndarray, out_dt: np.ndarray,
+               damping: np.ndarray, fpar: np.ndarray, ipar: np.ndarray, out_x: np.ndarray,
+               out_p: np.ndarray, out_xp: np.ndarray, out_pp: np.ndarray, out_dt: np.ndarray,
                segment: np.ndarray, live_all: np.ndarray, innov: np.ndarray,
                sig: np.ndarray, rej: np.ndarray, lost: np.ndarray) -> None:
     """Run the track of T tags over E epochs; fill the (T, E, ...) outputs (NaN-initialised).
 
     Arrays as in tdoa_ekf.run_track: t_s, a, b, z, var, ok (T, E); snap_t (T, F),
     snap_xyz (T, F, dims), snap_var (T, F); at_xyz (T, E, dims), at_var (T, E) the snapshot
-    fix made at each epoch (NaN: none); psd (dims,) per axis.
+    fix made at each epoch (NaN: none); psd, damping (dims,) per axis.
     """
     dims = anchors.shape[1]
     m = ipar[I_ORDER]
     nx = m * dims
-    fa, qa = np.zeros((m, m)), np.zeros((m, m))
+    fa, qa = np.zeros((m, m)), np.zeros((dims, m, m))
     f, tmp, pht = np.zeros((nx, nx)), np.zeros((nx, nx)), np.zeros(nx)
     for i in range(t_s.shape[0]):
         x, p = np.zeros(nx), np.eye(nx)
@@ -236,7 +236,7 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
                 live, t_last, gated_run, apart_run = True, t, 0, 0
                 segment[i, k] = True
             dt = t - t_last
-            _predict(x, p, dt, dims, m, psd, fpar, fa, qa, f, tmp)
+            _predict(x, p, dt, dims, m, psd, damping, fpar, fa, qa, f, tmp)
             out_xp[i, k] = x
             out_pp[i, k] = p
             out_dt[i, k] = dt

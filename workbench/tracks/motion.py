@@ -17,9 +17,10 @@ Two refinements, both about what the track does while a direction is not observe
 
 * ``vertical``: the vertical axis's spectral density as a fraction of the horizontal one
   (ground robots and indoor drones change height far less than they move across the floor).
-* ``damping_s`` (CV only): the velocity is an Ornstein-Uhlenbeck process with correlation
-  time tau = damping_s, dv = -v / tau dt + dw (Singer's model one derivative down,
-  Bar-Shalom 8.2). With beta = 1 / tau, e = exp(-beta dt), per axis
+* ``damping_s`` (CV only, CA ignores it; ``vertical_damping_s`` for z alone): the velocity
+  is an Ornstein-Uhlenbeck process with correlation time tau = damping_s,
+  dv = -v / tau dt + dw (Singer's model one derivative down, Bar-Shalom 8.2). With
+  beta = 1 / tau, e = exp(-beta dt), per axis
 
       F = [[1, (1 - e) / beta], [0, e]],
       Q = q [[g3 / beta^3, (1 - e)^2 / (2 beta^2)], [., (1 - e^2) / (2 beta)]],
@@ -98,25 +99,36 @@ def _axis(dt: np.ndarray, m: int, damping_s: float) -> tuple[np.ndarray, np.ndar
     return f, qn
 
 
+def axis_damping(dims: int, damping_s: float, vertical_damping_s: float = 0.0,
+                 model: MotionModel = MotionModel.CV) -> np.ndarray:
+    """Return (dims,) the velocity correlation time per axis, s (0: undamped):
+    ``damping_s`` across, ``vertical_damping_s`` on z (3-D) where set, else ``damping_s``;
+    all 0 for the CA model, which has no damped form here."""
+    out = np.full(dims, float(damping_s) if model is MotionModel.CV else 0.0)
+    if dims == 3 and vertical_damping_s > 0 and model is MotionModel.CV:
+        out[2] = vertical_damping_s
+    return out
+
+
 def transition(
     dt_s: np.ndarray, dims: int, model: MotionModel, psd: float, vertical: float = 1.0,
-    damping_s: float = 0.0,
+    damping_s: float = 0.0, vertical_damping_s: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Return (F, Q), each (n, nx, nx) with nx = order * dims, for intervals dt_s (n,) seconds.
 
     ``psd``: the spectral density of the driving noise (m^2/s^3 for CV, m^2/s^5 for CA)
     across; ``vertical`` its fraction on z; ``damping_s`` > 0: the CV velocity's correlation
-    time (module docstring). The state is ordered [p (dims), v (dims)(, a (dims))].
+    time across, ``vertical_damping_s`` on z (:func:`axis_damping`, module docstring). The
+    state is ordered [p (dims), v (dims)(, a (dims))].
     """
-    if damping_s > 0 and model is not MotionModel.CV:
-        raise ValueError("damping_s applies to the constant-velocity model only")
+    taus = axis_damping(dims, damping_s, vertical_damping_s, model)
     m = order(model)
     dt = np.asarray(dt_s, dtype=np.float64).ravel()
-    f_ax, q_ax = _axis(dt, m, damping_s)
     q_axes = axis_psd(dims, psd, vertical)
     n, nx = len(dt), m * dims
     f, q = np.zeros((n, nx, nx)), np.zeros((n, nx, nx))
     for ax in range(dims):
+        f_ax, q_ax = _axis(dt, m, float(taus[ax]))
         idx = np.arange(m) * dims + ax
         f[:, idx[:, None], idx[None, :]] = f_ax
         q[:, idx[:, None], idx[None, :]] = q_ax * q_axes[ax]

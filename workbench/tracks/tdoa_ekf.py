@@ -45,7 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from workbench.model.errors import TrackError
-from workbench.tracks.motion import MotionModel, axis_psd, order, transition
+from workbench.tracks.motion import MotionModel, axis_damping, axis_psd, order, transition
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,10 +56,13 @@ class TrackConfig:
     #: Spectral density of the driving noise: m^2/s^3 (white acceleration, CV) or m^2/s^5
     #: (white jerk, CA).
     psd: float = 5.0
-    #: The vertical axis's spectral density as a fraction of ``psd`` (3-D; 1: the same).
+    #: The vertical axis's spectral density as a fraction of ``psd`` (3-D; 1: the same as across).
     vertical_psd_ratio: float = 1.0
-    #: CV only: the velocity's correlation time, s (Ornstein-Uhlenbeck); 0: undamped CV.
+    #: The velocity's correlation time, s (Ornstein-Uhlenbeck); 0: undamped. CV only: the
+    #: CA model ignores both damping times.
     damping_s: float = 0.0
+    #: The vertical velocity's correlation time, s (3-D, CV); 0: as ``damping_s``.
+    vertical_damping_s: float = 0.0
     gate_sigma: float = 4.0
     #: Huber's constant on the normalized residual; 0: every ungated measurement at full weight.
     huber_k: float = 1.345
@@ -85,20 +88,17 @@ class TrackConfig:
             if not np.isfinite(value) or value <= 0:
                 raise TrackError(f"track: {name} must be a positive number, got {value!r}")
         for name in ("huber_k", "nlos_sigma", "snapshot_gate_sigma", "vertical_psd_ratio",
-                     "damping_s"):
+                     "damping_s", "vertical_damping_s"):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise TrackError(f"track: {name} must be a number >= 0, got {value!r}")
         if self.reset_after < 1 or self.huber_iters < 1:
             raise TrackError("track: reset_after and huber_iters must be >= 1")
-        if self.damping_s > 0 and self.model is not MotionModel.CV:
-            raise TrackError(f"track: damping_s applies to model \"cv\", not {self.model.value!r};"
-                             " set damping_s = 0")
 
     def transition(self, dt_s: np.ndarray, dims: int) -> tuple[np.ndarray, np.ndarray]:
         """Return (F, Q) (n, nx, nx) of this configuration's motion model over dt_s (n,)."""
         return transition(dt_s, dims, self.model, self.psd, self.vertical_psd_ratio,
-                          self.damping_s)
+                          self.damping_s, self.vertical_damping_s)
 
 
 @dataclass(frozen=True)
@@ -388,13 +388,13 @@ def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, di
     nx = order(cfg.model) * dims
     ok = _pairs_ok(pairs)
     at_xyz, at_var = _snapshot_at_epochs(pairs.t_s, snaps, dims)
-    fpar = np.zeros(10)
+    fpar = np.zeros(9)
     fpar[[kernel.F_GATE, kernel.F_HUBER_K, kernel.F_SNAP_GATE, kernel.F_LOST_VAR,
           kernel.F_REACQ_AGE, kernel.F_VEL_VAR, kernel.F_ACC_VAR, kernel.F_REOPEN_VAR,
-          kernel.F_MAX_DT, kernel.F_DAMPING]] = (
+          kernel.F_MAX_DT]] = (
         cfg.gate_sigma, cfg.huber_k, cfg.snapshot_gate_sigma, cfg.lost_sigma_m**2,
         cfg.reacquire_age_s, cfg.init_vel_sigma_m_s**2, cfg.init_acc_sigma_m_s2**2,
-        cfg.reopen_pos_sigma_m**2, cfg.max_dt_s, cfg.damping_s)
+        cfg.reopen_pos_sigma_m**2, cfg.max_dt_s)
     ipar = np.zeros(3, np.int64)
     ipar[[kernel.I_ORDER, kernel.I_HUBER_ITERS, kernel.I_RESET_AFTER]] = (
         order(cfg.model), cfg.huber_iters, cfg.reset_after)
@@ -411,7 +411,8 @@ def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, di
         f64(np.where(ok, pairs.b, 0), np.int64), f64(np.where(ok, pairs.z_m, 0.0), float),
         f64(np.where(ok, pairs.var_m2, 1.0), float), f64(ok), f64(snaps.t_s, float),
         f64(snaps.xyz_m[..., :dims], float), f64(snaps.var_m2, float), f64(at_xyz),
-        f64(at_var), *bounds, axis_psd(dims, cfg.psd, cfg.vertical_psd_ratio), fpar, ipar,
+        f64(at_var), *bounds, axis_psd(dims, cfg.psd, cfg.vertical_psd_ratio),
+        axis_damping(dims, cfg.damping_s, cfg.vertical_damping_s, cfg.model), fpar, ipar,
         out_x, out_p, out_xp, out_pp, dt_all, segment, live, innov, sig, rej, lost)
     valid = live & ok
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live,

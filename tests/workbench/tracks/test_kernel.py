@@ -14,8 +14,9 @@ from workbench.tracks.tdoa_ekf import PairEpochs, Snapshots, TrackConfig, TrackR
 
 CONFIGS = {
     "cv": TrackConfig(),
-    "ca": TrackConfig(model=MotionModel.CA, psd=20.0),
-    "damped-vertical": TrackConfig(damping_s=1.0, vertical_psd_ratio=0.2),
+    "ca": TrackConfig(model=MotionModel.CA, psd=20.0, vertical_psd_ratio=0.5),
+    "cv-undamped-isotropic": TrackConfig(vertical_psd_ratio=1.0, vertical_damping_s=0.0),
+    "damped-vertical": TrackConfig(damping_s=3.0, vertical_damping_s=1.0, vertical_psd_ratio=0.2),
     "no-huber-no-snapshot-gate": TrackConfig(huber_k=0.0, snapshot_gate_sigma=0.0),
 }
 
