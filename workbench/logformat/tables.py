@@ -7,6 +7,7 @@ chunks; :func:`frame_of_groups` joins the groups into one DataFrame in time orde
 
 from __future__ import annotations
 
+import functools
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -91,13 +92,13 @@ class TableDecoder:
             group = payloads[start:start + step]
             if self._pool is None:
                 done: Future[dict[str, Any]] = Future()
-                done.set_result(self._decode(group))  # raises here, as the caller expects
+                done.set_result(self.decode(group))  # raises here, as the caller expects
             else:
-                done = self._pool.submit(self._decode, group)
+                done = self._pool.submit(self.decode, group)
                 self._submitted.append(done)
             self._groups.append(done)
 
-    def _decode(self, payloads: list[bytes]) -> dict[str, Any]:
+    def decode(self, payloads: list[bytes]) -> dict[str, Any]:
         """Return the columns of one group: the compact decoder's, else the general path's."""
         group = None if self.compact is None else self.compact.decode(payloads)
         return self._parse_json(payloads) if group is None else group
@@ -169,6 +170,13 @@ def frame_of_groups(table: str, groups: list[dict[str, Any]],
     stably by t_ns; with a pool, its columns are merged and sorted in parallel."""
     if not groups:
         return empty_table(table)
+    return table_frame(table, columns_of_groups(table, groups, pool))
+
+
+def columns_of_groups(table: str, groups: list[dict[str, Any]],
+                      pool: ThreadPoolExecutor | None = None) -> dict[str, Any]:
+    """Return the columns of ``groups`` joined and sorted stably by t_ns: numpy arrays, and
+    _Codes for strings. The groups are emptied on the way."""
     t = np.concatenate([g.pop("t_ns") for g in groups])
     order = np.argsort(t, kind="stable") if len(t) > 1 and np.any(t[1:] < t[:-1]) else None
 
@@ -177,15 +185,60 @@ def frame_of_groups(table: str, groups: list[dict[str, Any]],
         if name == "t_ns":
             return t if order is None else t[order]
         # Each group's column is freed once merged, so the groups shrink as columns are made.
-        return sorted_column([g.pop(name) for g in groups], ctype, order)
+        return sorted_values([g.pop(name) for g in groups], ctype, order)
 
     specs = TABLES[table]
     cols = list(map(column, specs) if pool is None else pool.map(column, specs))
-    return pd.DataFrame(dict(zip([name for name, _ in specs], cols)), copy=False)
+    return dict(zip([name for name, _ in specs], cols))
+
+
+def table_frame(table: str, cols: dict[str, Any]) -> pd.DataFrame:
+    """Return the DataFrame of a table's columns (strings as _Codes become categoricals)."""
+    # Integer keys, then the table's own column index: pandas builds a string index of the
+    # keys otherwise, which costs more than the rest of a small window's frame.
+    frame = pd.DataFrame({i: categorical(cols[name]) if ctype is ColumnType.STR else cols[name]
+                          for i, (name, ctype) in enumerate(TABLES[table])}, copy=False)
+    frame.columns = _column_index(table)
+    return frame
+
+
+@functools.lru_cache(maxsize=None)
+def _column_index(table: str) -> pd.Index:
+    return pd.Index([name for name, _ in TABLES[table]])
+
+
+def categorical(col: _Codes) -> pd.Categorical:
+    """Return a string column as a pandas categorical over its categories."""
+    # The codes are this module's own; checking them, and building the dtype anew (which
+    # hashes its categories), cost milliseconds per column of a small window.
+    return pd.Categorical.from_codes(col.codes, dtype=_dtype(tuple(col.categories)),
+                                     validate=False)
+
+
+@functools.lru_cache(maxsize=256)
+def _dtype(categories: tuple[str, ...]) -> pd.CategoricalDtype:
+    return pd.CategoricalDtype(pd.Index(categories, dtype="str"))
+
+
+def used_codes(col: _Codes) -> _Codes:
+    """Return the string column with only the categories its rows use (their order kept)."""
+    counts = np.bincount(col.codes, minlength=len(col.categories))
+    used = np.flatnonzero(counts)
+    if len(used) == len(col.categories):
+        return col
+    lut = np.full(len(col.categories), -1, dtype=np.int32)
+    lut[used] = np.arange(len(used), dtype=np.int32)
+    return _Codes(lut[col.codes], [col.categories[i] for i in used.tolist()])
 
 
 def sorted_column(parts: list[Any], ctype: ColumnType, order: np.ndarray | None) -> Any:
     """Return one column of the frame: its group parts joined and put in ``order``."""
+    values = sorted_values(parts, ctype, order)
+    return categorical(values) if ctype is ColumnType.STR else values
+
+
+def sorted_values(parts: list[Any], ctype: ColumnType, order: np.ndarray | None) -> Any:
+    """Return one column's group parts joined and put in ``order`` (strings as _Codes)."""
     fills = {p.value for p in parts if isinstance(p, Filled)}
     if len(fills) == 1 and all(isinstance(p, Filled) for p in parts):
         return np.full(sum(p.rows for p in parts), fills.pop(), dtype=np.int64)
@@ -195,9 +248,7 @@ def sorted_column(parts: list[Any], ctype: ColumnType, order: np.ndarray | None)
     if ctype is ColumnType.STR:
         merged = merge_codes(parts)
         del parts[:]  # the caller's list too: each part is freed before the sorted copy
-        codes = merged.codes if order is None else merged.codes[order]
-        return pd.Categorical.from_codes(codes,
-                                         categories=pd.Index(merged.categories, dtype="str"))
+        return merged if order is None else _Codes(merged.codes[order], merged.categories)
     col = np.concatenate(parts)
     del parts[:]
     return col if order is None else col[order]
