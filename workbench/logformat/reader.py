@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Generator, Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -134,7 +134,7 @@ class _LogScan:
         self.gateways: dict[str, str] = {}
         self._channels: dict[int, Channel] = {}
 
-    def messages(self, raw: bool = True) -> Iterator[tuple[str, Message]]:
+    def messages(self, raw: bool = True) -> Generator[tuple[str, Message], None, None]:
         """Yield (topic, message) in file order; without the raw chunks unless ``raw``."""
         skip: set[int] | None = None if raw else set()
         for record in self.stream.records(skip):

@@ -17,6 +17,7 @@ complete chunks (with the warning ``read_log`` gives), and then read the same wa
 
 from __future__ import annotations
 
+import contextlib
 import io
 import logging
 import os
@@ -281,9 +282,9 @@ def _chunk_index(path: Path) -> tuple[list[_ChunkAt], dict[int, str]]:
 
 def _check_format(scan: _LogScan) -> None:
     """Raise LogFormatError unless the file starts as a uwb-workbench log."""
-    messages = scan.messages(raw=False)
-    next(messages, None)  # the format record precedes every message: checked on the way
-    messages.close()
+    # The format record precedes every message: the scan checks it on the way to the first.
+    with contextlib.closing(scan.messages(raw=False)) as messages:
+        next(messages, None)
     if scan.metadata is None:
         raise LogFormatError(f"{scan.stream.path} is not a uwb-workbench log (no format record)")
 

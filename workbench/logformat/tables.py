@@ -202,7 +202,7 @@ def table_frame(table: str, cols: dict[str, Any]) -> pd.DataFrame:
     return frame
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _column_index(table: str) -> pd.Index:
     return pd.Index([name for name, _ in TABLES[table]])
 
