@@ -59,8 +59,10 @@ from workbench.model.errors import LogFormatError
 
 log = logging.getLogger(__name__)
 
-#: Chunks read, decompressed and decoded ahead of the window being assembled.
-_AHEAD = 4
+#: Jobs (chunks decoded together) read, decompressed and decoded ahead of the window.
+_AHEAD = 3
+#: Chunks decoded together: the decoder's cost per call is worth a few chunks' messages.
+_JOB_CHUNKS = 4
 _RECORD_HEAD = 9  # opcode and record length
 #: Rows of one table as columns sorted by t_ns: numpy arrays, and Codes for strings.
 _Piece = dict[str, Any]
@@ -99,6 +101,10 @@ class _ChunkAt(NamedTuple):
     channels: frozenset[int] | None  # the channels its message indexes name (None: no index)
 
 
+#: Chunks decoded together, the first one the earliest.
+_Job = tuple[_ChunkAt, ...]
+
+
 def iter_windows(path: str | Path, window_ns: int, *,
                  tables: set[str] | frozenset[str] | None = None) -> Iterator[Window]:
     """Yield the log at ``path`` as consecutive windows of ``window_ns`` of host time.
@@ -131,22 +137,21 @@ def _windows(chunks: list[_ChunkAt], reader: _ChunkReader, window_ns: int,
     if not chunks:
         return
     first_ns = min(c.start_ns for c in chunks)
-    todo = deque(sorted((c for c in chunks if reader.holds_wanted(c)),
-                        key=lambda c: (c.start_ns, c.offset)))
+    todo = deque(_jobs([c for c in chunks if reader.holds_wanted(c)]))
     pending: dict[str, list[tuple[int, _Piece]]] = {t: [] for t in wanted}
-    queued: deque[tuple[_ChunkAt, Future[dict[str, _Piece]]]] = deque()
+    queued: deque[tuple[_Job, Future[dict[str, _Piece]]]] = deque()
     empty = {t: empty_table(t) for t in wanted}
     k = 0  # the index of the window being assembled
     while todo or queued or any(pending.values()):
         end = first_ns + (k + 1) * window_ns
         while len(queued) < _AHEAD and todo:
-            chunk = todo.popleft()
-            queued.append((chunk, reader.submit(chunk)))
-        while queued and queued[0][0].start_ns < end:
-            chunk, frames = queued.popleft()
+            job = todo.popleft()
+            queued.append((job, reader.submit(job)))
+        while queued and queued[0][0][0].start_ns < end:
+            job, frames = queued.popleft()
             for table, piece in frames.result().items():
-                _check_start(reader.path, table, piece, chunk)
-                pending[table].append((chunk.offset, piece))
+                _check_start(reader.path, table, piece, job[0])
+                pending[table].append((min(c.offset for c in job), piece))
             if todo:
                 nxt = todo.popleft()
                 queued.append((nxt, reader.submit(nxt)))
@@ -155,8 +160,26 @@ def _windows(chunks: list[_ChunkAt], reader: _ChunkReader, window_ns: int,
         k += 1
 
 
+def _jobs(chunks: list[_ChunkAt]) -> list[_Job]:
+    """Return the chunks in order of their first log time, in jobs of up to _JOB_CHUNKS.
+
+    A job's chunks are also neighbours in file order, so that jobs never interleave in
+    the file: rows of equal time then keep file order when the jobs are ordered by offset.
+    """
+    rank = {c: i for i, c in enumerate(sorted(chunks, key=lambda c: c.offset))}
+    jobs: list[_Job] = []
+    job: list[_ChunkAt] = []
+    for chunk in sorted(chunks, key=lambda c: (c.start_ns, c.offset)):
+        ranks = [rank[c] for c in (*job, chunk)]
+        if job and (len(job) == _JOB_CHUNKS or max(ranks) - min(ranks) + 1 != len(ranks)):
+            jobs.append(tuple(job))
+            job = []
+        job.append(chunk)
+    return [*jobs, tuple(job)] if job else jobs
+
+
 def _check_start(path: Path, table: str, piece: _Piece, chunk: _ChunkAt) -> None:
-    """Raise unless the chunk's rows are at or after its first log time."""
+    """Raise unless the rows are at or after the (first) chunk's first log time."""
     t = piece["t_ns"]
     if len(t) and int(t[0]) < chunk.start_ns:
         raise LogFormatError(
@@ -217,15 +240,27 @@ class _ChunkReader:
             return False
         return chunk.channels is None or not chunk.channels.isdisjoint(self._wanted_ids)
 
-    def submit(self, chunk: _ChunkAt) -> Future[dict[str, _Piece]]:
-        """Start reading and decoding ``chunk``; the future gives its rows per table, sorted."""
-        future = self._pool.submit(self._load, chunk)
+    def submit(self, job: _Job) -> Future[dict[str, _Piece]]:
+        """Start reading and decoding ``job``; the future gives its rows per table, sorted."""
+        future = self._pool.submit(self._load, job)
         self._futures.append(future)
         if len(self._futures) > 4 * _AHEAD:
             self._futures = [f for f in self._futures if not f.done()]
         return future
 
-    def _load(self, at: _ChunkAt) -> dict[str, _Piece]:
+    def _load(self, job: _Job) -> dict[str, _Piece]:
+        payloads: dict[str, list[bytes]] = {}
+        for at in sorted(job, key=lambda c: c.offset):  # file order, which equal times keep
+            for record in self._records(at):
+                if isinstance(record, Message):
+                    topic = self._topics.get(record.channel_id)
+                    if topic in self._wanted:
+                        payloads.setdefault(topic, []).append(record.data)
+        return {table: columns_of_groups(table, [self._decoders[table].decode(group)])
+                for table, group in payloads.items()}
+
+    def _records(self, at: _ChunkAt) -> list[Any]:
+        """Return the chunk's records but the messages of unwanted channels."""
         blob = os.pread(self._fd, at.length + at.index_length, at.offset)
         if len(blob) != at.length + at.index_length or blob[0] != Opcode.CHUNK:
             raise LogFormatError(f"{self.path}: no chunk at byte {at.offset} where the index "
@@ -234,20 +269,12 @@ class _ChunkReader:
             chunk = Chunk.read(ReadDataStream(io.BytesIO(blob[_RECORD_HEAD:at.length])))
             done: Future[bytes | None] = Future()
             done.set_result(chunk_data(chunk))
-            records = PendingChunk(chunk, done, _indexes(blob[at.length:])).records(self._skip)
+            return PendingChunk(chunk, done, _indexes(blob[at.length:])).records(self._skip)
         except READ_ERRORS as err:
             raise LogFormatError(
                 f"{self.path}: the chunk at byte {at.offset} is damaged "
                 f"({type(err).__name__} {err}); `uwb-log recover` keeps what precedes it"
             ) from err
-        payloads: dict[str, list[bytes]] = {}
-        for record in records:
-            if isinstance(record, Message):
-                topic = self._topics.get(record.channel_id)
-                if topic in self._wanted:
-                    payloads.setdefault(topic, []).append(record.data)
-        return {table: columns_of_groups(table, [self._decoders[table].decode(group)])
-                for table, group in payloads.items()}
 
     def close(self) -> None:
         """Cancel what was read ahead, wait for the workers and close the file."""
