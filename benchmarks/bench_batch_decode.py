@@ -14,6 +14,7 @@ Prints rows/s and microseconds per message, single-threaded, the best of --repea
     python benchmarks/bench_batch_decode.py --log LOG.mcap [--repeat 3]
 
 Without --log the benchmark session is simulated first (bench_replay.py's scenario).
+Needs the bench extra: pip install -e '.[bench]' (orjson and msgspec, pinned).
 """
 
 from __future__ import annotations

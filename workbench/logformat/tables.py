@@ -2,7 +2,8 @@
 
 :class:`TableDecoder` decodes a table's batch messages group by group (the writer's compact
 JSON with numpy, anything else with pyarrow); :class:`Rows` compacts rows re-parsed from raw
-chunks; :func:`frame_of_groups` joins the groups into one DataFrame in time order.
+chunks; :func:`frame_of_groups` joins the groups into one DataFrame in time order
+(:func:`columns_of_groups` into columns, which iter_windows cuts into windows first).
 """
 
 from __future__ import annotations
