@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from tests.support.events import random_events
+from tests.support.logfiles import damaged_copy
 from tests.support.paths import DOCS, ROOT
 from workbench.cli.log import main as log_main
 from workbench.gateway.codec import format_line, parse_line
@@ -325,13 +326,8 @@ def test_truncated_file_reads_up_to_the_cut_and_recovers(log_path: Path, tmp_pat
 
 def test_a_damaged_chunk_ends_the_read_there_with_a_warning(log_path: Path,
                                                            tmp_path: Path) -> None:
-    with open(log_path, "rb") as f:
-        chunks = make_reader(f).get_summary().chunk_indexes  # type: ignore[union-attr]
-    victim = chunks[len(chunks) // 2]
-    data = bytearray(log_path.read_bytes())
-    data[victim.chunk_start_offset + victim.chunk_length // 2] ^= 0x55
     bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data))
+    damaged_copy(log_path, bad)
     with pytest.warns(UserWarning, match="truncated or damaged"):
         part = read_log(bad)
     assert part.truncated and 0 < len(part.rx) < len(read_log(log_path).rx)

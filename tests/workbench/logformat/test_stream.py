@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 from mcap.records import Message
 from mcap.writer import CompressionType, Writer
 
+from tests.support.logfiles import damaged_copy
 from tests.support.paths import SAMPLES
 from workbench.logformat import stream
 from workbench.logformat.reader import _Stream, read_log
@@ -169,16 +170,9 @@ def test_a_batch_whose_rows_precede_its_log_time_is_refused(tmp_path: Path) -> N
 
 
 def test_a_damaged_chunk_of_an_indexed_log_is_named(tmp_path: Path) -> None:
-    with open(DRONE, "rb") as f:
-        chunks = make_reader(f).get_summary().chunk_indexes  # type: ignore[union-attr]
-    victim = chunks[len(chunks) // 2]
-    data = bytearray(DRONE.read_bytes())
-    data[victim.chunk_start_offset + victim.chunk_length // 2] ^= 0x55
     bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data))
-    with pytest.raises(LogFormatError,
-                       match=rf"bad\.mcap: the chunk at byte {victim.chunk_start_offset} is "
-                             "damaged"):
+    offset = damaged_copy(DRONE, bad)
+    with pytest.raises(LogFormatError, match=rf"bad\.mcap: the chunk at byte {offset} is damaged"):
         _windows(bad, S)
 
 
