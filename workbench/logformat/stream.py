@@ -107,13 +107,14 @@ _Job = tuple[_ChunkAt, ...]
 
 def iter_windows(path: str | Path, window_ns: int, *,
                  tables: set[str] | frozenset[str] | None = None) -> Iterator[Window]:
-    """Yield the log at ``path`` as consecutive windows of ``window_ns`` of host time.
+    """Return the log at ``path`` as an iterator of consecutive windows of ``window_ns``.
 
     Windows start at the log's first message time and follow each other without gaps
     (empty ones included) up to the last one holding a row of ``tables`` (default: all).
     Concatenated, the windows' tables are ``read_log``'s. A log without its summary
     (cut) is walked once to index it, with read_log's warning; a damaged chunk of an
-    indexed log raises LogFormatError.
+    indexed log raises LogFormatError. The arguments and the file's index are checked
+    at the call, before the first window is asked for.
     """
     wanted = set(TABLES) if tables is None else set(tables)
     unknown = wanted - set(TABLES)
@@ -124,18 +125,23 @@ def iter_windows(path: str | Path, window_ns: int, *,
         raise LogFormatError(f"window_ns must be a positive integer of ns, got {window_ns!r}")
     path = Path(path)
     chunks, topics = _chunk_index(path)
-    reader = _ChunkReader(path, topics, wanted)
-    try:
-        yield from _windows(chunks, reader, int(window_ns), wanted)
-    finally:
-        reader.close()
+    return _windows(path, chunks, topics, int(window_ns), wanted)
 
 
-def _windows(chunks: list[_ChunkAt], reader: _ChunkReader, window_ns: int,
+def _windows(path: Path, chunks: list[_ChunkAt], topics: dict[int, str], window_ns: int,
              wanted: set[str]) -> Iterator[Window]:
     """Yield the windows, reading each chunk once the window it can reach is next."""
     if not chunks:
         return
+    reader = _ChunkReader(path, topics, wanted)
+    try:
+        yield from _assemble(chunks, reader, window_ns, wanted)
+    finally:
+        reader.close()
+
+
+def _assemble(chunks: list[_ChunkAt], reader: _ChunkReader, window_ns: int,
+              wanted: set[str]) -> Iterator[Window]:
     first_ns = min(c.start_ns for c in chunks)
     todo = deque(_jobs([c for c in chunks if reader.holds_wanted(c)]))
     pending: dict[str, list[tuple[int, _Piece]]] = {t: [] for t in wanted}

@@ -179,18 +179,19 @@ def test_a_damaged_chunk_of_an_indexed_log_is_named(tmp_path: Path) -> None:
 @pytest.mark.parametrize("window_ns", [0, -5, 1.5, True, None])
 def test_a_window_must_be_a_positive_integer_of_ns(window_ns: object) -> None:
     with pytest.raises(LogFormatError, match="window_ns must be a positive integer"):
-        _windows(DRONE, window_ns)  # type: ignore[arg-type]
+        iter_windows(DRONE, window_ns)  # type: ignore[arg-type]
 
 
-def test_unknown_tables_missing_files_and_other_files_are_refused(tmp_path: Path) -> None:
+def test_unknown_tables_missing_files_and_other_files_are_refused_at_the_call(
+        tmp_path: Path) -> None:
     with pytest.raises(LogFormatError, match=r"unknown table\(s\) \['nope'\]"):
-        _windows(DRONE, S, tables={"rx", "nope"})
+        iter_windows(DRONE, S, tables={"rx", "nope"})
     with pytest.raises(LogFormatError, match="missing.mcap does not exist"):
-        _windows(tmp_path / "missing.mcap", S)
+        iter_windows(tmp_path / "missing.mcap", S)
     text = tmp_path / "text.mcap"
     text.write_bytes(b"hello, this is not an MCAP file at all")
     with pytest.raises(LogFormatError, match="text.mcap is not an MCAP file"):
-        _windows(text, S)
+        iter_windows(text, S)
     foreign = tmp_path / "foreign.mcap"
     with open(foreign, "wb") as out:
         w = Writer(out)
@@ -199,4 +200,4 @@ def test_unknown_tables_missing_files_and_other_files_are_refused(tmp_path: Path
         w.add_message(cid, 1, b"{}", 1)
         w.finish()
     with pytest.raises(LogFormatError, match="foreign.mcap is not a uwb-workbench log"):
-        _windows(foreign, S)
+        iter_windows(foreign, S)
