@@ -41,6 +41,7 @@ from workbench.clocks.base import (
     process_noise_ticks,
     trace_frame,
 )
+from workbench.clocks.history import Rows, SyncBuffer
 from workbench.clocks.noise import column_params
 from workbench.model.constants import TICK_S
 
@@ -100,39 +101,144 @@ _COMPONENTS = ("x0", "x1", "p00", "p01", "p11")
 
 def _filter_numpy(syncs: SyncTable, cols: tuple[ClockParams, ...]) -> KfHistory:
     """Return the filter history, one clock column after another (:func:`_filter_column`)."""
-    z, shift = centred_offsets(syncs)
-    n, k_count = z.shape
-    dts = np.diff(syncs.t_tx_ticks, prepend=syncs.t_tx_ticks[:1])
-    prior, post = np.empty((5, n, k_count)), np.empty((5, n, k_count))
-    innov, innov_var = np.empty((n, k_count)), np.empty((n, k_count))
-    for k in range(k_count):
-        q = process_noise_ticks(dts, cols[k])
-        steps = (dts.tolist(), q[:, 0, 0].tolist(), q[:, 0, 1].tolist(), q[:, 1, 1].tolist())
-        pr, po, y, s = _filter_column(z[:, k].tolist(), steps, cols[k])
-        prior[:, :, k], post[:, :, k] = pr, po
-        innov[:, k], innov_var[:, k] = y, s
-    n_meas = np.cumsum(~np.isnan(z), axis=0)
-    return KfHistory(
-        shift,
-        _state(prior),
-        _cov(prior),
-        _state(post),
-        _cov(post),
-        innov,
-        innov_var,
-        n_meas,
-        cols,
-    )
+    run = KfFilter(cols)
+    run.advance(syncs)
+    return run.history()
+
+
+#: One column's filter between steps: x0, x1, p00, p01, p11, started.
+_ColumnState = tuple[float, float, float, float, float, bool]
+
+
+class KfFilter:
+    """The numpy-backend filter fed the SYNC table in consecutive row chunks.
+
+    State per clock column: the filter (x, P, started), the shift of its offsets (its first
+    measured one) and the SYNCs it has received; plus the last SYNC's TX time (the step to
+    the next chunk's first row). The history of every row so far is kept (:meth:`history`):
+    a reception maps from the last SYNC before it, however far back. Chunks give exactly
+    the one-table result: every step is the same float operations in the same order.
+    """
+
+    def __init__(self, cols: tuple[ClockParams, ...]) -> None:
+        k_count = len(cols)
+        self.cols = cols
+        self._shift = np.zeros(k_count)
+        self._shifted = np.zeros(k_count, dtype=bool)
+        self._state: list[_ColumnState] = []
+        for c in cols:
+            p0 = initial_covariance(c)
+            self._state.append((0.0, 0.0, float(p0[0, 0]), 0.0, float(p0[1, 1]), False))
+        self._last_tx: np.ndarray | None = None
+        self._count = np.zeros(k_count, dtype=np.int64)
+        self._x_prior, self._x_post = Rows((k_count, 2)), Rows((k_count, 2))
+        self._p_prior, self._p_post = Rows((k_count, 2, 2)), Rows((k_count, 2, 2))
+        self._innov, self._innov_var = Rows((k_count,)), Rows((k_count,))
+        self._n_meas = Rows((k_count,), np.int64)
+
+    def advance(self, chunk: SyncTable) -> None:
+        """Run every column's filter over the next rows of the SYNC table."""
+        z = chunk.offsets_ticks()
+        n, k_count = z.shape
+        heard = ~np.isnan(z)
+        new = ~self._shifted & heard.any(axis=0)
+        first = np.argmax(heard, axis=0)
+        self._shift[new] = z[first[new], np.flatnonzero(new)]
+        self._shifted |= new
+        z = z - self._shift[None, :]
+        prepend = chunk.t_tx_ticks[:1] if self._last_tx is None else self._last_tx
+        dts = np.diff(chunk.t_tx_ticks, prepend=prepend)
+        if n:
+            self._last_tx = chunk.t_tx_ticks[-1:]
+        prior, post = np.empty((5, n, k_count)), np.empty((5, n, k_count))
+        innov, innov_var = np.empty((n, k_count)), np.empty((n, k_count))
+        for k in range(k_count):
+            q = process_noise_ticks(dts, self.cols[k])
+            steps = (dts.tolist(), q[:, 0, 0].tolist(), q[:, 0, 1].tolist(), q[:, 1, 1].tolist())
+            pr, po, y, s, self._state[k] = _filter_column(
+                z[:, k].tolist(), steps, self.cols[k], self._state[k]
+            )
+            prior[:, :, k], post[:, :, k] = pr, po
+            innov[:, k], innov_var[:, k] = y, s
+        n_meas = self._count[None, :] + np.cumsum(heard, axis=0)
+        if n:
+            self._count = n_meas[-1].copy()
+        self._x_prior.append(_state(prior))
+        self._p_prior.append(_cov(prior))
+        self._x_post.append(_state(post))
+        self._p_post.append(_cov(post))
+        self._innov.append(innov)
+        self._innov_var.append(innov_var)
+        self._n_meas.append(n_meas)
+
+    def history(self) -> KfHistory:
+        """Return the history of every SYNC row so far (views: valid until the next chunk)."""
+        return KfHistory(
+            self._shift.copy(),
+            self._x_prior.view,
+            self._p_prior.view,
+            self._x_post.view,
+            self._p_post.view,
+            self._innov.view,
+            self._innov_var.view,
+            self._n_meas.view,
+            self.cols,
+        )
+
+
+class KfStream:
+    """The causal Kalman clock fed in windows (:class:`workbench.clocks.history.ClockStream`).
+
+    ``cols`` (K,): each column's parameters, given up front: a stream cannot identify the
+    oscillators from a log it has not seen (``noise = "auto"`` needs them from elsewhere).
+    """
+
+    def __init__(
+        self,
+        params: ClockParams,
+        cols: tuple[ClockParams, ...],
+        anchors: tuple[str, ...],
+        zeta_ticks: np.ndarray,
+    ) -> None:
+        self.params = params
+        self.buffer = SyncBuffer(anchors, zeta_ticks)
+        self.filter = KfFilter(cols)
+
+    def advance(self, chunk: SyncTable) -> None:
+        """Take the next rows of the SYNC table."""
+        self.buffer.append(chunk)
+        self.filter.advance(chunk)
+
+    def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (t_sync, var, status) (n, K) of receptions against the SYNCs so far."""
+        hist = self.filter.history()
+        return causal_map(
+            self.buffer.table,
+            hist.x_post,
+            hist.p_post,
+            hist.n_meas,
+            hist.shift_ticks,
+            query_ticks,
+            self.params,
+            hist.params,
+        )
+
+    def trace(self) -> pd.DataFrame:
+        """Return the clock trace of the SYNCs so far."""
+        hist = self.filter.history()
+        return kf_trace(self.buffer.table, hist, hist.x_post, hist.p_post)
 
 
 def _filter_column(
     z: list[float],
     steps: tuple[list[float], list[float], list[float], list[float]],
     params: ClockParams,
-) -> tuple[list[list[float]], list[list[float]], list[float], list[float]]:
-    """Return (prior, post, innovation, innovation variance) of one column's filter.
+    state: _ColumnState,
+) -> tuple[list[list[float]], list[list[float]], list[float], list[float], _ColumnState]:
+    """Return (prior, post, innovation, innovation variance, state) of one column's filter.
 
     ``z`` (n,) centred offsets (NaN: not heard); ``steps`` (dt, q00, q01, q11) per SYNC;
+    ``state`` the filter before the first step (x = 0 and P0, not started, for a new one);
     prior and post are the five components of :data:`_COMPONENTS`, each (n,). Until its
     first SYNC the column is predicted from x = 0 and P0, then initialised on it; the
     update is the Joseph form (I - K H) P (I - K H)^T + K R K^T with H = [1, 0].
@@ -144,8 +250,7 @@ def _filter_column(
     a0, a1, a2, a3, a4 = prior  # locals: the loop runs once per SYNC and column
     b0, b1, b2, b3, b4 = post
     innov, innov_var = [math.nan] * n, [math.nan] * n
-    x0 = x1 = p01 = 0.0
-    p00, p11, started = pi00, pi11, False
+    x0, x1, p00, p01, p11, started = state
     for i, (dt, q00, q01, q11, zi) in enumerate(zip(*steps, z)):
         x0 = x0 + dt * x1
         p00, p01, p11 = p00 + 2.0 * dt * p01 + dt * dt * p11 + q00, p01 + dt * p11 + q01, p11 + q11
@@ -163,7 +268,7 @@ def _filter_column(
         elif zi == zi:  # the first SYNC heard: initialise on it
             x0, x1, p00, p01, p11, started = zi, 0.0, pi00, 0.0, pi11, True
         b0[i], b1[i], b2[i], b3[i], b4[i] = x0, x1, p00, p01, p11
-    return prior, post, innov, innov_var
+    return prior, post, innov, innov_var, (x0, x1, p00, p01, p11, started)
 
 
 def _state(h: np.ndarray) -> np.ndarray:

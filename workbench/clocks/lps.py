@@ -18,6 +18,7 @@ SYNCs (cheap: a few float operations each).
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 
 from workbench.clocks.base import (
     ClockEstimate,
@@ -29,6 +30,7 @@ from workbench.clocks.base import (
     offset_noise_ticks2,
     trace_frame,
 )
+from workbench.clocks.history import Rows, SyncBuffer
 from workbench.model.constants import TICK_S
 
 
@@ -39,10 +41,18 @@ def lps_ratios(
 
     ``ratio`` is NaN until the first plausible candidate.
     """
+    out, ok, _ = lps_steps(d_tx, d_rx, params, (float("nan"), 0))
+    return out, ok
+
+
+def lps_steps(
+    d_tx: np.ndarray, d_rx: np.ndarray, params: ClockParams, state: tuple[float, int]
+) -> tuple[np.ndarray, np.ndarray, tuple[float, int]]:
+    """Return (ratio, accepted, state) of :func:`lps_ratios` from ``state`` (ratio, bucket)."""
     accept = params.lps_accept_ppm * 1e-6
     spec = params.lps_max_skew_ppm * 1e-6
     blend = params.lps_blend_old
-    ratio, bucket = float("nan"), 0
+    ratio, bucket = state
     out = np.empty(len(d_tx))
     ok = np.zeros(len(d_tx), dtype=bool)
     for i, cand in enumerate((d_tx / d_rx).tolist()):
@@ -55,28 +65,97 @@ def lps_ratios(
         elif abs(cand - 1.0) < spec:
             ratio = cand
         out[i] = ratio
-    return out, ok
+    return out, ok, (ratio, bucket)
 
 
 def lps(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> ClockEstimate:
     """Return the receptions ``query_ticks`` (n, K) mapped with the LPS clock-ratio estimator."""
+    stream = LpsStream(params, syncs.anchors, syncs.zeta_ticks)
+    stream.advance(syncs)
+    return ClockEstimate(*stream.estimate(query_ticks), stream.trace())
+
+
+class LpsStream:
+    """The LPS estimator fed in windows (:class:`workbench.clocks.history.ClockStream`).
+
+    State: the SYNC rows so far, the ratio in force after each SYNC an anchor heard and
+    whether that update was accepted (per row and column), and per column the recursion's
+    (ratio, bucket) and its last heard SYNC (the first candidate of the next chunk).
+    """
+
+    def __init__(self, params: ClockParams, anchors: tuple[str, ...], zeta_ticks: np.ndarray):
+        self.params = params
+        self.buffer = SyncBuffer(anchors, zeta_ticks)
+        k_count = len(anchors)
+        self._ratio = Rows((k_count,))
+        self._ok = Rows((k_count,), bool)
+        self._state = [(float("nan"), 0)] * k_count
+        self._last: list[tuple[float, float] | None] = [None] * k_count  # (t_tx, rx)
+
+    def advance(self, chunk: SyncTable) -> None:
+        """Take the next rows of the SYNC table: run each column's ratio recursion over them."""
+        self.buffer.append(chunk)
+        n, k_count = chunk.rx_ticks.shape
+        ratio, ok = np.full((n, k_count), np.nan), np.zeros((n, k_count), dtype=bool)
+        for k in range(k_count):
+            idx = np.flatnonzero(~np.isnan(chunk.rx_ticks[:, k]))
+            if not len(idx):
+                continue
+            tx, rx = chunk.t_tx_ticks[idx], chunk.rx_ticks[idx, k]
+            last = self._last[k]
+            if last is not None:  # the candidate across the chunk boundary comes first
+                tx, rx = np.concatenate([[last[0]], tx]), np.concatenate([[last[1]], rx])
+            r, a, self._state[k] = lps_steps(np.diff(tx), np.diff(rx), self.params,
+                                             self._state[k])
+            first = 0 if last is not None else 1  # a column's first SYNC has no ratio yet
+            ratio[idx[first:], k], ok[idx[first:], k] = r, a
+            self._last[k] = (float(tx[-1]), float(rx[-1]))
+        self._ratio.append(ratio)
+        self._ok.append(ok)
+
+    def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (t_sync, var, status) (n, K) of receptions against the SYNCs so far."""
+        return _map(self.buffer.table, self._ratio.view, self._ok.view, query_ticks,
+                    self.params)
+
+    def trace(self) -> pd.DataFrame:
+        """Return the clock trace of the SYNCs so far."""
+        syncs = self.buffer.table
+        n, k_count = syncs.rx_ticks.shape
+        skew, innov = np.full((n, k_count), np.nan), np.full((n, k_count), np.nan)
+        accepted = np.zeros((n, k_count), dtype=bool)
+        for k in range(k_count):
+            idx = np.flatnonzero(~np.isnan(syncs.rx_ticks[:, k]))
+            if len(idx) < 2:
+                continue
+            rx, tx = syncs.rx_ticks[idx, k], syncs.t_tx_ticks[idx]
+            ratio = self._ratio.view[idx, k]
+            skew[idx, k] = 1.0 / ratio - 1.0
+            accepted[idx, k] = self._ok.view[idx, k]
+            innov[idx[2:], k] = (tx[1:-1] + np.diff(rx)[1:] * ratio[1:-1]) - tx[2:]
+        resid = np.where(np.isnan(syncs.rx_ticks), np.nan, 0.0)
+        sigma = np.full((n, k_count), np.nan)
+        return trace_frame(syncs, skew, resid, innov, sigma, sigma, accepted)
+
+
+def _map(
+    syncs: SyncTable,
+    ratios: np.ndarray,
+    oks: np.ndarray,
+    query_ticks: np.ndarray,
+    params: ClockParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (t_sync, var, status) (n, K): receptions mapped with the ratio in force after
+    each SYNC, ``ratios`` (m, K), accepted ``oks`` (m, K)."""
     t_out, v_out, s_out = empty_estimate(query_ticks.shape)
-    n, k_count = syncs.rx_ticks.shape
-    skew, innov = np.full((n, k_count), np.nan), np.full((n, k_count), np.nan)
-    accepted = np.zeros((n, k_count), dtype=bool)
     r_var = params.sync_var_ticks2
-    for k in range(k_count):
+    for k in range(syncs.n_anchors):
         idx = np.flatnonzero(~np.isnan(syncs.rx_ticks[:, k]))
         if len(idx) < 2:
             s_out[~np.isnan(query_ticks[:, k]), k] = ClockStatus.NOT_READY
             continue
         rx, tx = syncs.rx_ticks[idx, k], syncs.t_tx_ticks[idx]
-        ratio, ok = lps_ratios(np.diff(tx), np.diff(rx), params)
-        ratio = np.concatenate([[np.nan], ratio])  # the ratio in force after each SYNC
-        ok = np.concatenate([[False], ok])
-        skew[idx, k] = 1.0 / ratio - 1.0
-        accepted[idx, k] = ok
-        innov[idx[2:], k] = (tx[1:-1] + np.diff(rx)[1:] * ratio[1:-1]) - tx[2:]
+        ratio, ok = ratios[idx, k], oks[idx, k]
         rows = np.flatnonzero(~np.isnan(query_ticks[:, k]))
         q = query_ticks[rows, k]
         j = last_index_before(rx, q)
@@ -96,7 +175,4 @@ def lps(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> Clock
         wander = offset_noise_ticks2(since[good], params)
         v_out[rows[good], k] = r_var * ((1 + a) ** 2 + a**2) + wander
         s_out[rows, k] = status
-    resid = np.where(np.isnan(syncs.rx_ticks), np.nan, 0.0)
-    sigma = np.full((n, k_count), np.nan)
-    trace = trace_frame(syncs, skew, resid, innov, sigma, sigma, accepted)
-    return ClockEstimate(t_out, v_out, s_out, trace)
+    return t_out, v_out, s_out

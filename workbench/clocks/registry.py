@@ -9,16 +9,22 @@ import enum
 from collections.abc import Callable
 
 import numpy as np
+import pandas as pd
 
 from workbench.clocks.base import (
     ClockEstimate,
     ClockParams,
+    KfBackend,
+    NoiseSource,
     SyncTable,
 )
-from workbench.clocks.kf import kalman
-from workbench.clocks.lps import lps
+from workbench.clocks.history import ClockStream, SyncBuffer
+from workbench.clocks.kf import KfStream, kalman
+from workbench.clocks.lps import LpsStream, lps
+from workbench.clocks.noise import fixed_params
 from workbench.clocks.rts import rts
-from workbench.clocks.two_sync import two_sync
+from workbench.clocks.two_sync import TwoSyncStream, two_sync
+from workbench.model.errors import MethodError
 
 
 class ClockModel(enum.StrEnum):
@@ -52,3 +58,62 @@ def estimate_clocks(
     return fn(syncs, query_ticks, params)
 
 
+class WholeTableClock:
+    """A model without a stream of its own, run over every SYNC so far at each estimate.
+
+    For the smoother (``rts``: not causal, so only a single window of the whole table gives
+    its replay result) and the filterpy backend of ``kf`` (its reference implementation).
+    """
+
+    def __init__(self, fn: ClockFn, params: ClockParams, anchors: tuple[str, ...],
+                 zeta_ticks: np.ndarray) -> None:
+        self.fn, self.params = fn, params
+        self.buffer = SyncBuffer(anchors, zeta_ticks)
+        self._trace: tuple[int, pd.DataFrame] | None = None
+
+    def advance(self, chunk: SyncTable) -> None:
+        """Take the next rows of the SYNC table."""
+        self.buffer.append(chunk)
+
+    def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (t_sync, var, status) (n, K) of receptions against the SYNCs so far."""
+        est = self.fn(self.buffer.table, query_ticks, self.params)
+        self._trace = (len(self.buffer), est.trace)
+        return est.t_sync_ticks, est.var_ticks2, est.status
+
+    def trace(self) -> pd.DataFrame:
+        """Return the clock trace of the SYNCs so far."""
+        if self._trace is None or self._trace[0] != len(self.buffer):
+            empty = np.empty((0, len(self.buffer.anchors)))
+            self._trace = (len(self.buffer), self.fn(self.buffer.table, empty, self.params).trace)
+        return self._trace[1]
+
+
+def open_clock(
+    model: ClockModel,
+    params: ClockParams,
+    anchors: tuple[str, ...],
+    zeta_ticks: np.ndarray,
+    cols: tuple[ClockParams, ...] | None = None,
+) -> ClockStream:
+    """Return ``model`` as a stream over one SYNC table with columns ``anchors`` (K,).
+
+    ``cols`` (K,): the Kalman clock's per-column parameters; without them its noise source
+    must be a fixed one ("tcxo", "crystal", "manual"): "auto" identifies the oscillators
+    from the whole table, which a stream has not seen (MethodError).
+    """
+    if model is ClockModel.TWO_SYNC:
+        return TwoSyncStream(params, anchors, zeta_ticks)
+    if model is ClockModel.LPS:
+        return LpsStream(params, anchors, zeta_ticks)
+    if model is ClockModel.KF and params.backend is KfBackend.NUMPY:
+        if cols is None:
+            if params.noise is NoiseSource.AUTO:
+                raise MethodError(
+                    'clock.noise = "auto" identifies the oscillators from the whole log; '
+                    "an incremental replay needs them given: a fixed noise source "
+                    '("tcxo", "crystal", "manual") or per-column parameters'
+                )
+            cols = (fixed_params(params),) * len(anchors)
+        return KfStream(params, cols, anchors, zeta_ticks)
+    return WholeTableClock(CLOCK_MODELS[model][0], params, anchors, zeta_ticks)

@@ -27,6 +27,7 @@ from workbench.clocks.base import (
     offset_noise_ticks2,
     trace_frame,
 )
+from workbench.clocks.history import SyncBuffer
 from workbench.model.constants import TICK_S
 
 
@@ -59,6 +60,38 @@ def two_sync(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> 
     The variance is that of t_hat from independent offset errors of the two SYNCs,
     R ((1 + a)^2 + a^2), plus the oscillator wander over the extrapolation.
     """
+    stream = TwoSyncStream(params, syncs.anchors, syncs.zeta_ticks)
+    stream.advance(syncs)
+    return ClockEstimate(*stream.estimate(query_ticks), stream.trace())
+
+
+class TwoSyncStream:
+    """The two-SYNC model fed in windows (:class:`workbench.clocks.history.ClockStream`).
+
+    Its state is the SYNC rows so far: a reception's last two SYNCs may be any way back.
+    """
+
+    def __init__(self, params: ClockParams, anchors: tuple[str, ...], zeta_ticks: np.ndarray):
+        self.params = params
+        self.buffer = SyncBuffer(anchors, zeta_ticks)
+
+    def advance(self, chunk: SyncTable) -> None:
+        """Take the next rows of the SYNC table."""
+        self.buffer.append(chunk)
+
+    def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (t_sync, var, status) (n, K) of receptions against the SYNCs so far."""
+        return _map(self.buffer.table, query_ticks, self.params)
+
+    def trace(self) -> pd.DataFrame:
+        """Return the clock trace of the SYNCs so far."""
+        return _trace(self.buffer.table, self.params)
+
+
+def _map(
+    syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (t_sync, var, status) (n, K) of :func:`two_sync`."""
     t_out, v_out, s_out = empty_estimate(query_ticks.shape)
     r_var = params.sync_var_ticks2
     max_ticks = params.max_extrapolation_s / TICK_S
@@ -79,7 +112,7 @@ def two_sync(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> 
         wander = offset_noise_ticks2(since[ok], params)
         v_out[rows[ok], k] = r_var * ((1 + a[ok]) ** 2 + a[ok] ** 2) + wander
         s_out[rows, k] = status
-    return ClockEstimate(t_out, v_out, s_out, _trace(syncs, params))
+    return t_out, v_out, s_out
 
 
 def _trace(syncs: SyncTable, params: ClockParams) -> pd.DataFrame:

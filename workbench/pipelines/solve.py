@@ -84,7 +84,23 @@ class Track:
     t_ns: np.ndarray
 
 
-def track_waves(track: Track, rows: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+@dataclass(slots=True)
+class TagStart:
+    """One tag's tracked start carried from earlier windows: ``count`` frames solved so far;
+    per wave stride (16, 4) the position (3,) of the last of them whose rank is a multiple of
+    it (NaN: it did not solve) and its host time."""
+
+    count: int
+    seeds: dict[int, tuple[np.ndarray, int]]
+
+
+#: Per tag, the tracked start carried across windows of frames (empty: the first window).
+TrackStarts = dict[str, TagStart]
+
+
+def track_waves(
+    track: Track, rows: np.ndarray, starts: TrackStarts | None = None
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Return the solve order of ``rows`` as waves of (rows, seed): seed is the row whose
     solution starts each fix, -1 for none (the configured start point).
 
@@ -92,8 +108,12 @@ def track_waves(track: Track, rows: np.ndarray) -> list[tuple[np.ndarray, np.nda
     it, then the rest from the 4th before: every seed is solved in an earlier wave, and is
     at most 3 frames (at 50 Hz 60 ms) from the fixes of the last, largest wave. A seed more
     than ``TRACK_MAX_GAP_NS`` older than its fix is not used.
+
+    ``starts``: the frames of earlier windows (ranks continue from their counts); a seed in
+    an earlier window is ``n + 2 c + s``, n = len(track.key), c the tag's position in
+    :func:`carried_seeds`, s = 0 for the 16th frame, 1 for the 4th.
     """
-    key = pd.factorize(track.key[rows])[0]  # hashing: no sort of the tag strings
+    key, tags = pd.factorize(track.key[rows])  # hashing: no sort of the tag strings
     order = np.lexsort((track.t_ns[rows], key))  # by tag, then time
     first = np.r_[True, key[order][1:] != key[order][:-1]]
     start = np.maximum.accumulate(np.where(first, np.arange(len(rows)), 0))
@@ -103,18 +123,76 @@ def track_waves(track: Track, rows: np.ndarray) -> list[tuple[np.ndarray, np.nda
     row_at[np.arange(len(rows))] = order
     base = np.empty(len(rows), dtype=np.int64)
     base[order] = start
+    prior = _carried(tags, starts)
+    offset = prior.count[key]
+    rank += offset
     waves, done = [], np.zeros(len(rows), dtype=bool)
     for stride, parent in zip(_TRACK_STRIDES, (None, *_TRACK_STRIDES[:-1])):
         here = (rank % stride == 0) & ~done
         pos = np.flatnonzero(here)
         seed = np.full(len(pos), -1, dtype=np.int64)
         if parent is not None:
-            src = row_at[base[pos] + rank[pos] // parent * parent]
-            near = track.t_ns[rows[pos]] - track.t_ns[rows[src]] <= TRACK_MAX_GAP_NS
-            seed = np.where(near, rows[src], -1)
+            local = rank[pos] // parent * parent - offset[pos]  # the seed's rank in this window
+            inside = local >= 0
+            src = rows[row_at[base[pos] + np.maximum(local, 0)]]
+            slot = 0 if parent == _TRACK_STRIDES[0] else 1
+            seed_t = np.where(inside, track.t_ns[src], prior.t_ns[key[pos], slot])
+            seed = np.where(inside, src, len(track.key) + 2 * key[pos] + slot)
+            near = track.t_ns[rows[pos]] - seed_t <= TRACK_MAX_GAP_NS
+            seed = np.where(near, seed, -1)
         waves.append((rows[pos], seed))
         done |= here
     return waves
+
+
+@dataclass(frozen=True, slots=True)
+class _Carried:
+    """Per tag code of a window: frames before it (T,), seeds' positions (T, 2, 3) and times
+    (T, 2) for strides 16 and 4."""
+
+    count: np.ndarray
+    xyz_m: np.ndarray
+    t_ns: np.ndarray
+
+
+def _carried(tags: pd.Index | np.ndarray, starts: TrackStarts | None) -> _Carried:
+    """Return the carried starts of ``tags`` (the window's tags, in factorize order)."""
+    count = np.zeros(len(tags), dtype=np.int64)
+    xyz = np.full((len(tags), 2, 3), np.nan)
+    t_ns = np.zeros((len(tags), 2), dtype=np.int64)
+    for c, tag in enumerate(tags):
+        prev = (starts or {}).get(tag)
+        if prev is None:
+            continue
+        count[c] = prev.count
+        for slot, stride in enumerate(_TRACK_STRIDES[:2]):
+            xyz[c, slot], t_ns[c, slot] = prev.seeds[stride]
+    return _Carried(count, xyz, t_ns)
+
+
+def carried_seeds(track: Track, rows: np.ndarray, starts: TrackStarts | None) -> np.ndarray:
+    """Return (2 T, 3) the positions of the seeds in earlier windows (:func:`track_waves`)."""
+    tags = pd.factorize(track.key[rows])[1]
+    return _carried(tags, starts).xyz_m.reshape(-1, 3)
+
+
+def advance_starts(
+    track: Track, rows: np.ndarray, xyz_m: np.ndarray, starts: TrackStarts
+) -> None:
+    """Update ``starts`` in place after the frames ``rows`` solved to ``xyz_m`` (n, 3) (NaN:
+    not solved), so the next window's ranks and seeds continue from them."""
+    key, tags = pd.factorize(track.key[rows])
+    t = track.t_ns[rows]
+    for c, tag in enumerate(tags):
+        mine = np.flatnonzero(key == c)  # in time order: rows are
+        prev = starts.get(tag, TagStart(0, {}))
+        rank = prev.count + np.arange(len(mine))
+        seeds = dict(prev.seeds)
+        for stride in _TRACK_STRIDES[:2]:
+            at = mine[rank % stride == 0]
+            if len(at):
+                seeds[stride] = (xyz_m[rows[at[-1]]].copy(), int(t[at[-1]]))
+        starts[tag] = TagStart(prev.count + len(mine), seeds)
 
 
 def solve_fixes(
@@ -129,20 +207,24 @@ def solve_fixes(
     progress: Progress | None = None,
     rows: np.ndarray | None = None,
     track: Track | None = None,
+    starts: TrackStarts | None = None,
 ) -> FixBatch:
     """Return the fixes of the frames ``rows`` of ``batch`` (default: all), in chunks.
 
     Chan solves the arrivals ``toa_m`` (n, K) m with ``toa_sigma_m`` (n, K); TRF and GN
     the batch's pairs. With ``params.start = "track"`` and a ``track``, each fix starts from
-    an earlier fix of the same tag (:func:`track_waves`) where that one solved.
+    an earlier fix of the same tag (:func:`track_waves`) where that one solved; ``starts``
+    carries those of earlier windows and is updated for the next one.
     """
     todo = np.arange(len(batch.pair_a)) if rows is None else rows
     n = len(batch.pair_a)
+    carried = np.empty((0, 3))
     if params.start is not StartPoint.TRACK or track is None or params.kind is SolverKind.CHAN:
         waves = [(todo, np.full(len(todo), -1, dtype=np.int64))]
     else:
-        waves = track_waves(track, todo)
-    xyz = np.full((n, 3), np.nan)
+        waves = track_waves(track, todo, starts)
+        carried = carried_seeds(track, todo, starts)
+    xyz = np.concatenate([np.full((n, 3), np.nan), carried])
     parts: list[FixBatch] = []
     solved: list[np.ndarray] = []
     workers = workers_for(params.workers, -(-len(todo) // params.chunk))
@@ -160,6 +242,8 @@ def solve_fixes(
             done += len(idx)
             if progress is not None:
                 progress("solve", done, len(todo))
+    if starts is not None and track is not None:
+        advance_starts(track, todo, xyz, starts)
     if len(waves) == 1:
         return concat_fixes(parts)
     at = np.empty(n, dtype=np.int64)  # batch row -> its position in the concatenated parts

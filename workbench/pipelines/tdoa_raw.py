@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
 
-from workbench.clocks.base import ClockEstimate, ClockStatus
-from workbench.clocks.registry import estimate_clocks
-from workbench.epochs.tdoa import Epochs, assemble_epochs
+from workbench.clocks.base import ClockEstimate, ClockParams, ClockStatus, SyncTable
+from workbench.clocks.noise import column_params
+from workbench.clocks.registry import ClockModel, open_clock
+from workbench.epochs.tdoa import Epochs, FrameTable, assemble_epochs
 from workbench.measurements.params import PairMode
 from workbench.measurements.tdoa import (
     TdoaBatch,
@@ -26,7 +28,13 @@ from workbench.pipelines.output import (
     concat_outputs,
     measurement_frame,
 )
-from workbench.pipelines.solve import Progress, Track, predicted_ddiff_m, solve_fixes
+from workbench.pipelines.solve import (
+    Progress,
+    Track,
+    TrackStarts,
+    predicted_ddiff_m,
+    solve_fixes,
+)
 from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 
 log = logging.getLogger(__name__)
@@ -83,8 +91,12 @@ def _solve(
     config: MethodConfig,
     bounds: tuple[np.ndarray, np.ndarray] | None,
     progress: Progress | None,
+    starts: TrackStarts | None = None,
 ) -> tuple[FixBatch, np.ndarray]:
-    """Return (fixes, n_anchors) for every frame, solving only the solvable ones."""
+    """Return (fixes, n_anchors) for every frame, solving only the solvable ones.
+
+    ``starts``: the tracked start of earlier windows of this time base (updated).
+    """
     n = len(batch.pair_a)
     pre = frame_status(est, batch, epochs.dims)
     todo = np.flatnonzero(pre == "")
@@ -102,6 +114,7 @@ def _solve(
         progress,
         rows=todo,
         track=Track(epochs.frames.tag, epochs.frames.t_ns),
+        starts=starts,
     )
     xyz, cov = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
     rms, n_meas = np.full(n, np.nan), np.zeros(n, dtype=np.int64)
@@ -143,46 +156,118 @@ def solve_epochs(
     timer: StageTimer,
     progress: Progress | None,
 ) -> tuple[PipelineOutput, ClockEstimate, TdoaBatch]:
-    """Return (fixes, clock estimate, TDoA batch) of the frames of one sync-node time base."""
+    """Return (fixes, clock estimate, TDoA batch) of the frames of one sync-node time base.
+
+    The whole time base is one window of :class:`TimeBaseSolver`; with ``noise = "auto"``
+    the Kalman clock's oscillators are identified from the whole SYNC table first.
+    """
     with timer.stage("clock"):
-        est = estimate_clocks(
-            config.clock_model, epochs.syncs, epochs.frames.rx_ticks, config.clock
-        )
-    with timer.stage("measurements"):
-        margin = config.gating.physical_margin_m if config.gating.physical else None
-        batch = build_tdoa(
-            est.t_sync_ticks,
-            est.var_ticks2,
-            epochs.frames.rxp_dbm,
-            epochs.anchors_m,
-            epochs.dims,
-            config.measurements,
-            config.clock.rx_var_ticks2,
-            margin,
-        )
-    margin_m = config.solver.bounds_margin_m
-    bounds = survey.bounds_m(margin_m) if margin_m >= 0 else None
-    with timer.stage("solve"):
-        fixes, n_anchors = _solve(epochs, est, batch, config, bounds, progress)
-    with timer.stage("details"):
-        resid = batch.measured_m - predicted_ddiff_m(
-            epochs.anchors_m, epochs.dims, fixes.xyz_m, batch.pair_a, batch.pair_b
-        )
-        details = measurement_frame(
-            epochs.syncs.anchors,
-            batch.pair_a,
-            batch.pair_b,
-            batch.measured_m,
-            batch.sigma_m,
-            batch.gated,
-            resid,
-        )
-    f = epochs.frames
-    counts = {"measurements_gated_physical": int(batch.gated.sum())}
-    out = PipelineOutput(
-        epochs.dims, f.t_ns, f.tag, f.seq, fixes, n_anchors, details, est.trace, counts
-    )
-    return out, est, batch
+        cols = None
+        if config.clock_model is ClockModel.KF:
+            cols = column_params(epochs.syncs, config.clock)
+    solver = TimeBaseSolver(TimeBase.of(epochs), survey, config, cols)
+    out, est, batch = solver.step(epochs.syncs, epochs.frames, timer, progress)
+    with timer.stage("clock"):
+        trace = solver.close()
+    out = replace(out, clock_traces=trace)
+    return out, replace(est, trace=trace), batch
+
+
+@dataclass(frozen=True)
+class TimeBase:
+    """What the stages need of one sync-node time base besides its SYNCs and frames:
+    the anchors present (K), each clock column's anchor (C,), name and position (C, 3), the
+    fix dimension, the sync node and its flight time to each column (C,) ticks."""
+
+    anchors: tuple[str, ...]
+    column_anchor: np.ndarray
+    column_names: tuple[str, ...]
+    anchors_m: np.ndarray
+    dims: int
+    sync_node: str
+    zeta_ticks: np.ndarray
+
+    @classmethod
+    def of(cls, epochs: Epochs) -> TimeBase:
+        """Return the time base of ``epochs``."""
+        return cls(epochs.anchors, epochs.column_anchor, epochs.syncs.anchors,
+                   epochs.anchors_m, epochs.dims, epochs.sync_node, epochs.syncs.zeta_ticks)
+
+
+class TimeBaseSolver:
+    """The clock, measurement and solve stages of one time base, fed in windows.
+
+    :meth:`push` takes the next rows of the SYNC table and the next frames (in time order)
+    and returns their fixes; it carries the clock model's state (:func:`open_clock`) and
+    each tag's tracked start. Each frame is mapped against the SYNCs pushed so far, so a
+    caller pushes a frame once every SYNC before it has been pushed (docs/methods.md,
+    "Incremental replay"). :meth:`close` returns the clock trace of every SYNC.
+    """
+
+    def __init__(
+        self,
+        base: TimeBase,
+        survey: Survey,
+        config: MethodConfig,
+        cols: tuple[ClockParams, ...] | None = None,
+    ) -> None:
+        self.base, self.config = base, config
+        self.clock = open_clock(config.clock_model, config.clock, base.column_names,
+                                base.zeta_ticks, cols)
+        margin_m = config.solver.bounds_margin_m
+        self.bounds = survey.bounds_m(margin_m) if margin_m >= 0 else None
+        self.starts: TrackStarts = {}
+
+    def push(
+        self,
+        syncs: SyncTable,
+        frames: FrameTable,
+        timer: StageTimer | None = None,
+        progress: Progress | None = None,
+    ) -> PipelineOutput:
+        """Return the fixes of ``frames`` after the SYNC rows ``syncs`` (clock traces empty)."""
+        return self.step(syncs, frames, timer or StageTimer(), progress)[0]
+
+    def step(
+        self,
+        syncs: SyncTable,
+        frames: FrameTable,
+        timer: StageTimer,
+        progress: Progress | None,
+    ) -> tuple[PipelineOutput, ClockEstimate, TdoaBatch]:
+        """Return (fixes, clock estimate, TDoA batch) of :meth:`push`."""
+        base, config = self.base, self.config
+        with timer.stage("clock"):
+            self.clock.advance(syncs)
+            est = ClockEstimate(*self.clock.estimate(frames.rx_ticks), _NO_TRACE)
+        with timer.stage("measurements"):
+            margin = config.gating.physical_margin_m if config.gating.physical else None
+            batch = build_tdoa(est.t_sync_ticks, est.var_ticks2, frames.rxp_dbm, base.anchors_m,
+                               base.dims, config.measurements, config.clock.rx_var_ticks2,
+                               margin)
+        view = Epochs(base.anchors, base.column_anchor, base.anchors_m, base.dims,
+                      base.sync_node, syncs, frames)
+        with timer.stage("solve"):
+            fixes, n_anchors = _solve(view, est, batch, config, self.bounds, progress,
+                                      self.starts)
+        with timer.stage("details"):
+            resid = batch.measured_m - predicted_ddiff_m(
+                base.anchors_m, base.dims, fixes.xyz_m, batch.pair_a, batch.pair_b
+            )
+            details = measurement_frame(base.column_names, batch.pair_a, batch.pair_b,
+                                        batch.measured_m, batch.sigma_m, batch.gated, resid)
+        counts = {"measurements_gated_physical": int(batch.gated.sum())}
+        out = PipelineOutput(base.dims, frames.t_ns, frames.tag, frames.seq, fixes, n_anchors,
+                             details, _NO_TRACE, counts)
+        return out, est, batch
+
+    def close(self) -> pd.DataFrame:
+        """Return the clock trace of every SYNC pushed."""
+        return self.clock.trace()
+
+
+#: The clock traces of a window's output: the whole trace comes with close().
+_NO_TRACE = pd.DataFrame()
 
 
 def run_radio(

@@ -1,0 +1,99 @@
+"""The SYNCs of one time base received so far, for the causal clock models run in windows.
+
+A causal clock model maps a reception with the SYNCs before it only, so a stream can
+feed it the SYNC table in consecutive row chunks (in table order: by sync-node TX time)
+and map each window's receptions against what has arrived. :class:`Rows` is a growable
+(n, ...) array (capacity doubles, so appending a chunk costs its own size); the
+:class:`SyncBuffer` keeps the table's rows so far as one :class:`SyncTable` view.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+import pandas as pd
+
+from workbench.clocks.base import SyncTable
+
+
+class Rows:
+    """A growable array of rows of shape ``tail`` and ``dtype``; :attr:`view` the rows so far."""
+
+    def __init__(self, tail: tuple[int, ...], dtype: type | np.dtype = float) -> None:
+        self._data = np.empty((16, *tail), dtype=dtype)
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, rows: np.ndarray) -> None:
+        """Append ``rows`` (m, *tail)."""
+        need = self._n + len(rows)
+        if need > len(self._data):
+            grown = np.empty((max(need, 2 * len(self._data)), *self._data.shape[1:]),
+                             dtype=self._data.dtype)
+            grown[: self._n] = self._data[: self._n]
+            self._data = grown
+        self._data[self._n : need] = rows
+        self._n = need
+
+    @property
+    def view(self) -> np.ndarray:
+        """Return the rows so far (a view: valid until the next append)."""
+        return self._data[: self._n]
+
+
+def sync_rows(syncs: SyncTable, lo: int, hi: int) -> SyncTable:
+    """Return the rows ``lo:hi`` of ``syncs`` (``t_tx_ticks`` keeps the table's origin)."""
+    return SyncTable(
+        syncs.anchors,
+        syncs.t_tx_ticks[lo:hi],
+        syncs.rx_ticks[lo:hi],
+        syncs.zeta_ticks,
+        syncs.t_ns[lo:hi],
+    )
+
+
+class SyncBuffer:
+    """The SYNC rows of one table so far: chunks appended in table order."""
+
+    def __init__(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray) -> None:
+        self.anchors = anchors
+        self.zeta_ticks = zeta_ticks
+        self._t_tx = Rows(())
+        self._rx = Rows((len(anchors),))
+        self._t_ns = Rows((), np.int64)
+
+    def __len__(self) -> int:
+        return len(self._t_tx)
+
+    def append(self, chunk: SyncTable) -> None:
+        """Append the next rows of the table."""
+        self._t_tx.append(chunk.t_tx_ticks)
+        self._rx.append(chunk.rx_ticks)
+        self._t_ns.append(chunk.t_ns)
+
+    @property
+    def table(self) -> SyncTable:
+        """Return the rows so far as a SyncTable (views: valid until the next append)."""
+        return SyncTable(
+            self.anchors, self._t_tx.view, self._rx.view, self.zeta_ticks, self._t_ns.view
+        )
+
+
+class ClockStream(Protocol):
+    """A causal clock model fed in windows: SYNC rows in, receptions mapped against them.
+
+    ``advance`` takes the next rows of the SYNC table; ``estimate`` maps receptions
+    ``query_ticks`` (n, K) against every SYNC so far (a causal model reads only the ones
+    before each reception, so the later rows change nothing); ``trace`` is the clock
+    trace of every SYNC so far. Fed the whole table at once, a stream is the model's
+    whole-log function.
+    """
+
+    def advance(self, chunk: SyncTable) -> None: ...
+
+    def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+    def trace(self) -> pd.DataFrame: ...
