@@ -123,6 +123,7 @@ def solve_gn_core(
     """Return (x (n, dims), converged (n,) bool): the batched damped Gauss-Newton solutions."""
     x_out = prob.x0.copy()
     converged = np.zeros(prob.n, dtype=bool)
+    frozen = np.zeros(prob.n, dtype=bool)
     _, e, jw = whitened(prob, wh, prob.x0)
     st = _State(
         rows=np.arange(prob.n),
@@ -157,11 +158,14 @@ def solve_gn_core(
         contracted = (size < XTOL_M) & (size < CONTRACTION * st.last)
         done = contracted | (size < XTOL_FLOOR_M) | (~accept & (size < _ROUNDING_STEP_M)) | flat
         st.last = np.where(accept, size, st.last)
-        x_out[st.rows] = st.x
+        live = ~frozen[st.rows]
+        x_out[st.rows[live]] = st.x[live]
         converged[st.rows[done]] = True
-        # Converged fixes may take a few more (harmless, tiny) steps: compacting every working
-        # array costs more than iterating them until a quarter of the batch is done.
+        # Converged fixes may take a few more steps: compacting every working array costs
+        # more than iterating them until a quarter of the batch is done. Their solution is
+        # the one they converged at (frozen), so a fix does not depend on its batch.
         finished = converged[st.rows] | (st.lam > _LAMBDA_MAX)
+        frozen[st.rows[finished]] = True
         if np.count_nonzero(finished) > 0.25 * st.rows.size or np.all(finished):
             st = st.keep(~finished)
     return x_out, converged
