@@ -140,6 +140,8 @@ class KfFilter:
         """Run every column's filter over the next rows of the SYNC table."""
         z = chunk.offsets_ticks()
         n, k_count = z.shape
+        if not n:
+            return
         heard = ~np.isnan(z)
         new = ~self._shifted & heard.any(axis=0)
         first = np.argmax(heard, axis=0)
@@ -148,8 +150,7 @@ class KfFilter:
         z = z - self._shift[None, :]
         prepend = chunk.t_tx_ticks[:1] if self._last_tx is None else self._last_tx
         dts = np.diff(chunk.t_tx_ticks, prepend=prepend)
-        if n:
-            self._last_tx = chunk.t_tx_ticks[-1:]
+        self._last_tx = chunk.t_tx_ticks[-1:]
         prior, post = np.empty((5, n, k_count)), np.empty((5, n, k_count))
         innov, innov_var = np.empty((n, k_count)), np.empty((n, k_count))
         for k in range(k_count):
@@ -161,8 +162,7 @@ class KfFilter:
             prior[:, :, k], post[:, :, k] = pr, po
             innov[:, k], innov_var[:, k] = y, s
         n_meas = self._count[None, :] + np.cumsum(heard, axis=0)
-        if n:
-            self._count = n_meas[-1].copy()
+        self._count = n_meas[-1].copy()
         self._x_prior.append(_state(prior))
         self._p_prior.append(_cov(prior))
         self._x_post.append(_state(post))

@@ -244,7 +244,7 @@ def solve_fixes(
                 progress("solve", done, len(todo))
     if starts is not None and track is not None:
         advance_starts(track, todo, xyz, starts)
-    if len(waves) == 1:
+    if len(waves) == 1 or not parts:
         return concat_fixes(parts)
     at = np.empty(n, dtype=np.int64)  # batch row -> its position in the concatenated parts
     at[np.concatenate(solved)] = np.arange(len(todo))
