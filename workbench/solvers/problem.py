@@ -309,7 +309,10 @@ def whitened(
     if wh.linv is None:
         return r, wh.apply(r), wh.apply(jac)
     both = wh.apply(np.concatenate([r[:, :, None], jac], axis=2))  # one stacked product
-    return r, both[:, :, 0], both[:, :, 1:]
+    # contiguous copies: numpy's sums and products take other code paths (other rounding) on
+    # strided views, and a fix's arrays are copies once its batch is compacted; with the
+    # same layout always, a fix does not depend on the batch it is solved in
+    return r, np.ascontiguousarray(both[:, :, 0]), np.ascontiguousarray(both[:, :, 1:])
 
 
 def robust_cost(e: np.ndarray, c: np.ndarray, loss: Loss) -> np.ndarray:
