@@ -1,0 +1,155 @@
+"""The stages after epoch assembly in host-time windows give the whole-log replay's fixes,
+bit for bit: every bundled TDoA sample and simulated logs with faults, several window sizes."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workbench.clocks.base import NoiseSource
+from workbench.clocks.noise import column_params
+from workbench.epochs.tdoa import assemble_epochs
+from workbench.logformat.reader import Log, read_log
+from workbench.model.errors import MethodError
+from workbench.pipelines.config import MethodConfig
+from workbench.pipelines.incremental import run_windowed
+from workbench.pipelines.output import PipelineOutput
+from workbench.pipelines.registry import get_method
+from workbench.pipelines.tdoa_raw import run_radio
+from workbench.sim.scenario import parse_scenario
+from workbench.sim.session import deliver_world, write_log
+from workbench.sim.world import simulate
+
+SAMPLES = Path(__file__).resolve().parents[3] / "data_samples"
+TDOA_SAMPLES = ("paper-tdoa-100ms", "paper-tdoa-300ms", "paper-tdoa-500ms", "drone-flight")
+METHODS = ("tdoa", "tdoa-kf", "tdoa-lps", "tdoa-chan")
+#: An anchor reboot, a sync-node reboot (a second time base) and lost lines; the 40-bit
+#: counters wrap every 17.2 s, so each node wraps at least once in 40 s.
+FAULTS = """
+[[reboot]]
+node = "A2"
+at_s = 12.0
+down_s = 0.5
+
+[[reboot]]
+node = "S0"
+at_s = 26.0
+down_s = 0.3
+
+[link]
+lose_line_prob = 0.02
+"""
+
+
+def _config(method: str) -> MethodConfig:
+    """Return the method's defaults with the TCXO noise preset (a stream cannot identify it)."""
+    cfg = get_method(method).config
+    return replace(cfg, clock=replace(cfg.clock, noise=NoiseSource.TCXO))
+
+
+def _assert_same(whole: PipelineOutput, windowed: PipelineOutput) -> None:
+    f, g = whole.fixes, windowed.fixes
+    np.testing.assert_array_equal(whole.t_ns, windowed.t_ns)
+    np.testing.assert_array_equal(whole.tag, windowed.tag)
+    np.testing.assert_array_equal(f.status, g.status)
+    np.testing.assert_array_equal(f.xyz_m, g.xyz_m)  # NaN where NaN, else bit for bit
+    np.testing.assert_array_equal(f.cov_m2, g.cov_m2)
+    np.testing.assert_array_equal(f.residual_rms_m, g.residual_rms_m)
+    np.testing.assert_array_equal(f.n_meas, g.n_meas)
+    np.testing.assert_array_equal(whole.n_anchors, windowed.n_anchors)
+    assert whole.measurements.equals(windowed.measurements)
+    assert whole.clock_traces.equals(windowed.clock_traces)
+    assert whole.counts == windowed.counts
+
+
+def _check(log: Log, method: str, window_s: float) -> PipelineOutput:
+    assert log.survey is not None
+    cfg = _config(method)
+    whole = run_radio(log.rx, log.tx, log.survey, cfg, boot=log.boot)
+    windowed = run_windowed(log.rx, log.tx, log.survey, cfg, window_s, boot=log.boot)
+    _assert_same(whole, windowed)
+    return whole
+
+
+@pytest.fixture(scope="module")
+def samples() -> dict[str, Log]:
+    return {name: read_log(SAMPLES / f"{name}.mcap") for name in TDOA_SAMPLES}
+
+
+@pytest.fixture(scope="module")
+def faulty(tmp_path_factory: pytest.TempPathFactory) -> Log:
+    text = (SAMPLES / "paper-tdoa-100ms.toml").read_text(encoding="utf-8")
+    text = text.replace("duration_s = 120.0", "duration_s = 40.0") + FAULTS
+    world = simulate(parse_scenario(text))
+    path = tmp_path_factory.mktemp("faulty") / "faulty.mcap"
+    write_log(path, world, deliver_world(world))
+    return read_log(path)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("name", TDOA_SAMPLES)
+@pytest.mark.parametrize("window_s", [1.0, 7.0])
+def test_windows_give_the_whole_log_fixes_on_every_sample(
+    samples: dict[str, Log], name: str, method: str, window_s: float
+) -> None:
+    out = _check(samples[name], method, window_s)
+    assert (out.fixes.status == "ok").mean() > 0.9
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_quarter_second_windows_give_the_whole_log_fixes(
+    samples: dict[str, Log], method: str
+) -> None:
+    _check(samples["paper-tdoa-300ms"], method, 0.25)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("window_s", [0.25, 1.0, 7.0])
+def test_windows_give_the_whole_log_fixes_across_reboots_wraps_and_lost_lines(
+    faulty: Log, method: str, window_s: float
+) -> None:
+    out = _check(faulty, method, window_s)
+    assert out.counts["sync_clock_segments"] == 2
+    assert out.counts["clock_columns"] > 3  # A2's second power-up is a clock column of its own
+    assert "clock_not_ready" in set(out.fixes.status)  # the reboots cost frames
+
+
+def test_one_frame_or_sync_per_window_gives_the_whole_log_fixes(faulty: Log) -> None:
+    # SYNCs 100 ms apart and one frame per SYNC: a 20 ms window holds at most one of each
+    _check(faulty, "tdoa-kf", 0.02)
+
+
+def test_identified_noise_given_to_the_stream_gives_the_auto_replay(faulty: Log) -> None:
+    assert faulty.survey is not None
+    cfg = get_method("tdoa-kf").config  # noise = "auto"
+    parts, _ = assemble_epochs(faulty.rx, faulty.tx, faulty.survey, cfg.epochs,
+                               boot=faulty.boot, nlos_gap_db=cfg.gating.nlos_gap_db)
+    whole = run_radio(faulty.rx, faulty.tx, faulty.survey, cfg, boot=faulty.boot)
+    assert len(parts) == 2  # one identification per time base: run the first alone
+    first = whole.t_ns < parts[1].frames.t_ns[0]
+    cols = column_params(parts[0].syncs, cfg.clock)
+    windowed = run_windowed(faulty.rx, faulty.tx, faulty.survey, cfg, 1.0, boot=faulty.boot,
+                            cols=cols)
+    np.testing.assert_array_equal(whole.fixes.xyz_m[first], windowed.fixes.xyz_m[first])
+
+
+def test_auto_noise_without_given_parameters_is_refused(faulty: Log) -> None:
+    assert faulty.survey is not None
+    with pytest.raises(MethodError, match='noise = "auto"'):
+        run_windowed(faulty.rx, faulty.tx, faulty.survey, get_method("tdoa-kf").config, 1.0,
+                     boot=faulty.boot)
+
+
+def test_the_smoothing_clock_is_refused(faulty: Log) -> None:
+    assert faulty.survey is not None
+    with pytest.raises(MethodError, match="rts clock"):
+        run_windowed(faulty.rx, faulty.tx, faulty.survey, _config("tdoa-rts"), 1.0)
+
+
+def test_a_window_must_be_positive(faulty: Log) -> None:
+    assert faulty.survey is not None
+    with pytest.raises(MethodError, match="must be positive"):
+        run_windowed(faulty.rx, faulty.tx, faulty.survey, _config("tdoa"), 0.0)
