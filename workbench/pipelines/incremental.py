@@ -25,6 +25,7 @@ import pandas as pd
 
 from workbench.clocks.base import ClockParams, SyncTable
 from workbench.clocks.history import sync_rows
+from workbench.clocks.registry import ClockModel
 from workbench.epochs.tdoa import Epochs, FrameTable, assemble_epochs
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
@@ -82,7 +83,7 @@ def run_windowed(
     which a stream cannot identify; else from the fixed noise source). The smoothing clock
     (``rts``) is not causal and is refused.
     """
-    if config.clock_model.value == "rts":
+    if config.clock_model is ClockModel.RTS:
         raise MethodError("the rts clock smooths over later SYNCs: it cannot run in windows")
     lag = default_lag_ns(config) if lag_ns is None else lag_ns
     timer = StageTimer()

@@ -239,7 +239,7 @@ class TimeBaseSolver:
         base, config = self.base, self.config
         with timer.stage("clock"):
             self.clock.advance(syncs)
-            est = ClockEstimate(*self.clock.estimate(frames.rx_ticks), _NO_TRACE)
+            est = ClockEstimate(*self.clock.estimate(frames.rx_ticks), pd.DataFrame())
         with timer.stage("measurements"):
             margin = config.gating.physical_margin_m if config.gating.physical else None
             batch = build_tdoa(est.t_sync_ticks, est.var_ticks2, frames.rxp_dbm, base.anchors_m,
@@ -258,16 +258,12 @@ class TimeBaseSolver:
                                         batch.measured_m, batch.sigma_m, batch.gated, resid)
         counts = {"measurements_gated_physical": int(batch.gated.sum())}
         out = PipelineOutput(base.dims, frames.t_ns, frames.tag, frames.seq, fixes, n_anchors,
-                             details, _NO_TRACE, counts)
+                             details, pd.DataFrame(), counts)
         return out, est, batch
 
     def close(self) -> pd.DataFrame:
         """Return the clock trace of every SYNC pushed."""
         return self.clock.trace()
-
-
-#: The clock traces of a window's output: the whole trace comes with close().
-_NO_TRACE = pd.DataFrame()
 
 
 def run_radio(
