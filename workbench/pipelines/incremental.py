@@ -3,7 +3,7 @@
 
 Per sync-node time base a :class:`~workbench.pipelines.tdoa_raw.TimeBaseSolver` carries the
 clock model's state and each tag's tracked start from window to window. Window k ends at
-``end = first SYNC's host time + (k + 1) window``; it pushes
+``end = the time base's first host time + (k + 1) window``; it pushes
 
 * the SYNC rows that have arrived by then: the longest prefix of the table (in sync-node
   TX order) whose host times are all before ``end``;
@@ -79,9 +79,9 @@ def run_windowed(
     """Return the fixes of every RANGE frame, the stages after epoch assembly run in windows
     of ``window_s``: the same fixes as :func:`workbench.pipelines.tdoa_raw.run_radio`.
 
-    ``cols``: the Kalman clock's per-column parameters (required with ``noise = "auto"``,
-    which a stream cannot identify; else from the fixed noise source). The smoothing clock
-    (``rts``) is not causal and is refused.
+    ``cols``: the Kalman clock's per-column parameters, for every time base (required with
+    ``noise = "auto"``, which a stream cannot identify; else from the fixed noise source).
+    The smoothing clock (``rts``) is not causal and is refused.
     """
     if config.clock_model is ClockModel.RTS:
         raise MethodError("the rts clock smooths over later SYNCs: it cannot run in windows")
