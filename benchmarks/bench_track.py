@@ -7,7 +7,10 @@ Part 1 runs the lockstep EKF (workbench/tracks/tdoa_ekf.py) over seeded streams 
 TDoA samples (6 anchors, 400 Hz per tag, 0.1 m noise, 2 % wrap outliers) for 1, 10 and 50
 tags at once and prints measurements per CPU second (process time; the machine is shared),
 for the numpy lockstep loop and the compiled one (workbench/tracks/kernel.py), and the
-first call's wall time in a fresh process, with numba compiling and with its cache.
+first call's wall time in a fresh process, with numba compiling and with its cache; then the
+raw pipeline's frames of the bundled drone flight (the epochs tdoa-track hands to the EKF,
+each frame's reference pairs whitened and updated one scalar at a time) through both loops,
+in pair measurements per CPU second.
 Part 2 replays the bundled drone flight and the two scenarios of benchmarks/scenarios
 (simulated here into a temporary directory) with tdoa-kf / tdoa-track and tdoa-rts /
 tdoa-smooth. RMSE is printed over the frames both methods of a pair fixed ("common": a
@@ -31,12 +34,13 @@ import numpy as np
 
 from workbench.importers.crazyflie import import_crazyflie
 from workbench.logformat.reader import read_log
+from workbench.pipelines import tdoa_track
 from workbench.pipelines.registry import LogTables
 from workbench.replay.run import replay
 from workbench.sim.scenario import load_scenario
 from workbench.sim.session import deliver_world, write_log
 from workbench.sim.world import simulate
-from workbench.tracks.tdoa_ekf import PairEpochs, Snapshots, run_track
+from workbench.tracks.tdoa_ekf import FrameEpochs, PairEpochs, Snapshots, TrackResult, run_track
 
 ROOT = Path(__file__).resolve().parent.parent
 ANCHORS = np.array([[0, 0, 0.3], [12, 0, 3.5], [12, 10, 0.3], [0, 10, 3.5], [6, 0, 2],
@@ -96,6 +100,45 @@ def throughput(quick: bool) -> None:
             print(f"{'compiled' if compiled else 'numpy':<9} {tags:>5} {tags * n:>13} "
                   f"{cpu:>7.2f} {tags * n / cpu:>9.0f}")
     first_call()
+    frame_throughput()
+
+
+def _drone_frames() -> list[tuple[np.ndarray, FrameEpochs, Snapshots, dict[str, object]]]:
+    """Return the (anchors, frames, snapshots, arguments) tdoa-track hands to run_track on the
+    bundled drone flight, captured by wrapping the pipeline's run_track."""
+    calls: list[tuple[np.ndarray, FrameEpochs, Snapshots, dict[str, object]]] = []
+
+    def capture(anchors: np.ndarray, epochs: FrameEpochs, snaps: Snapshots,
+                **kw: object) -> TrackResult:
+        calls.append((anchors, epochs, snaps, kw))
+        return run_track(anchors, epochs, snaps, **kw)  # type: ignore[arg-type]
+
+    tdoa_track.run_track = capture  # type: ignore[assignment]
+    try:
+        replay(read_log(ROOT / "data_samples" / "drone-flight.mcap"), "tdoa-track")
+    finally:
+        tdoa_track.run_track = run_track
+    return calls
+
+
+def frame_throughput() -> None:
+    calls = _drone_frames()
+    print("\nFrames of the drone flight (tdoa-track's epochs; pairs: the reference-pair slots, "
+          "late anchors' included)")
+    print(f"{'loop':<9} {'tags':>5} {'frames':>7} {'pairs':>7} {'CPU s':>7} {'meas/s':>9} "
+          f"{'frames/s':>9}   (CPU s per run; compiled: the mean of 50 runs)")
+    for compiled in (False, True):
+        for anchors, epochs, snaps, kw in calls:
+            kw = {**kw, "compiled": compiled}
+            repeat = 50 if compiled else 1
+            start = time.process_time()
+            for _ in range(repeat):
+                res = run_track(anchors, epochs, snaps, **kw)  # type: ignore[arg-type]
+            cpu = (time.process_time() - start) / repeat
+            pairs = int((res.pair_a >= 0).sum())
+            frames = int(res.live.sum())
+            print(f"{'compiled' if compiled else 'numpy':<9} {len(epochs.t_s):>5} {frames:>7} "
+                  f"{pairs:>7} {cpu:>7.2f} {pairs / cpu:>9.0f} {frames / cpu:>9.0f}")
 
 
 def _sessions(tmp: Path, quick: bool) -> dict[str, Path]:

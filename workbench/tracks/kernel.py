@@ -1,12 +1,12 @@
-"""The compiled inner loop of the TDoA EKF over logged samples (one pair per epoch).
+"""The compiled inner loops of the TDoA EKF: logged samples (one pair per epoch) and frames.
 
 The same filter as the numpy lockstep loop of workbench/tracks/tdoa_ekf.py (start,
 loss and reacquisition, prediction, Mahalanobis gate, Huber weights iterated within the
-update, snapshot disagreement), written per tag and per epoch for numba: the numpy loop
-pays about 150 us of call overhead per lockstep step, this one a few microseconds per
-sample. The numpy loop stays the reference; tests/workbench/tracks/test_kernel.py holds
-the two to 1e-12 m. The motion model's formulas are those of workbench/tracks/motion.py,
-here per scalar dt.
+update, snapshot disagreement; for frames also the one-sided NLOS gate and the whitening of
+the reference pairs), written per tag and per epoch for numba: the numpy loop pays about
+150 us of call overhead per lockstep step, this one a few microseconds per epoch. The numpy
+loop stays the reference; tests/workbench/tracks/test_kernel.py holds the two to 1e-12 m.
+The motion model's formulas are those of workbench/tracks/motion.py, here per scalar dt.
 
 Compiled on first call and cached beside this file (``cache=True``); importing this module
 imports numba, so the callers import it only when they run a track.
@@ -21,7 +21,7 @@ from numba import njit
 
 #: Layout of the float parameters array (``fpar``).
 F_GATE, F_HUBER_K, F_SNAP_GATE, F_LOST_VAR, F_REACQ_AGE, F_VEL_VAR, F_ACC_VAR = range(7)
-F_REOPEN_VAR, F_MAX_DT = range(7, 9)
+F_REOPEN_VAR, F_MAX_DT, F_NLOS = range(7, 10)
 #: Layout of the integer parameters array (``ipar``).
 I_ORDER, I_HUBER_ITERS, I_RESET_AFTER = range(3)
 
@@ -119,23 +119,11 @@ def _predict(x: np.ndarray, p: np.ndarray, dt: float, dims: int, m: int, psd: np
 
 
 @njit(cache=True)
-def _update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, a: int, b: int, z: float,
-            var: float, dims: int, fpar: np.ndarray, ipar: np.ndarray,
-            pht: np.ndarray) -> tuple[float, float, bool]:
-    """Update with ddiff z = |p - b| - |p - a|; return (innovation, its variance, rejected)."""
+def _apply(x: np.ndarray, p: np.ndarray, hp: np.ndarray, y: float, var: float, dims: int,
+           fpar: np.ndarray, ipar: np.ndarray, pht: np.ndarray) -> tuple[float, bool]:
+    """Gate, Huber-weight and apply one scalar update with position Jacobian hp (dims,) and
+    innovation y; return (the innovation's variance, rejected)."""
     nx = x.shape[0]
-    hp = np.zeros(dims)
-    ra = 0.0
-    rb = 0.0
-    for d in range(dims):
-        ra += (x[d] - anchors[a, d]) ** 2
-        rb += (x[d] - anchors[b, d]) ** 2
-    ra = math.sqrt(ra)
-    rb = math.sqrt(rb)
-    ca = -1.0 / max(ra, 1e-9)
-    cb = 1.0 / max(rb, 1e-9)
-    for d in range(dims):
-        hp[d] = ca * (x[d] - anchors[a, d]) + cb * (x[d] - anchors[b, d])
     for i in range(nx):
         s = 0.0
         for d in range(dims):
@@ -144,10 +132,9 @@ def _update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, a: int, b: int, z
     hph = 0.0
     for d in range(dims):
         hph += hp[d] * pht[d]
-    y = z - (rb - ra)
     s_var = hph + var
     if y * y > fpar[F_GATE] ** 2 * s_var:
-        return y, s_var, True
+        return s_var, True
     r = var
     if fpar[F_HUBER_K] > 0:
         k_sd = fpar[F_HUBER_K] * math.sqrt(var)
@@ -161,7 +148,52 @@ def _update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, a: int, b: int, z
     for i in range(nx):
         for j in range(nx):
             p[i, j] -= pht[i] * g * pht[j]
-    return y, s_var, False
+    return s_var, False
+
+
+@njit(cache=True)
+def _update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, a: int, b: int, z: float,
+            var: float, dims: int, fpar: np.ndarray, ipar: np.ndarray,
+            pht: np.ndarray) -> tuple[float, float, bool]:
+    """Update with ddiff z = |p - b| - |p - a|; return (innovation, its variance, rejected)."""
+    hp = np.zeros(dims)
+    ra = 0.0
+    rb = 0.0
+    for d in range(dims):
+        ra += (x[d] - anchors[a, d]) ** 2
+        rb += (x[d] - anchors[b, d]) ** 2
+    ra = math.sqrt(ra)
+    rb = math.sqrt(rb)
+    ca = -1.0 / max(ra, 1e-9)
+    cb = 1.0 / max(rb, 1e-9)
+    for d in range(dims):
+        hp[d] = ca * (x[d] - anchors[a, d]) + cb * (x[d] - anchors[b, d])
+    y = z - (rb - ra)
+    s_var, gated = _apply(x, p, hp, y, var, dims, fpar, ipar, pht)
+    return y, s_var, gated
+
+
+@njit(cache=True)
+def _update_coef(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, coef: np.ndarray,
+                 z: float, dims: int, fpar: np.ndarray, ipar: np.ndarray,
+                 pht: np.ndarray) -> tuple[bool, bool]:
+    """Update with the whitened z = sum_k coef_k |p - A_k| (unit variance); return
+    (rejected, used)."""
+    hp = np.zeros(dims)
+    y = z
+    for k in range(anchors.shape[0]):
+        if coef[k] == 0.0:
+            continue
+        r = 0.0
+        for d in range(dims):
+            r += (x[d] - anchors[k, d]) ** 2
+        r = math.sqrt(r)
+        y -= coef[k] * r
+        c = coef[k] / max(r, 1e-9)
+        for d in range(dims):
+            hp[d] += c * (x[d] - anchors[k, d])
+    _, gated = _apply(x, p, hp, y, 1.0, dims, fpar, ipar, pht)
+    return gated, not gated
 
 
 @njit(cache=True)
@@ -188,6 +220,35 @@ def _acquire(x: np.ndarray, p: np.ndarray, t: float, live: bool, snap_t: np.ndar
             p[i, i] = fpar[F_REOPEN_VAR]
         return 1
     return 0
+
+
+@njit(cache=True)
+def _needs_start(x: np.ndarray, p: np.ndarray, live: bool, gated_run: int, apart_run: int,
+                 low: np.ndarray, high: np.ndarray, dims: int, fpar: np.ndarray,
+                 ipar: np.ndarray) -> bool:
+    """Return True where the track must start or reacquire (lost by any of its criteria)."""
+    pos_var = 0.0
+    outside = False
+    for d in range(dims):
+        pos_var += p[d, d]
+        outside = outside or x[d] < low[d] or x[d] > high[d]
+    return (not live or gated_run >= ipar[I_RESET_AFTER] or outside
+            or apart_run >= ipar[I_RESET_AFTER] or pos_var > fpar[F_LOST_VAR])
+
+
+@njit(cache=True)
+def _apart(x: np.ndarray, p: np.ndarray, at_xyz: np.ndarray, at_var: float, apart_run: int,
+           dims: int, fpar: np.ndarray) -> int:
+    """Return the count of snapshot fixes in a row the track disagrees with, after this epoch's."""
+    if not (fpar[F_SNAP_GATE] > 0 and np.isfinite(at_var)):
+        return apart_run
+    d2 = 0.0
+    v = 0.0
+    for d in range(dims):
+        d2 += (x[d] - at_xyz[d]) ** 2
+        v += p[d, d]
+    v += dims * at_var
+    return apart_run + 1 if d2 > fpar[F_SNAP_GATE] ** 2 * v else 0
 
 
 @njit(cache=True)
@@ -220,13 +281,7 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
             t = t_s[i, k]
             if not np.isfinite(t):
                 continue
-            pos_var = 0.0
-            outside = False
-            for d in range(dims):
-                pos_var += p[d, d]
-                outside = outside or x[d] < low[d] or x[d] > high[d]
-            if (not live or gated_run >= ipar[I_RESET_AFTER] or outside
-                    or apart_run >= ipar[I_RESET_AFTER] or pos_var > fpar[F_LOST_VAR]):
+            if _needs_start(x, p, live, gated_run, apart_run, low, high, dims, fpar, ipar):
                 if live:
                     lost[i] += 1
                 got = _acquire(x, p, t, live, snap_t[i], snap_xyz[i], snap_var[i], n_snap,
@@ -247,14 +302,190 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
                 sig[i, k] = math.sqrt(s_var)
                 rej[i, k] = gated
                 gated_run = gated_run + 1 if gated else 0
-            if fpar[F_SNAP_GATE] > 0 and np.isfinite(at_var[i, k]):
-                d2 = 0.0
-                v = 0.0
-                for d in range(dims):
-                    d2 += (x[d] - at_xyz[i, k, d]) ** 2
-                    v += p[d, d]
-                v += dims * at_var[i, k]
-                apart_run = apart_run + 1 if d2 > fpar[F_SNAP_GATE] ** 2 * v else 0
+            apart_run = _apart(x, p, at_xyz[i, k], at_var[i, k], apart_run, dims, fpar)
+            t_last = t
+            out_x[i, k] = x
+            out_p[i, k] = p
+            live_all[i, k] = True
+
+
+@njit(cache=True)
+def _ranges(x: np.ndarray, anchors: np.ndarray, dims: int, r: np.ndarray,
+            u: np.ndarray) -> None:
+    """Fill r (K,) the distances and u (K, dims) the unit vectors anchor -> position."""
+    for k in range(anchors.shape[0]):
+        s = 0.0
+        for d in range(dims):
+            s += (x[d] - anchors[k, d]) ** 2
+        r[k] = max(math.sqrt(s), 1e-9)
+        for d in range(dims):
+            u[k, d] = (x[d] - anchors[k, d]) / r[k]
+
+
+@njit(cache=True)
+def _nlos_keep(p: np.ndarray, toa: np.ndarray, var: np.ndarray, heard: np.ndarray,
+               r: np.ndarray, u: np.ndarray, dims: int, fpar: np.ndarray,
+               keep: np.ndarray) -> None:
+    """Fill keep (K,): the heard anchors not late beyond the one-sided NLOS gate (tdoa_ekf)."""
+    n_k = toa.shape[0]
+    keep[:] = heard
+    if fpar[F_NLOS] <= 0:
+        return
+    e = np.empty(n_k)
+    n = 0
+    for k in range(n_k):
+        if heard[k]:
+            e[n] = toa[k] - r[k]
+            n += 1
+    if n == 0:
+        return
+    srt = np.sort(e[:n])
+    offset = srt[n // 2] if n % 2 else 0.5 * (srt[n // 2 - 1] + srt[n // 2])
+    for k in range(n_k):
+        if not heard[k]:
+            continue
+        spread = var[k]
+        for d in range(dims):
+            for c in range(dims):
+                spread += u[k, d] * p[d, c] * u[k, c]
+        if toa[k] - r[k] - offset > fpar[F_NLOS] * math.sqrt(max(spread, 1e-12)):
+            keep[k] = False
+
+
+@njit(cache=True)
+def _frame_update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, toa: np.ndarray,
+                  var: np.ndarray, heard: np.ndarray, dims: int, fpar: np.ndarray,
+                  ipar: np.ndarray, pht: np.ndarray, pa: np.ndarray, pb: np.ndarray,
+                  innov: np.ndarray, sig: np.ndarray, rej: np.ndarray) -> tuple[bool, bool]:
+    """Update with one frame's reference pairs, whitened; fill the pair slots (M,); return
+    (any measurement used, any rejected).
+
+    toa, var, heard (K,) the frame's arrivals x c, their variances and which are finite.
+    The pairs, their whitening by the Cholesky factor of R = diag(v_b) + v_ref 1 1^T and
+    the slots of late anchors are those of tdoa_ekf's numpy loop.
+    """
+    n_k = anchors.shape[0]
+    r, u = np.empty(n_k), np.empty((n_k, dims))
+    _ranges(x, anchors, dims, r, u)
+    keep = np.empty(n_k, np.bool_)
+    _nlos_keep(p, toa, var, heard, r, u, dims, fpar, keep)
+    ref = -1
+    b = np.empty(n_k, np.int64)
+    n_b = 0
+    for k in range(n_k):
+        if keep[k]:
+            if ref < 0:
+                ref = k
+            else:
+                b[n_b] = k
+                n_b += 1
+    gated_any = False
+    for k in range(n_k):
+        gated_any = gated_any or (heard[k] and not keep[k])
+    used_any = False
+    if n_b > 0:
+        v_ref = var[ref]
+        chol = np.zeros((n_b, n_b))
+        for j in range(n_b):  # Cholesky of v_ref 1 1^T + diag(v_b)
+            for c in range(j + 1):
+                s = v_ref + (var[b[j]] if c == j else 0.0)
+                for q in range(c):
+                    s -= chol[j, q] * chol[c, q]
+                chol[j, c] = math.sqrt(s) if c == j else s / chol[c, c]
+        z_w = np.zeros(n_b)
+        coef_w = np.zeros((n_b, n_k))
+        for j in range(n_b):  # forward substitution: z' = L^-1 z, c' = L^-1 c
+            bj = b[j]
+            hph = 0.0
+            for d in range(dims):
+                for c in range(dims):
+                    hph += (u[bj, d] - u[ref, d]) * p[d, c] * (u[bj, c] - u[ref, c])
+            innov[j] = (toa[bj] - toa[ref]) - (r[bj] - r[ref])
+            sig[j] = math.sqrt(hph + var[bj] + v_ref)
+            pa[j] = ref
+            pb[j] = bj
+            zj = toa[bj] - toa[ref]
+            coef_w[j, bj] = 1.0
+            coef_w[j, ref] = -1.0
+            for q in range(j):
+                zj -= chol[j, q] * z_w[q]
+                for k in range(n_k):
+                    coef_w[j, k] -= chol[j, q] * coef_w[q, k]
+            z_w[j] = zj / chol[j, j]
+            for k in range(n_k):
+                coef_w[j, k] /= chol[j, j]
+        for j in range(n_b):
+            gated, used = _update_coef(x, p, anchors, coef_w[j], z_w[j], dims, fpar, ipar, pht)
+            rej[j] = gated
+            used_any = used_any or used
+            gated_any = gated_any or gated
+    slot = n_b
+    for c in range(n_k):  # a late anchor is rejected with the pair it would have made
+        if heard[c] and not keep[c] and slot < pa.shape[0]:
+            ref0 = max(ref, 0)
+            pa[slot] = ref0
+            pb[slot] = c
+            rej[slot] = True
+            innov[slot] = (toa[c] - toa[ref0]) - (r[c] - r[ref0])
+            slot += 1
+    return used_any, gated_any
+
+
+@njit(cache=True)
+def frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.ndarray,
+                snap_t: np.ndarray, snap_xyz: np.ndarray, snap_var: np.ndarray,
+                at_xyz: np.ndarray, at_var: np.ndarray, low: np.ndarray, high: np.ndarray,
+                psd: np.ndarray, damping: np.ndarray, fpar: np.ndarray, ipar: np.ndarray,
+                out_x: np.ndarray, out_p: np.ndarray, out_xp: np.ndarray, out_pp: np.ndarray,
+                out_dt: np.ndarray, segment: np.ndarray, live_all: np.ndarray,
+                pa: np.ndarray, pb: np.ndarray, innov: np.ndarray, sig: np.ndarray,
+                rej: np.ndarray, lost: np.ndarray) -> None:
+    """Run the track of T tags over E frames; fill the outputs (NaN / -1 / False-initialised).
+
+    toa, var (T, E, K) the frames' arrivals x c and variances (NaN: not heard); pa, pb,
+    innov, sig, rej (T, E, M) the pair slots; the rest as :func:`pair_track`.
+    """
+    dims = anchors.shape[1]
+    m = ipar[I_ORDER]
+    nx = m * dims
+    n_k = anchors.shape[0]
+    fa, qa = np.zeros((m, m)), np.zeros((dims, m, m))
+    f, tmp, pht = np.zeros((nx, nx)), np.zeros((nx, nx)), np.zeros(nx)
+    heard = np.empty(n_k, np.bool_)
+    for i in range(t_s.shape[0]):
+        x, p = np.zeros(nx), np.eye(nx)
+        live, t_last, gated_run, apart_run = False, np.nan, 0, 0
+        n_snap = 0
+        while n_snap < snap_t.shape[1] and np.isfinite(snap_t[i, n_snap]):
+            n_snap += 1
+        for k in range(t_s.shape[1]):
+            t = t_s[i, k]
+            if not np.isfinite(t):
+                continue
+            if _needs_start(x, p, live, gated_run, apart_run, low, high, dims, fpar, ipar):
+                if live:
+                    lost[i] += 1
+                got = _acquire(x, p, t, live, snap_t[i], snap_xyz[i], snap_var[i], n_snap,
+                               dims, m, fpar)
+                if got == 0:
+                    continue
+                live, t_last, gated_run, apart_run = True, t, 0, 0
+                segment[i, k] = True
+            dt = t - t_last
+            _predict(x, p, dt, dims, m, psd, damping, fpar, fa, qa, f, tmp)
+            out_xp[i, k] = x
+            out_pp[i, k] = p
+            out_dt[i, k] = dt
+            for c in range(n_k):
+                heard[c] = np.isfinite(toa[i, k, c])
+            used_any, gated_any = _frame_update(x, p, anchors, toa[i, k], var[i, k], heard,
+                                                dims, fpar, ipar, pht, pa[i, k], pb[i, k],
+                                                innov[i, k], sig[i, k], rej[i, k])
+            if used_any:
+                gated_run = 0
+            elif gated_any:
+                gated_run += 1
+            apart_run = _apart(x, p, at_xyz[i, k], at_var[i, k], apart_run, dims, fpar)
             t_last = t
             out_x[i, k] = x
             out_p[i, k] = p

@@ -379,40 +379,61 @@ def _pairs_ok(pairs: PairEpochs) -> np.ndarray:
             & np.isfinite(pairs.var_m2) & (pairs.var_m2 > 0))
 
 
+def _kernel_params(cfg: TrackConfig, dims: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return (psd (dims,), damping (dims,), fpar, ipar) of the compiled loop (kernel.py)."""
+    from workbench.tracks import kernel  # imports numba: only when a track runs
+
+    fpar = np.zeros(10)
+    fpar[[kernel.F_GATE, kernel.F_HUBER_K, kernel.F_SNAP_GATE, kernel.F_LOST_VAR,
+          kernel.F_REACQ_AGE, kernel.F_VEL_VAR, kernel.F_ACC_VAR, kernel.F_REOPEN_VAR,
+          kernel.F_MAX_DT, kernel.F_NLOS]] = (
+        cfg.gate_sigma, cfg.huber_k, cfg.snapshot_gate_sigma, cfg.lost_sigma_m**2,
+        cfg.reacquire_age_s, cfg.init_vel_sigma_m_s**2, cfg.init_acc_sigma_m_s2**2,
+        cfg.reopen_pos_sigma_m**2, cfg.max_dt_s, cfg.nlos_sigma)
+    ipar = np.zeros(3, np.int64)
+    ipar[[kernel.I_ORDER, kernel.I_HUBER_ITERS, kernel.I_RESET_AFTER]] = (
+        order(cfg.model), cfg.huber_iters, cfg.reset_after)
+    return (axis_psd(dims, cfg.psd, cfg.vertical_psd_ratio),
+            axis_damping(dims, cfg.damping_s, cfg.vertical_damping_s, cfg.model), fpar, ipar)
+
+
+def _state_outputs(t_count: int, e_count: int, nx: int) -> tuple[np.ndarray, ...]:
+    """Return the compiled loop's state outputs, NaN / 0 / False: x, p, x_pred, p_pred, dt,
+    segment, live, lost."""
+    out_x = np.full((t_count, e_count, nx), np.nan)
+    out_p = np.full((t_count, e_count, nx, nx), np.nan)
+    return (out_x, out_p, np.full_like(out_x, np.nan), np.full_like(out_p, np.nan),
+            np.zeros((t_count, e_count)), np.zeros((t_count, e_count), bool),
+            np.zeros((t_count, e_count), bool), np.zeros(t_count, np.int64))
+
+
+def _snapshot_args(epochs_t_s: np.ndarray, snaps: Snapshots, dims: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return the compiled loop's snapshot arrays: snap_t, snap_xyz, snap_var, at_xyz, at_var."""
+    f64 = np.ascontiguousarray
+    at_xyz, at_var = _snapshot_at_epochs(epochs_t_s, snaps, dims)
+    return (f64(snaps.t_s, float), f64(snaps.xyz_m[..., :dims], float), f64(snaps.var_m2, float),
+            f64(at_xyz), f64(at_var))
+
+
 def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, dims: int,
                     cfg: TrackConfig, bounds: tuple[np.ndarray, np.ndarray]) -> TrackResult:
     """Return run_track's result over logged samples from the compiled loop (kernel.py)."""
     from workbench.tracks import kernel  # imports numba: only when a track runs
 
     t_count, e_count = pairs.t_s.shape
-    nx = order(cfg.model) * dims
     ok = _pairs_ok(pairs)
-    at_xyz, at_var = _snapshot_at_epochs(pairs.t_s, snaps, dims)
-    fpar = np.zeros(9)
-    fpar[[kernel.F_GATE, kernel.F_HUBER_K, kernel.F_SNAP_GATE, kernel.F_LOST_VAR,
-          kernel.F_REACQ_AGE, kernel.F_VEL_VAR, kernel.F_ACC_VAR, kernel.F_REOPEN_VAR,
-          kernel.F_MAX_DT]] = (
-        cfg.gate_sigma, cfg.huber_k, cfg.snapshot_gate_sigma, cfg.lost_sigma_m**2,
-        cfg.reacquire_age_s, cfg.init_vel_sigma_m_s**2, cfg.init_acc_sigma_m_s2**2,
-        cfg.reopen_pos_sigma_m**2, cfg.max_dt_s)
-    ipar = np.zeros(3, np.int64)
-    ipar[[kernel.I_ORDER, kernel.I_HUBER_ITERS, kernel.I_RESET_AFTER]] = (
-        order(cfg.model), cfg.huber_iters, cfg.reset_after)
-    out_x = np.full((t_count, e_count, nx), np.nan)
-    out_p = np.full((t_count, e_count, nx, nx), np.nan)
-    out_xp, out_pp = np.full_like(out_x, np.nan), np.full_like(out_p, np.nan)
-    dt_all = np.zeros((t_count, e_count))
-    segment, live = np.zeros((t_count, e_count), bool), np.zeros((t_count, e_count), bool)
+    state = _state_outputs(t_count, e_count, order(cfg.model) * dims)
+    out_x, out_p, out_xp, out_pp, dt_all, segment, live, lost = state
     innov, sig = np.full((t_count, e_count), np.nan), np.full((t_count, e_count), np.nan)
-    rej, lost = np.zeros((t_count, e_count), bool), np.zeros(t_count, np.int64)
+    rej = np.zeros((t_count, e_count), bool)
     f64 = np.ascontiguousarray
     kernel.pair_track(
         f64(anchors), f64(pairs.t_s, float), f64(np.where(ok, pairs.a, 0), np.int64),
         f64(np.where(ok, pairs.b, 0), np.int64), f64(np.where(ok, pairs.z_m, 0.0), float),
-        f64(np.where(ok, pairs.var_m2, 1.0), float), f64(ok), f64(snaps.t_s, float),
-        f64(snaps.xyz_m[..., :dims], float), f64(snaps.var_m2, float), f64(at_xyz),
-        f64(at_var), *bounds, axis_psd(dims, cfg.psd, cfg.vertical_psd_ratio),
-        axis_damping(dims, cfg.damping_s, cfg.vertical_damping_s, cfg.model), fpar, ipar,
+        f64(np.where(ok, pairs.var_m2, 1.0), float), f64(ok),
+        *_snapshot_args(pairs.t_s, snaps, dims), *bounds, *_kernel_params(cfg, dims),
         out_x, out_p, out_xp, out_pp, dt_all, segment, live, innov, sig, rej, lost)
     valid = live & ok
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live,
@@ -420,6 +441,28 @@ def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, di
                        np.where(valid, pairs.b, -1)[..., None],
                        np.where(valid, innov, np.nan)[..., None],
                        np.where(valid, sig, np.nan)[..., None], (rej & valid)[..., None], lost)
+
+
+def _compiled_frames(anchors: np.ndarray, frames: FrameEpochs, snaps: Snapshots, dims: int,
+                     cfg: TrackConfig, bounds: tuple[np.ndarray, np.ndarray]) -> TrackResult:
+    """Return run_track's result over frames from the compiled loop (kernel.py)."""
+    from workbench.tracks import kernel  # imports numba: only when a track runs
+
+    t_count, e_count = frames.t_s.shape
+    m = max(len(anchors) - 1, 1)
+    state = _state_outputs(t_count, e_count, order(cfg.model) * dims)
+    out_x, out_p, out_xp, out_pp, dt_all, segment, live, lost = state
+    pa, pb = np.full((t_count, e_count, m), -1), np.full((t_count, e_count, m), -1)
+    innov, sig = np.full((t_count, e_count, m), np.nan), np.full((t_count, e_count, m), np.nan)
+    rej = np.zeros((t_count, e_count, m), bool)
+    f64 = np.ascontiguousarray
+    kernel.frame_track(
+        f64(anchors), f64(frames.t_s, float), f64(frames.toa_m, float),
+        f64(frames.var_m2, float), *_snapshot_args(frames.t_s, snaps, dims), *bounds,
+        *_kernel_params(cfg, dims), out_x, out_p, out_xp, out_pp, dt_all, segment, live,
+        pa, pb, innov, sig, rej, lost)
+    return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live, pa, pb, innov,
+                       sig, rej, lost)
 
 
 def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Snapshots,
@@ -430,14 +473,16 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
 
     anchors_m (K, 3) metres; ``epochs`` one sample or one frame per epoch; ``snaps`` the
     snapshot fixes to start and reacquire from; ``bounds_m`` (low (3,), high (3,)): a
-    track that leaves them is lost. ``compiled``: logged samples run through the compiled
-    loop (workbench/tracks/kernel.py); False runs the numpy lockstep loop, its reference.
-    Frames always run the numpy loop.
+    track that leaves them is lost. ``compiled``: run the compiled loop
+    (workbench/tracks/kernel.py), logged samples or frames; False runs the numpy lockstep
+    loop, its reference.
     """
     cfg = cfg or TrackConfig()
     anchors = _validate(anchors_m, epochs.t_s, snaps, dims)
     if compiled and isinstance(epochs, PairEpochs):
         return _compiled_pairs(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims))
+    if compiled and isinstance(epochs, FrameEpochs):
+        return _compiled_frames(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims))
     t_count, e_count = epochs.t_s.shape
     k_count = len(anchors)
     frames = epochs if isinstance(epochs, FrameEpochs) else None
