@@ -10,7 +10,7 @@ for the numpy lockstep loop and the compiled one (workbench/tracks/kernel.py), a
 first call's wall time in a fresh process, with numba compiling and with its cache; then the
 raw pipeline's frames of the bundled drone flight (the epochs tdoa-track hands to the EKF,
 each frame's reference pairs whitened and updated one scalar at a time) through both loops,
-in pair measurements per CPU second.
+in pair measurements per CPU second, and the IMM (numpy loop) over the same frames.
 Part 2 replays the bundled drone flight and the two scenarios of benchmarks/scenarios
 (simulated here into a temporary directory) with tdoa-kf / tdoa-track and tdoa-rts /
 tdoa-smooth. RMSE is printed over the frames both methods of a pair fixed ("common": a
@@ -28,6 +28,7 @@ import sys
 import tempfile
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,7 @@ from workbench.replay.run import replay
 from workbench.sim.scenario import load_scenario
 from workbench.sim.session import deliver_world, write_log
 from workbench.sim.world import simulate
+from workbench.tracks.motion import MotionModel
 from workbench.tracks.tdoa_ekf import FrameEpochs, PairEpochs, Snapshots, TrackResult, run_track
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -127,9 +129,11 @@ def frame_throughput() -> None:
           "late anchors' included)")
     print(f"{'loop':<9} {'tags':>5} {'frames':>7} {'pairs':>7} {'CPU s':>7} {'meas/s':>9} "
           f"{'frames/s':>9}   (CPU s per run; compiled: the mean of 50 runs)")
-    for compiled in (False, True):
+    for label, compiled in (("numpy", False), ("compiled", True), ("imm", False)):
         for anchors, epochs, snaps, kw in calls:
             kw = {**kw, "compiled": compiled}
+            if label == "imm":  # the IMM (numpy loop) with the pipeline's other settings
+                kw["cfg"] = replace(kw["cfg"], model=MotionModel.IMM)  # type: ignore[type-var]
             repeat = 50 if compiled else 1
             start = time.process_time()
             for _ in range(repeat):
@@ -137,7 +141,7 @@ def frame_throughput() -> None:
             cpu = (time.process_time() - start) / repeat
             pairs = int((res.pair_a >= 0).sum())
             frames = int(res.live.sum())
-            print(f"{'compiled' if compiled else 'numpy':<9} {len(epochs.t_s):>5} {frames:>7} "
+            print(f"{label:<9} {len(epochs.t_s):>5} {frames:>7} "
                   f"{pairs:>7} {cpu:>7.2f} {pairs / cpu:>9.0f} {frames / cpu:>9.0f}")
 
 

@@ -4,8 +4,8 @@ A variant TOML changes any of them by name, for example::
 
     method = "tdoa-smooth"
     [track]
-    model = "ca"          # constant acceleration (agile vehicles)
-    psd = 20.0            # m^2/s^5 for "ca", m^2/s^3 for "cv"
+    model = "ca"          # constant acceleration (agile vehicles); "imm": two CV models
+    psd = 20.0            # m^2/s^5 for "ca", m^2/s^3 for "cv" (and "imm"'s quiet model)
     rate_hz = 50.0        # output at a fixed rate instead of per frame / sample
 
 ``mode`` is what the registry sets per method: "off" (a snapshot fix per frame),
@@ -52,6 +52,10 @@ class TrackParams:
     init_vel_sigma_m_s: float = 1.0
     reopen_pos_sigma_m: float = 1.0
     max_dt_s: float = 2.0
+    imm_psd_high: float = 100.0
+    imm_to_high_per_s: float = 0.2
+    imm_to_low_per_s: float = 2.0
+    imm_init_high: float = 0.2
     #: Output at this fixed rate per tag, Hz; 0: one row per frame (or logged sample).
     rate_hz: float = 0.0
     #: Logged samples: 1-sigma of a sample, m; 0 takes each sample's var_m2 (else window.sigma_m).
@@ -69,6 +73,9 @@ def validate_track(p: TrackParams, source: str) -> None:
         raise MethodError(f"{source}: track.rate_hz must be >= 0, got {p.rate_hz!r}")
     if not (math.isfinite(p.sigma_m) and p.sigma_m >= 0):
         raise MethodError(f"{source}: track.sigma_m must be >= 0, got {p.sigma_m!r}")
+    if p.model is MotionModel.IMM and p.mode is TrackMode.SMOOTH:
+        raise MethodError(f"{source}: track.model = \"imm\" has no smoother; use a filter method "
+                          "(tdoa-track, tdoa-meas-track) or model = \"cv\" / \"ca\"")
     try:
         p.filter_config()
     except MethodError as err:

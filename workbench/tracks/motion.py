@@ -46,11 +46,14 @@ class MotionModel(enum.StrEnum):
 
     CV = "cv"  # constant velocity, white acceleration
     CA = "ca"  # constant acceleration, white jerk
+    #: Two constant-velocity models, quiet and manoeuvring, mixed by an IMM filter
+    #: (workbench/tracks/imm.py); here, the quiet model's formulas.
+    IMM = "imm"
 
 
 def order(model: MotionModel) -> int:
-    """Return the number of derivatives per axis the state holds (2 for CV, 3 for CA)."""
-    return 2 if model is MotionModel.CV else 3
+    """Return the number of derivatives per axis the state holds (3 for CA, else 2)."""
+    return 3 if model is MotionModel.CA else 2
 
 
 def axis_psd(dims: int, psd: float, vertical: float = 1.0) -> np.ndarray:
@@ -104,8 +107,8 @@ def axis_damping(dims: int, damping_s: float, vertical_damping_s: float = 0.0,
     """Return (dims,) the velocity correlation time per axis, s (0: undamped):
     ``damping_s`` across, ``vertical_damping_s`` on z (3-D) where set, else ``damping_s``;
     all 0 for the CA model, which has no damped form here."""
-    out = np.full(dims, float(damping_s) if model is MotionModel.CV else 0.0)
-    if dims == 3 and vertical_damping_s > 0 and model is MotionModel.CV:
+    out = np.full(dims, float(damping_s) if model is not MotionModel.CA else 0.0)
+    if dims == 3 and vertical_damping_s > 0 and model is not MotionModel.CA:
         out[2] = vertical_damping_s
     return out
 

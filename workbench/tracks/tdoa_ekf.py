@@ -1,7 +1,8 @@
 """tdoa-track: an extended Kalman filter over single TDoA measurements, many tags in lockstep.
 
 State per tag [p, v] (constant velocity) or [p, v, a] (constant acceleration),
-workbench/tracks/motion.py. A measurement is a weighted sum of distances to the anchors,
+workbench/tracks/motion.py; or two constant-velocity models, quiet and manoeuvring, mixed
+by an IMM (workbench/tracks/imm.py; numpy loop only). A measurement is a weighted sum of distances to the anchors,
 z = sum_k c_k |p - A_k|, with H = [sum_k c_k u_k^T, 0] (u_k the unit vector from anchor k
 to p). A logged sample of anchors (a, b) is c = e_b - e_a (ddiff = |p - b| - |p - a|).
 
@@ -40,11 +41,13 @@ same for one tag or a hundred; the filter is per epoch by nature.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from workbench.model.errors import TrackError
+from workbench.tracks import imm
 from workbench.tracks.motion import MotionModel, axis_damping, axis_psd, order, transition
 
 
@@ -79,10 +82,19 @@ class TrackConfig:
     init_acc_sigma_m_s2: float = 2.0
     reopen_pos_sigma_m: float = 1.0
     max_dt_s: float = 2.0
+    #: IMM (model "imm"): the manoeuvring CV model's spectral density, m^2/s^3 (``psd`` is
+    #: the quiet model's).
+    imm_psd_high: float = 100.0
+    #: IMM: the switching rates, quiet -> manoeuvring and back, 1/s (workbench/tracks/imm.py).
+    imm_to_high_per_s: float = 0.2
+    imm_to_low_per_s: float = 2.0
+    #: IMM: the manoeuvring model's probability when a track starts or reacquires.
+    imm_init_high: float = 0.2
 
     def __post_init__(self) -> None:
         positive = ("psd", "gate_sigma", "lost_sigma_m", "reacquire_age_s", "init_vel_sigma_m_s",
-                    "init_acc_sigma_m_s2", "reopen_pos_sigma_m", "max_dt_s")
+                    "init_acc_sigma_m_s2", "reopen_pos_sigma_m", "max_dt_s", "imm_psd_high",
+                    "imm_to_high_per_s", "imm_to_low_per_s")
         for name in positive:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
@@ -94,6 +106,8 @@ class TrackConfig:
                 raise TrackError(f"track: {name} must be a number >= 0, got {value!r}")
         if self.reset_after < 1 or self.huber_iters < 1:
             raise TrackError("track: reset_after and huber_iters must be >= 1")
+        if not 0.0 < self.imm_init_high < 1.0:
+            raise TrackError(f"track: imm_init_high must be in (0, 1), got {self.imm_init_high!r}")
 
     def transition(self, dt_s: np.ndarray, dims: int) -> tuple[np.ndarray, np.ndarray]:
         """Return (F, Q) (n, nx, nx) of this configuration's motion model over dt_s (n,)."""
@@ -153,6 +167,8 @@ class TrackResult:
     True where the track has a state. Per measurement slot (T, E, M): pair_a, pair_b
     (-1: none), innovation_m (prediction residual of the pair), sigma_m (its predicted
     sigma), rejected (gated: Mahalanobis or NLOS). lost (T,) times each track was lost.
+    model_prob (T, E, 2): the IMM's model probabilities (quiet, manoeuvring) after each
+    epoch (NaN where no state); (T, E, 0) for a single model.
     """
 
     x: np.ndarray
@@ -168,6 +184,7 @@ class TrackResult:
     sigma_m: np.ndarray
     rejected: np.ndarray
     lost: np.ndarray
+    model_prob: np.ndarray
 
 
 @dataclass
@@ -440,7 +457,8 @@ def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, di
                        np.where(valid, pairs.a, -1)[..., None],
                        np.where(valid, pairs.b, -1)[..., None],
                        np.where(valid, innov, np.nan)[..., None],
-                       np.where(valid, sig, np.nan)[..., None], (rej & valid)[..., None], lost)
+                       np.where(valid, sig, np.nan)[..., None], (rej & valid)[..., None], lost,
+                       np.zeros((t_count, e_count, 0)))
 
 
 def _compiled_frames(anchors: np.ndarray, frames: FrameEpochs, snaps: Snapshots, dims: int,
@@ -462,7 +480,114 @@ def _compiled_frames(anchors: np.ndarray, frames: FrameEpochs, snaps: Snapshots,
         *_kernel_params(cfg, dims), out_x, out_p, out_xp, out_pp, dt_all, segment, live,
         pa, pb, innov, sig, rej, lost)
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live, pa, pb, innov,
-                       sig, rej, lost)
+                       sig, rej, lost, np.zeros((t_count, e_count, 0)))
+
+
+def _measure_frame(st: _State, anchors: np.ndarray, toa_raw: np.ndarray, var_raw: np.ndarray,
+                   live: np.ndarray, x_pred: np.ndarray, dims: int, cfg: TrackConfig,
+                   out: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Update the live tracks with one frame each; fill the pair slots ``out`` (pa, pb,
+    innovation, sigma, rejected; (T, M) each); return (used_any, gated_any, log-likelihood),
+    (T,). toa_raw, var_raw (T, K) the frame; x_pred (T, nx) the prediction."""
+    pa, pb, innov, sig, rej = out
+    t_count, m = pa.shape
+    heard = live[:, None] & np.isfinite(toa_raw)
+    toa = np.nan_to_num(toa_raw)
+    keep = _nlos_keep(st, anchors, toa, var_raw, heard, dims, cfg)
+    coef_w, z_w, valid, ref, b, coef, z, var_pair = _frame_measurements(
+        toa, np.where(heard, var_raw, 1.0), keep)
+    r, u = _ranges(st.x, anchors, dims)
+    innov[:] = np.where(valid, z - (coef * r[:, None, :]).sum(-1), np.nan)
+    hp = np.einsum("tmk,tkd->tmd", coef, u)
+    hph = np.einsum("tmd,tde,tme->tm", hp, st.p[:, :dims, :dims], hp)
+    sig[:] = np.where(valid, np.sqrt(hph + var_pair), np.nan)
+    pa[:] = np.where(valid, ref[:, None], -1)
+    pb[:] = b
+    late = heard & ~keep
+    used_any = np.zeros(t_count, bool)
+    gated_any = late.any(1)
+    loglik = np.zeros(t_count)
+    for j in range(m):
+        ok = valid[:, j] & live
+        y, s_var, g, used = _scalar_update(st, anchors, coef_w[:, j], z_w[:, j],
+                                           np.ones(t_count), ok, dims, cfg)
+        rej[:, j] = g | (valid[:, j] & late[np.arange(t_count), np.maximum(ref, 0)])
+        used_any |= used
+        gated_any |= g
+        loglik += imm.log_likelihood(y, s_var, ok, cfg.gate_sigma)
+    # a late anchor is rejected with the pair it would have made with the reference
+    lr, lc = np.nonzero(late)
+    for i, c in zip(lr.tolist(), lc.tolist()):
+        slot = np.flatnonzero(pa[i] < 0)
+        if slot.size:
+            ref_i = max(int(ref[i]), 0)
+            pa[i, slot[0]], pb[i, slot[0]] = ref_i, c
+            rej[i, slot[0]] = True
+            r_i, _ = _ranges(x_pred[i][None], anchors, dims)
+            innov[i, slot[0]] = (toa_raw[i, c] - toa_raw[i, ref_i]) - (r_i[0, c] - r_i[0, ref_i])
+    return used_any, gated_any, loglik
+
+
+def _measure_pair(st: _State, anchors: np.ndarray, coef: np.ndarray, z: np.ndarray,
+                  var: np.ndarray, valid: np.ndarray, a: np.ndarray, b: np.ndarray,
+                  dims: int, cfg: TrackConfig, out: tuple[np.ndarray, ...]
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Update the tracks ``valid`` with one logged sample each (coef (T, K), z, var (T,));
+    fill ``out`` (pa, pb, innovation, sigma, rejected; (T, 1) each); return as
+    :func:`_measure_frame`."""
+    pa, pb, innov, sig, rej = out
+    y, s_var, g, used = _scalar_update(st, anchors, coef, z, var, valid, dims, cfg)
+    innov[:, 0] = np.where(valid, y, np.nan)
+    sig[:, 0] = np.where(valid, np.sqrt(s_var), np.nan)
+    pa[:, 0], pb[:, 0] = np.where(valid, a, -1), np.where(valid, b, -1)
+    rej[:, 0] = g
+    return used, g, imm.log_likelihood(y, s_var, valid, cfg.gate_sigma)
+
+
+@dataclass
+class _Models:
+    """The IMM's per-model estimates of T tracks: x (2, T, nx), p (2, T, nx, nx), mu (T, 2)."""
+
+    x: np.ndarray
+    p: np.ndarray
+    mu: np.ndarray
+
+
+def _imm_epoch(st: _State, models: _Models, started: np.ndarray, live: np.ndarray,
+               dt: np.ndarray, dims: int, cfg: TrackConfig,
+               measure: Callable[[_State, tuple[np.ndarray, ...]],
+                                 tuple[np.ndarray, np.ndarray, np.ndarray]],
+               out: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Run one IMM epoch (imm.py) on the live tracks: mix, predict and update both models,
+    new probabilities, combined estimate into ``st``. Returns the combined prediction
+    (x (T, nx), p (T, nx, nx)) and the probabilities before the update (T, 2); the pair
+    slots ``out`` and (used_any, gated_any) are those of the model more probable a priori.
+    """
+    models.x[:, started], models.p[:, started] = st.x[started], st.p[started]
+    models.mu[started] = (1.0 - cfg.imm_init_high, cfg.imm_init_high)
+    c, x0, p0 = imm.mix(models.mu, models.x, models.p,
+                        imm.transition_matrix(dt, cfg.imm_to_high_per_s, cfg.imm_to_low_per_s))
+    bufs, flags, loglik = [], [], np.zeros((2, len(dt)))
+    xp, pp = np.empty_like(x0), np.empty_like(p0)
+    for j, psd in enumerate((cfg.psd, cfg.imm_psd_high)):
+        mst = replace(st, x=np.where(live[:, None], x0[j], models.x[j]),
+                      p=np.where(live[:, None, None], p0[j], models.p[j]))
+        _predict(mst, dt, dims, replace(cfg, psd=psd))
+        xp[j], pp[j] = mst.x, mst.p
+        buf = tuple(np.empty_like(o) for o in out)
+        used, gated, loglik[j] = measure(mst, buf)
+        bufs.append(buf)
+        flags.append((used, gated))
+        models.x[j], models.p[j] = mst.x, mst.p
+    models.mu = np.where(live[:, None], imm.probabilities(c, loglik), models.mu)
+    st.x, st.p = imm.combine(models.mu, models.x, models.p)
+    high = c[:, 1] > c[:, 0]
+    for o, b0, b1 in zip(out, *bufs):
+        o[:] = np.where(high.reshape((-1,) + (1,) * (o.ndim - 1)), b1, b0)
+    used_any = np.where(high, flags[1][0], flags[0][0])
+    gated_any = np.where(high, flags[1][1], flags[0][1])
+    x_pred, p_pred = imm.combine(c, xp, pp)
+    return x_pred, p_pred, np.stack([used_any, gated_any])
 
 
 def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Snapshots,
@@ -475,13 +600,14 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
     snapshot fixes to start and reacquire from; ``bounds_m`` (low (3,), high (3,)): a
     track that leaves them is lost. ``compiled``: run the compiled loop
     (workbench/tracks/kernel.py), logged samples or frames; False runs the numpy lockstep
-    loop, its reference.
+    loop, its reference. The IMM (``model = "imm"``) always runs the numpy loop.
     """
     cfg = cfg or TrackConfig()
     anchors = _validate(anchors_m, epochs.t_s, snaps, dims)
-    if compiled and isinstance(epochs, PairEpochs):
+    is_imm = cfg.model is MotionModel.IMM
+    if compiled and not is_imm and isinstance(epochs, PairEpochs):
         return _compiled_pairs(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims))
-    if compiled and isinstance(epochs, FrameEpochs):
+    if compiled and not is_imm and isinstance(epochs, FrameEpochs):
         return _compiled_frames(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims))
     t_count, e_count = epochs.t_s.shape
     k_count = len(anchors)
@@ -492,6 +618,8 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
     st = _State(np.zeros((t_count, nx)), np.tile(np.eye(nx), (t_count, 1, 1)),
                 np.zeros(t_count, bool), np.full(t_count, np.nan), np.zeros(t_count, np.int64),
                 np.zeros(t_count, np.int64), np.zeros(t_count, np.int64))
+    models = _Models(np.zeros((2, t_count, nx)), np.tile(np.eye(nx), (2, t_count, 1, 1)),
+                     np.tile([1.0 - cfg.imm_init_high, cfg.imm_init_high], (t_count, 1)))
     snap_xyz, snap_var = _snapshot_at_epochs(epochs.t_s, snaps, dims)
     low, high = _bounds(bounds_m, dims)
     out_x, out_xp = np.full((t_count, e_count, nx), np.nan), np.full((t_count, e_count, nx), np.nan)
@@ -502,6 +630,7 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
     pa, pb = np.full((t_count, e_count, m), -1), np.full((t_count, e_count, m), -1)
     innov, sig = np.full((t_count, e_count, m), np.nan), np.full((t_count, e_count, m), np.nan)
     rej = np.zeros((t_count, e_count, m), bool)
+    prob = np.full((t_count, e_count, 2 if is_imm else 0), np.nan)
     eye_k = np.eye(k_count)
     if pairs is not None:
         ok = _pairs_ok(pairs)
@@ -520,56 +649,34 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
         if not live.any():
             continue
         dt = np.where(live, t - np.where(np.isfinite(st.t_last), st.t_last, t), 0.0)
-        _predict(st, dt, dims, cfg)
-        out_xp[:, k], out_pp[:, k], dt_all[:, k] = st.x, st.p, dt
+        out_k = (pa[:, k], pb[:, k], innov[:, k], sig[:, k], rej[:, k])
         if frames is not None:
-            toa, var = frames.toa_m[:, k], frames.var_m2[:, k]
-            heard = live[:, None] & np.isfinite(toa)
-            keep = _nlos_keep(st, anchors, np.nan_to_num(toa), var, heard, dims, cfg)
-            coef_w, z_w, valid, ref, b, coef, z, var_pair = _frame_measurements(
-                np.nan_to_num(toa), np.where(heard, var, 1.0), keep)
-            r, u = _ranges(st.x, anchors, dims)
-            innov[:, k] = np.where(valid, z - (coef * r[:, None, :]).sum(-1), np.nan)
-            hp = np.einsum("tmk,tkd->tmd", coef, u)
-            hph = np.einsum("tmd,tde,tme->tm", hp, st.p[:, :dims, :dims], hp)
-            sig[:, k] = np.where(valid, np.sqrt(hph + var_pair), np.nan)
-            pa[:, k] = np.where(valid, ref[:, None], -1)
-            pb[:, k] = b
-            late = heard & ~keep
-            used_any = np.zeros(t_count, bool)
-            gated_any = late.any(1)
-            for j in range(m):
-                _, _, g, used = _scalar_update(st, anchors, coef_w[:, j], z_w[:, j],
-                                               np.ones(t_count), valid[:, j] & live, dims, cfg)
-                rej[:, k, j] = g | (valid[:, j] & late[np.arange(t_count), np.maximum(ref, 0)])
-                used_any |= used
-                gated_any |= g
-            # a late anchor is rejected with the pair it would have made with the reference
-            lr, lc = np.nonzero(late)
-            for i, c in zip(lr.tolist(), lc.tolist()):
-                slot = np.flatnonzero(pa[i, k] < 0)
-                if slot.size:
-                    pa[i, k, slot[0]], pb[i, k, slot[0]] = max(int(ref[i]), 0), c
-                    rej[i, k, slot[0]] = True
-                    z_late = frames.toa_m[i, k, c] - frames.toa_m[i, k, max(int(ref[i]), 0)]
-                    r_i, _ = _ranges(out_xp[i, k][None], anchors, dims)
-                    innov[i, k, slot[0]] = z_late - (r_i[0, c] - r_i[0, max(int(ref[i]), 0)])
+            def measure(s: _State, o: tuple[np.ndarray, ...], k: int = k,
+                        live: np.ndarray = live) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                return _measure_frame(s, anchors, frames.toa_m[:, k], frames.var_m2[:, k],
+                                      live, s.x.copy(), dims, cfg, o)
         else:
-            a_i, b_i = pair_a[:, k], pair_b[:, k]
-            valid = live & ok[:, k]
-            y, s_var, g, used_any = _scalar_update(st, anchors, eye_k[b_i] - eye_k[a_i],
-                                                   pair_z[:, k], pair_var[:, k], valid, dims, cfg)
-            innov[:, k, 0] = np.where(valid, y, np.nan)
-            sig[:, k, 0] = np.where(valid, np.sqrt(s_var), np.nan)
-            pa[:, k, 0], pb[:, k, 0] = np.where(valid, a_i, -1), np.where(valid, b_i, -1)
-            rej[:, k, 0] = g
-            gated_any = g
+            def measure(s: _State, o: tuple[np.ndarray, ...], k: int = k,
+                        live: np.ndarray = live) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                a_i, b_i = pair_a[:, k], pair_b[:, k]
+                return _measure_pair(s, anchors, eye_k[b_i] - eye_k[a_i], pair_z[:, k],
+                                     pair_var[:, k], live & ok[:, k], a_i, b_i, dims, cfg, o)
+        if is_imm:
+            out_xp[:, k], out_pp[:, k], flags = _imm_epoch(st, models, segment[:, k], live, dt,
+                                                           dims, cfg, measure, out_k)
+            used_any, gated_any = flags
+            prob[:, k] = models.mu
+        else:
+            _predict(st, dt, dims, cfg)
+            out_xp[:, k], out_pp[:, k] = st.x, st.p
+            used_any, gated_any, _ = measure(st, out_k)
+        dt_all[:, k] = dt
         st.gated_run = np.where(used_any, 0, st.gated_run + (gated_any & ~used_any))
         _apart(st, snap_xyz[:, k], snap_var[:, k], live, dims, cfg)
         st.t_last = np.where(live, t, st.t_last)
         out_x[:, k], out_p[:, k] = st.x, st.p
         live_all[:, k] = live
-    for out in (out_x, out_p, out_xp, out_pp):
+    for out in (out_x, out_p, out_xp, out_pp, prob):
         out[~live_all] = np.nan
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live_all, pa, pb, innov,
-                       sig, rej, st.lost)
+                       sig, rej, st.lost, prob)
