@@ -42,6 +42,14 @@ def test_track_beats_the_snapshot_fixes_of_the_same_clock(moving) -> None:
     assert smooth < 0.6 * rts
 
 
+def test_imm_track_beats_the_snapshot_fixes_and_its_smoother_is_refused(moving) -> None:
+    imm = {"track": {"model": "imm"}}
+    kf, track = _rmse(replay(moving, "tdoa-kf")), _rmse(replay(moving, "tdoa-track", config=imm))
+    assert track < 0.8 * kf
+    with pytest.raises(MethodError, match="imm.*no smoother"):
+        replay(moving, "tdoa-smooth", config=imm)
+
+
 def test_track_estimates_carry_velocity_and_a_fixed_rate_on_request(moving) -> None:
     r = replay(moving, "tdoa-smooth", config={"track": {"rate_hz": 10.0}})
     e = r.estimates
@@ -86,7 +94,7 @@ def test_twr_smooth_beats_twr_ekf_on_the_labyrinth(tmp_path: Path) -> None:
 @pytest.mark.parametrize("key,value,match", [
     ("rate_hz", -1.0, "track.rate_hz"),
     ("psd", 0.0, "psd"),
-    ("model", "imm", "track.model"),
+    ("model", "kalman", "track.model"),
     ("colour", 1, "track.colour"),
 ])
 def test_bad_track_values_are_refused(key: str, value: object, match: str) -> None:
