@@ -237,6 +237,20 @@ def _needs_start(x: np.ndarray, p: np.ndarray, live: bool, gated_run: int, apart
 
 
 @njit(cache=True)
+def _start(x: np.ndarray, p: np.ndarray, t: float, live: bool, i: int, k: int,
+           snap_t: np.ndarray, snap_xyz: np.ndarray, snap_var: np.ndarray, n_snap: int,
+           dims: int, m: int, fpar: np.ndarray, segment: np.ndarray, lost: np.ndarray) -> bool:
+    """Start or reacquire tag i at epoch k (counting a loss, marking the segment); return
+    False where there is nothing to start from."""
+    if live:
+        lost[i] += 1
+    if _acquire(x, p, t, live, snap_t[i], snap_xyz[i], snap_var[i], n_snap, dims, m, fpar) == 0:
+        return False
+    segment[i, k] = True
+    return True
+
+
+@njit(cache=True)
 def _apart(x: np.ndarray, p: np.ndarray, at_xyz: np.ndarray, at_var: float, apart_run: int,
            dims: int, fpar: np.ndarray) -> int:
     """Return the count of snapshot fixes in a row the track disagrees with, after this epoch's."""
@@ -282,19 +296,14 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
             if not np.isfinite(t):
                 continue
             if _needs_start(x, p, live, gated_run, apart_run, low, high, dims, fpar, ipar):
-                if live:
-                    lost[i] += 1
-                got = _acquire(x, p, t, live, snap_t[i], snap_xyz[i], snap_var[i], n_snap,
-                               dims, m, fpar)
-                if got == 0:
+                if not _start(x, p, t, live, i, k, snap_t, snap_xyz, snap_var, n_snap, dims, m,
+                              fpar, segment, lost):
                     continue
                 live, t_last, gated_run, apart_run = True, t, 0, 0
-                segment[i, k] = True
-            dt = t - t_last
-            _predict(x, p, dt, dims, m, psd, damping, fpar, fa, qa, f, tmp)
+            _predict(x, p, t - t_last, dims, m, psd, damping, fpar, fa, qa, f, tmp)
             out_xp[i, k] = x
             out_pp[i, k] = p
-            out_dt[i, k] = dt
+            out_dt[i, k] = t - t_last
             if ok[i, k]:
                 y, s_var, gated = _update(x, p, anchors, a[i, k], b[i, k], z[i, k],
                                           var[i, k], dims, fpar, ipar, pht)
@@ -463,19 +472,14 @@ def frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.n
             if not np.isfinite(t):
                 continue
             if _needs_start(x, p, live, gated_run, apart_run, low, high, dims, fpar, ipar):
-                if live:
-                    lost[i] += 1
-                got = _acquire(x, p, t, live, snap_t[i], snap_xyz[i], snap_var[i], n_snap,
-                               dims, m, fpar)
-                if got == 0:
+                if not _start(x, p, t, live, i, k, snap_t, snap_xyz, snap_var, n_snap, dims, m,
+                              fpar, segment, lost):
                     continue
                 live, t_last, gated_run, apart_run = True, t, 0, 0
-                segment[i, k] = True
-            dt = t - t_last
-            _predict(x, p, dt, dims, m, psd, damping, fpar, fa, qa, f, tmp)
+            _predict(x, p, t - t_last, dims, m, psd, damping, fpar, fa, qa, f, tmp)
             out_xp[i, k] = x
             out_pp[i, k] = p
-            out_dt[i, k] = dt
+            out_dt[i, k] = t - t_last
             for c in range(n_k):
                 heard[c] = np.isfinite(toa[i, k, c])
             used_any, gated_any = _frame_update(x, p, anchors, toa[i, k], var[i, k], heard,
