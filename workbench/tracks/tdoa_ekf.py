@@ -3,8 +3,9 @@
 State per tag [p, v] (constant velocity) or [p, v, a] (constant acceleration),
 workbench/tracks/motion.py; or two constant-velocity models, quiet and manoeuvring, mixed
 by an IMM (workbench/tracks/imm.py; numpy loop only). A measurement is a weighted sum of
-distances to the anchors, z = sum_k c_k |p - A_k|, with H = [sum_k c_k u_k^T, 0] (u_k the unit vector from anchor k
-to p). A logged sample of anchors (a, b) is c = e_b - e_a (ddiff = |p - b| - |p - a|).
+distances to the anchors, z = sum_k c_k |p - A_k|, with H = [sum_k c_k u_k^T, 0] (u_k the
+unit vector from anchor k to p). A logged sample of anchors (a, b) is c = e_b - e_a
+(ddiff = |p - b| - |p - a|).
 
 Epochs are the times at which measurements arrive: one logged sample (:class:`PairEpochs`),
 or one RANGE frame after clock mapping (:class:`FrameEpochs`). At each epoch the state is
