@@ -10,7 +10,7 @@ for the numpy lockstep loop and the compiled one (workbench/tracks/kernel.py), a
 first call's wall time in a fresh process, with numba compiling and with its cache; then the
 raw pipeline's frames of the bundled drone flight (the epochs tdoa-track hands to the EKF,
 each frame's reference pairs whitened and updated one scalar at a time) through both loops,
-in pair measurements per CPU second, and the IMM (numpy loop) over the same frames.
+in pair measurements per CPU second, and the IMM over the same frames (both loops).
 Part 2 replays the bundled drone flight and the two scenarios of benchmarks/scenarios
 (simulated here into a temporary directory) with tdoa-kf / tdoa-track and tdoa-rts /
 tdoa-smooth. RMSE is printed over the frames both methods of a pair fixed ("common": a
@@ -129,10 +129,11 @@ def frame_throughput() -> None:
           "late anchors' included)")
     print(f"{'loop':<9} {'tags':>5} {'frames':>7} {'pairs':>7} {'CPU s':>7} {'meas/s':>9} "
           f"{'frames/s':>9}   (CPU s per run; compiled: the mean of 50 runs)")
-    for label, compiled in (("numpy", False), ("compiled", True), ("imm", False)):
+    for label, compiled in (("numpy", False), ("compiled", True), ("imm-numpy", False),
+                            ("imm-comp", True)):
         for anchors, epochs, snaps, kw in calls:
             kw = {**kw, "compiled": compiled}
-            if label == "imm":  # the IMM (numpy loop) with the pipeline's other settings
+            if label.startswith("imm"):  # the IMM with the pipeline's other settings
                 kw["cfg"] = replace(kw["cfg"], model=MotionModel.IMM)  # type: ignore[type-var]
             repeat = 50 if compiled else 1
             start = time.process_time()

@@ -19,6 +19,8 @@ import math
 import numpy as np
 from numba import njit
 
+from workbench.tracks import imm
+
 #: Layout of the float parameters array (``fpar``).
 F_GATE, F_HUBER_K, F_SNAP_GATE, F_LOST_VAR, F_REACQ_AGE, F_VEL_VAR, F_ACC_VAR = range(7)
 F_REOPEN_VAR, F_MAX_DT, F_NLOS = range(7, 10)
@@ -176,9 +178,9 @@ def _update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, a: int, b: int, z
 @njit(cache=True)
 def _update_coef(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, coef: np.ndarray,
                  z: float, dims: int, fpar: np.ndarray, ipar: np.ndarray,
-                 pht: np.ndarray) -> tuple[bool, bool]:
+                 pht: np.ndarray) -> tuple[bool, float, float]:
     """Update with the whitened z = sum_k coef_k |p - A_k| (unit variance); return
-    (rejected, used)."""
+    (rejected, innovation, its variance)."""
     hp = np.zeros(dims)
     y = z
     for k in range(anchors.shape[0]):
@@ -192,8 +194,14 @@ def _update_coef(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, coef: np.nda
         c = coef[k] / max(r, 1e-9)
         for d in range(dims):
             hp[d] += c * (x[d] - anchors[k, d])
-    _, gated = _apply(x, p, hp, y, 1.0, dims, fpar, ipar, pht)
-    return gated, not gated
+    s_var, gated = _apply(x, p, hp, y, 1.0, dims, fpar, ipar, pht)
+    return gated, y, s_var
+
+
+@njit(cache=True)
+def _loglik(y: float, s_var: float, gate: float) -> float:
+    """Return the capped Gaussian log-likelihood of one innovation (imm.log_likelihood)."""
+    return -0.5 * (min(y * y / s_var, gate**2) + math.log(2.0 * np.pi * s_var))
 
 
 @njit(cache=True)
@@ -365,9 +373,10 @@ def _nlos_keep(p: np.ndarray, toa: np.ndarray, var: np.ndarray, heard: np.ndarra
 def _frame_update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, toa: np.ndarray,
                   var: np.ndarray, heard: np.ndarray, dims: int, fpar: np.ndarray,
                   ipar: np.ndarray, pht: np.ndarray, pa: np.ndarray, pb: np.ndarray,
-                  innov: np.ndarray, sig: np.ndarray, rej: np.ndarray) -> tuple[bool, bool]:
+                  innov: np.ndarray, sig: np.ndarray, rej: np.ndarray
+                  ) -> tuple[bool, bool, float]:
     """Update with one frame's reference pairs, whitened; fill the pair slots (M,); return
-    (any measurement used, any rejected).
+    (any measurement used, any rejected, the log-likelihood of the pairs).
 
     toa, var, heard (K,) the frame's arrivals x c, their variances and which are finite.
     The pairs, their whitening by the Cholesky factor of R = diag(v_b) + v_ref 1 1^T and
@@ -392,6 +401,7 @@ def _frame_update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, toa: np.nda
     for k in range(n_k):
         gated_any = gated_any or (heard[k] and not keep[k])
     used_any = False
+    loglik = 0.0
     if n_b > 0:
         v_ref = var[ref]
         chol = np.zeros((n_b, n_b))
@@ -424,9 +434,11 @@ def _frame_update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, toa: np.nda
             for k in range(n_k):
                 coef_w[j, k] /= chol[j, j]
         for j in range(n_b):
-            gated, used = _update_coef(x, p, anchors, coef_w[j], z_w[j], dims, fpar, ipar, pht)
+            gated, y, s_var = _update_coef(x, p, anchors, coef_w[j], z_w[j], dims, fpar, ipar,
+                                           pht)
+            loglik += _loglik(y, s_var, fpar[F_GATE])
             rej[j] = gated
-            used_any = used_any or used
+            used_any = used_any or not gated
             gated_any = gated_any or gated
     slot = n_b
     for c in range(n_k):  # a late anchor is rejected with the pair it would have made
@@ -437,7 +449,7 @@ def _frame_update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, toa: np.nda
             rej[slot] = True
             innov[slot] = (toa[c] - toa[ref0]) - (r[c] - r[ref0])
             slot += 1
-    return used_any, gated_any
+    return used_any, gated_any, loglik
 
 
 @njit(cache=True)
@@ -482,9 +494,9 @@ def frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.n
             out_dt[i, k] = t - t_last
             for c in range(n_k):
                 heard[c] = np.isfinite(toa[i, k, c])
-            used_any, gated_any = _frame_update(x, p, anchors, toa[i, k], var[i, k], heard,
-                                                dims, fpar, ipar, pht, pa[i, k], pb[i, k],
-                                                innov[i, k], sig[i, k], rej[i, k])
+            used_any, gated_any, _ = _frame_update(x, p, anchors, toa[i, k], var[i, k], heard,
+                                                   dims, fpar, ipar, pht, pa[i, k], pb[i, k],
+                                                   innov[i, k], sig[i, k], rej[i, k])
             if used_any:
                 gated_run = 0
             elif gated_any:
@@ -493,4 +505,132 @@ def frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.n
             t_last = t
             out_x[i, k] = x
             out_p[i, k] = p
+            live_all[i, k] = True
+
+
+@njit(cache=True)
+def _moments(w: np.ndarray, xs: np.ndarray, ps: np.ndarray, x: np.ndarray,
+             p: np.ndarray) -> None:
+    """Fill x (nx,), p (nx, nx) with the moments of the mixture sum_i w_i N(xs_i, ps_i)."""
+    nx = x.shape[0]
+    x[:] = 0.0
+    p[:] = 0.0
+    for i in range(xs.shape[0]):
+        for a in range(nx):
+            x[a] += w[i] * xs[i, a]
+    for i in range(xs.shape[0]):
+        for a in range(nx):
+            for b in range(nx):
+                p[a, b] += w[i] * (ps[i, a, b] + (xs[i, a] - x[a]) * (xs[i, b] - x[b]))
+    for a in range(nx):
+        for b in range(a + 1, nx):
+            v = 0.5 * (p[a, b] + p[b, a])
+            p[a, b] = v
+            p[b, a] = v
+
+
+@njit(cache=True)
+def imm_frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.ndarray,
+                    snap_t: np.ndarray, snap_xyz: np.ndarray, snap_var: np.ndarray,
+                    at_xyz: np.ndarray, at_var: np.ndarray, low: np.ndarray, high: np.ndarray,
+                    psd: np.ndarray, damping: np.ndarray, fpar: np.ndarray, ipar: np.ndarray,
+                    imm_par: np.ndarray, out_x: np.ndarray, out_p: np.ndarray,
+                    out_xp: np.ndarray, out_pp: np.ndarray, out_dt: np.ndarray,
+                    segment: np.ndarray, live_all: np.ndarray, pa: np.ndarray, pb: np.ndarray,
+                    innov: np.ndarray, sig: np.ndarray, rej: np.ndarray, lost: np.ndarray,
+                    prob: np.ndarray) -> None:
+    """Run the IMM track (workbench/tracks/imm.py) of T tags over E frames: as
+    :func:`frame_track`, with psd (2, dims) the two models' densities, imm_par (rates
+    quiet -> manoeuvring and back, 1/s; the manoeuvring probability at a start) and prob
+    (T, E, 2) the model probabilities."""
+    dims = anchors.shape[1]
+    m = ipar[I_ORDER]
+    nx = m * dims
+    n_k, n_m = anchors.shape[0], pa.shape[2]
+    fa, qa = np.zeros((m, m)), np.zeros((dims, m, m))
+    f, tmp, pht = np.zeros((nx, nx)), np.zeros((nx, nx)), np.zeros(nx)
+    heard = np.empty(n_k, np.bool_)
+    xm, pm = np.zeros((2, nx)), np.zeros((2, nx, nx))
+    x0, p0 = np.zeros((2, nx)), np.zeros((2, nx, nx))
+    xp, pp = np.zeros((2, nx)), np.zeros((2, nx, nx))
+    mu, c, w, ll = np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2)
+    pi = np.zeros((2, 2))
+    b_pa, b_pb = np.zeros((2, n_m), np.int64), np.zeros((2, n_m), np.int64)
+    b_in, b_sig, b_rej = np.zeros((2, n_m)), np.zeros((2, n_m)), np.zeros((2, n_m), np.bool_)
+    flags = np.zeros((2, 2), np.bool_)
+    rate = imm_par[0] + imm_par[1]
+    for i in range(t_s.shape[0]):
+        x, p = np.zeros(nx), np.eye(nx)
+        xm[:] = 0.0
+        pm[:] = 0.0
+        for j in range(2):
+            for a in range(nx):
+                pm[j, a, a] = 1.0
+        mu[0], mu[1] = 1.0 - imm_par[2], imm_par[2]
+        live, t_last, gated_run, apart_run = False, np.nan, 0, 0
+        n_snap = 0
+        while n_snap < snap_t.shape[1] and np.isfinite(snap_t[i, n_snap]):
+            n_snap += 1
+        for k in range(t_s.shape[1]):
+            t = t_s[i, k]
+            if not np.isfinite(t):
+                continue
+            if _needs_start(x, p, live, gated_run, apart_run, low, high, dims, fpar, ipar):
+                if not _start(x, p, t, live, i, k, snap_t, snap_xyz, snap_var, n_snap, dims, m,
+                              fpar, segment, lost):
+                    continue
+                live, t_last, gated_run, apart_run = True, t, 0, 0
+                for j in range(2):
+                    xm[j] = x
+                    pm[j] = p
+                mu[0], mu[1] = 1.0 - imm_par[2], imm_par[2]
+            dt = t - t_last
+            moved = -math.expm1(-rate * dt)
+            pi[0, 1] = imm_par[0] / rate * moved
+            pi[1, 0] = imm_par[1] / rate * moved
+            pi[0, 0] = 1.0 - pi[0, 1]
+            pi[1, 1] = 1.0 - pi[1, 0]
+            for j in range(2):  # mixing
+                c[j] = max(pi[0, j] * mu[0] + pi[1, j] * mu[1], imm.MU_FLOOR)
+                for q in range(2):
+                    w[q] = pi[q, j] * mu[q] / c[j]
+                _moments(w, xm, pm, x0[j], p0[j])
+            for c_k in range(n_k):
+                heard[c_k] = np.isfinite(toa[i, k, c_k])
+            for j in range(2):
+                xj, pj = x0[j].copy(), p0[j].copy()
+                _predict(xj, pj, dt, dims, m, psd[j], damping, fpar, fa, qa, f, tmp)
+                xp[j] = xj
+                pp[j] = pj
+                b_pa[j] = -1
+                b_pb[j] = -1
+                b_in[j] = np.nan
+                b_sig[j] = np.nan
+                b_rej[j] = False
+                used, gated, ll[j] = _frame_update(xj, pj, anchors, toa[i, k], var[i, k], heard,
+                                                   dims, fpar, ipar, pht, b_pa[j], b_pb[j],
+                                                   b_in[j], b_sig[j], b_rej[j])
+                flags[j, 0], flags[j, 1] = used, gated
+                xm[j] = xj
+                pm[j] = pj
+            top = max(ll[0], ll[1])
+            for j in range(2):
+                mu[j] = max(c[j] * math.exp(ll[j] - top), imm.MU_FLOOR)
+            total = mu[0] + mu[1]
+            mu[0], mu[1] = mu[0] / total, mu[1] / total
+            _moments(mu, xm, pm, x, p)
+            _moments(c, xp, pp, out_xp[i, k], out_pp[i, k])
+            out_dt[i, k] = dt
+            h = 1 if c[1] > c[0] else 0
+            pa[i, k], pb[i, k], innov[i, k] = b_pa[h], b_pb[h], b_in[h]
+            sig[i, k], rej[i, k] = b_sig[h], b_rej[h]
+            if flags[h, 0]:
+                gated_run = 0
+            elif flags[h, 1]:
+                gated_run += 1
+            apart_run = _apart(x, p, at_xyz[i, k], at_var[i, k], apart_run, dims, fpar)
+            t_last = t
+            out_x[i, k] = x
+            out_p[i, k] = p
+            prob[i, k] = mu
             live_all[i, k] = True

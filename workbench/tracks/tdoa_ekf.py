@@ -2,10 +2,10 @@
 
 State per tag [p, v] (constant velocity) or [p, v, a] (constant acceleration),
 workbench/tracks/motion.py; or two constant-velocity models, quiet and manoeuvring, mixed
-by an IMM (workbench/tracks/imm.py; numpy loop only). A measurement is a weighted sum of
-distances to the anchors, z = sum_k c_k |p - A_k|, with H = [sum_k c_k u_k^T, 0] (u_k the
-unit vector from anchor k to p). A logged sample of anchors (a, b) is c = e_b - e_a
-(ddiff = |p - b| - |p - a|).
+by an IMM (workbench/tracks/imm.py; compiled for frames, not for logged samples). A
+measurement is a weighted sum of distances to the anchors, z = sum_k c_k |p - A_k|, with
+H = [sum_k c_k u_k^T, 0] (u_k the unit vector from anchor k to p). A logged sample of
+anchors (a, b) is c = e_b - e_a (ddiff = |p - b| - |p - a|).
 
 Epochs are the times at which measurements arrive: one logged sample (:class:`PairEpochs`),
 or one RANGE frame after clock mapping (:class:`FrameEpochs`). At each epoch the state is
@@ -475,13 +475,21 @@ def _compiled_frames(anchors: np.ndarray, frames: FrameEpochs, snaps: Snapshots,
     innov, sig = np.full((t_count, e_count, m), np.nan), np.full((t_count, e_count, m), np.nan)
     rej = np.zeros((t_count, e_count, m), bool)
     f64 = np.ascontiguousarray
-    kernel.frame_track(
-        f64(anchors), f64(frames.t_s, float), f64(frames.toa_m, float),
-        f64(frames.var_m2, float), *_snapshot_args(frames.t_s, snaps, dims), *bounds,
-        *_kernel_params(cfg, dims), out_x, out_p, out_xp, out_pp, dt_all, segment, live,
-        pa, pb, innov, sig, rej, lost)
+    args = (f64(anchors), f64(frames.t_s, float), f64(frames.toa_m, float),
+            f64(frames.var_m2, float), *_snapshot_args(frames.t_s, snaps, dims), *bounds)
+    psd, damping, fpar, ipar = _kernel_params(cfg, dims)
+    if cfg.model is not MotionModel.IMM:
+        kernel.frame_track(*args, psd, damping, fpar, ipar, out_x, out_p, out_xp, out_pp,
+                           dt_all, segment, live, pa, pb, innov, sig, rej, lost)
+        return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live, pa, pb, innov,
+                           sig, rej, lost, np.zeros((t_count, e_count, 0)))
+    psd2 = np.stack([psd, axis_psd(dims, cfg.imm_psd_high, cfg.vertical_psd_ratio)])
+    imm_par = np.array([cfg.imm_to_high_per_s, cfg.imm_to_low_per_s, cfg.imm_init_high])
+    prob = np.full((t_count, e_count, 2), np.nan)
+    kernel.imm_frame_track(*args, psd2, damping, fpar, ipar, imm_par, out_x, out_p, out_xp,
+                           out_pp, dt_all, segment, live, pa, pb, innov, sig, rej, lost, prob)
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live, pa, pb, innov,
-                       sig, rej, lost, np.zeros((t_count, e_count, 0)))
+                       sig, rej, lost, prob)
 
 
 def _measure_frame(st: _State, anchors: np.ndarray, toa_raw: np.ndarray, var_raw: np.ndarray,
@@ -601,14 +609,14 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
     snapshot fixes to start and reacquire from; ``bounds_m`` (low (3,), high (3,)): a
     track that leaves them is lost. ``compiled``: run the compiled loop
     (workbench/tracks/kernel.py), logged samples or frames; False runs the numpy lockstep
-    loop, its reference. The IMM (``model = "imm"``) always runs the numpy loop.
+    loop, its reference. The IMM (``model = "imm"``) over logged samples runs the numpy loop.
     """
     cfg = cfg or TrackConfig()
     anchors = _validate(anchors_m, epochs.t_s, snaps, dims)
     is_imm = cfg.model is MotionModel.IMM
     if compiled and not is_imm and isinstance(epochs, PairEpochs):
         return _compiled_pairs(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims))
-    if compiled and not is_imm and isinstance(epochs, FrameEpochs):
+    if compiled and isinstance(epochs, FrameEpochs):
         return _compiled_frames(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims))
     t_count, e_count = epochs.t_s.shape
     k_count = len(anchors)

@@ -112,6 +112,27 @@ def test_compiled_frame_loop_equals_the_numpy_loop_through_loss_gaps_and_padding
     _assert_same(compiled, run_track(ANCHORS, frames, snaps, bounds_m=bounds, compiled=False))
 
 
+@pytest.mark.parametrize("gaps", [False, True])
+def test_compiled_imm_frame_loop_equals_the_numpy_loop(gaps: bool) -> None:
+    epochs, snaps, _ = _frame_stream(15)
+    cfg = TrackConfig(model=MotionModel.IMM, psd=0.5, imm_psd_high=30.0,
+                      vertical_psd_ratio=0.3, damping_s=2.0)
+    if gaps:
+        t = epochs.t_s.copy()
+        t[:, 300:] += 3.0
+        t[1, -100:] = np.nan
+        toa = epochs.toa_m.copy()
+        toa[0, 200:220] += np.array([0, 3.0, 0, -3.0, 0, 3.0])
+        epochs = FrameEpochs(t, toa, epochs.var_m2)
+        xyz = snaps.xyz_m.copy()
+        xyz[0, 0] += 6.0  # starts 6 m off: lost, then reacquired
+        snaps = Snapshots(t[:, ::5], xyz, snaps.var_m2)
+    compiled = run_track(ANCHORS, epochs, snaps, cfg=cfg, compiled=True)
+    assert np.nanmax(compiled.model_prob[..., 1]) > 0.5 > np.nanmin(compiled.model_prob[..., 1])
+    assert not gaps or compiled.lost[0] >= 1
+    _assert_same(compiled, run_track(ANCHORS, epochs, snaps, cfg=cfg, compiled=False))
+
+
 def test_importing_the_pipelines_does_not_import_numba() -> None:
     code = ("import sys, workbench.pipelines.tdoa_track, workbench.tracks.tdoa_ekf; "
             "sys.exit('numba' in sys.modules)")
