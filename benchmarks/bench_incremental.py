@@ -19,7 +19,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from bench_replay import make_log
+from bench_replay import add_log_arguments, make_log
 
 CHILD = """
 import json, resource, sys, time
@@ -61,13 +61,7 @@ def run_mode(log: Path, method: str, window_s: float, noise: str) -> dict[str, o
 def main() -> None:
     """Run every mode and print its figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--log", type=Path, help="replay this log instead of simulating one")
-    ap.add_argument("--keep", type=Path, help="write the simulated log here (and keep it)")
-    ap.add_argument("--method", default="tdoa-kf")
-    ap.add_argument("--duration", type=float, default=600.0)
-    ap.add_argument("--anchors", type=int, default=8)
-    ap.add_argument("--tags", type=int, default=10)
-    ap.add_argument("--rate", type=float, default=50.0)
+    add_log_arguments(ap)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         log = args.log or args.keep or Path(tmp) / "bench.mcap"

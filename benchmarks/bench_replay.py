@@ -73,9 +73,8 @@ def trf_us_per_fix(lg: Any, frames_t_ns: np.ndarray, n_frames: int) -> tuple[flo
     return r.timings_s["solve"] / len(r.estimates) * 1e6, len(r.estimates)
 
 
-def main() -> None:
-    """Run the benchmark and print its figures."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_log_arguments(ap: argparse.ArgumentParser) -> None:
+    """Add the options of the replayed log: --log or the simulated session (make_log's args)."""
     ap.add_argument("--log", type=Path, help="replay this log instead of simulating one")
     ap.add_argument("--keep", type=Path, help="write the simulated log here (and keep it)")
     ap.add_argument("--method", default="tdoa-kf")
@@ -83,6 +82,12 @@ def main() -> None:
     ap.add_argument("--anchors", type=int, default=8)
     ap.add_argument("--tags", type=int, default=10)
     ap.add_argument("--rate", type=float, default=50.0)
+
+
+def main() -> None:
+    """Run the benchmark and print its figures."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_log_arguments(ap)
     ap.add_argument("--trf-fixes", type=int, default=500, help="frames for the TRF per-fix figure")
     ap.add_argument("--workers", type=int, default=0,
                     help="solver processes, as uwb-replay --workers (default: one per core)")

@@ -31,31 +31,36 @@ class TrackMode(enum.StrEnum):
     SMOOTH = "smooth"  # EKF, then RTS over the whole track (offline)
 
 
+#: The EKF's own defaults: the [track] keys that tune it default to them (one source).
+_EKF = TrackConfig()
+
+
 @dataclass(frozen=True, slots=True)
 class TrackParams:
-    """The track stage: the EKF's tuning (workbench/tracks/tdoa_ekf.py) and the output rate."""
+    """The track stage: the EKF's tuning (workbench/tracks/tdoa_ekf.py, whose
+    :class:`TrackConfig` holds the defaults and their meaning) and the output rate."""
 
     mode: TrackMode = TrackMode.OFF
-    model: MotionModel = MotionModel.CV
-    psd: float = 5.0
-    vertical_psd_ratio: float = 1.0
-    damping_s: float = 0.0
-    vertical_damping_s: float = 0.0
-    gate_sigma: float = 4.0
-    huber_k: float = 1.345
-    huber_iters: int = 3
-    nlos_sigma: float = 5.0
-    reset_after: int = 10
-    snapshot_gate_sigma: float = 5.0
-    lost_sigma_m: float = 3.0
-    reacquire_age_s: float = 1.0
-    init_vel_sigma_m_s: float = 1.0
-    reopen_pos_sigma_m: float = 1.0
-    max_dt_s: float = 2.0
-    imm_psd_high: float = 100.0
-    imm_to_high_per_s: float = 0.2
-    imm_to_low_per_s: float = 2.0
-    imm_init_high: float = 0.2
+    model: MotionModel = _EKF.model
+    psd: float = _EKF.psd
+    vertical_psd_ratio: float = _EKF.vertical_psd_ratio
+    damping_s: float = _EKF.damping_s
+    vertical_damping_s: float = _EKF.vertical_damping_s
+    gate_sigma: float = _EKF.gate_sigma
+    huber_k: float = _EKF.huber_k
+    huber_iters: int = _EKF.huber_iters
+    nlos_sigma: float = _EKF.nlos_sigma
+    reset_after: int = _EKF.reset_after
+    snapshot_gate_sigma: float = _EKF.snapshot_gate_sigma
+    lost_sigma_m: float = _EKF.lost_sigma_m
+    reacquire_age_s: float = _EKF.reacquire_age_s
+    init_vel_sigma_m_s: float = _EKF.init_vel_sigma_m_s
+    reopen_pos_sigma_m: float = _EKF.reopen_pos_sigma_m
+    max_dt_s: float = _EKF.max_dt_s
+    imm_psd_high: float = _EKF.imm_psd_high
+    imm_to_high_per_s: float = _EKF.imm_to_high_per_s
+    imm_to_low_per_s: float = _EKF.imm_to_low_per_s
+    imm_init_high: float = _EKF.imm_init_high
     #: Output at this fixed rate per tag, Hz; 0: one row per frame (or logged sample).
     rate_hz: float = 0.0
     #: Logged samples: 1-sigma of a sample, m; 0 takes each sample's var_m2 (else window.sigma_m).
