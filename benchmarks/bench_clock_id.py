@@ -21,7 +21,7 @@ import numpy as np
 
 from analyses.table2.bounds import arrival_sigmas_m
 from workbench.clocks.identify import identify_clocks
-from workbench.epochs.tdoa import assemble_epochs
+from workbench.epochs.assembly import assemble_epochs
 from workbench.logformat.reader import read_log
 from workbench.pipelines.config import MethodConfig
 from workbench.replay.run import replay

@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 import pandas as pd
 
-from workbench.clocks.base import SyncTable
+from workbench.clocks.base import ClockParams, SyncTable
 
 
 class Rows:
@@ -42,6 +42,16 @@ class Rows:
     def view(self) -> np.ndarray:
         """Return the rows so far (a view: valid until the next append)."""
         return self._data[: self._n]
+
+    def widen(self, columns: np.ndarray) -> None:
+        """Append columns along the first axis of the tail: ``columns`` (n, m, ...) holds
+        their values for the rows so far (a clock column that appeared later)."""
+        tail = self._data.shape[1:]
+        grown = np.empty((len(self._data), tail[0] + columns.shape[1], *tail[1:]),
+                         dtype=self._data.dtype)
+        grown[: self._n, : tail[0]] = self._data[: self._n]
+        grown[: self._n, tail[0] :] = columns
+        self._data = grown
 
 
 def sync_rows(syncs: SyncTable, lo: int, hi: int) -> SyncTable:
@@ -74,6 +84,13 @@ class SyncBuffer:
         self._rx.append(chunk.rx_ticks)
         self._t_ns.append(chunk.t_ns)
 
+    def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray) -> None:
+        """Take the columns appended to the table since (``anchors`` and ``zeta_ticks`` are
+        every column's): not heard in the rows so far."""
+        new = len(anchors) - len(self.anchors)
+        self.anchors, self.zeta_ticks = anchors, zeta_ticks
+        self._rx.widen(np.full((len(self), new), np.nan))
+
     @property
     def table(self) -> SyncTable:
         """Return the rows so far as a SyncTable (views: valid until the next append)."""
@@ -89,7 +106,9 @@ class ClockStream(Protocol):
     ``query_ticks`` (n, K) against every SYNC so far (a causal model reads only the ones
     before each reception, so the later rows change nothing); ``trace`` is the clock
     trace of every SYNC so far. Fed the whole table at once, a stream is the model's
-    whole-log function.
+    whole-log function. ``widen`` takes clock columns appended to the table (an anchor
+    that restarted): ``anchors`` and ``zeta_ticks`` of every column, ``cols`` the Kalman
+    clock's parameters of every column (None for the other models).
     """
 
     def advance(self, chunk: SyncTable) -> None: ...
@@ -97,3 +116,6 @@ class ClockStream(Protocol):
     def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
     def trace(self) -> pd.DataFrame: ...
+
+    def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
+              cols: tuple[ClockParams, ...] | None) -> None: ...

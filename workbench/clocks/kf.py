@@ -42,8 +42,9 @@ from workbench.clocks.base import (
     trace_frame,
 )
 from workbench.clocks.history import Rows, SyncBuffer
-from workbench.clocks.noise import column_params
+from workbench.clocks.noise import column_params, fixed_params
 from workbench.model.constants import TICK_S
+from workbench.model.errors import MethodError
 
 
 @dataclass(frozen=True, slots=True)
@@ -171,6 +172,34 @@ class KfFilter:
         self._innov_var.append(innov_var)
         self._n_meas.append(n_meas)
 
+    def widen(self, cols: tuple[ClockParams, ...], t_tx_ticks: np.ndarray) -> None:
+        """Append the columns ``cols`` (not heard in the rows so far, whose TX times are
+        ``t_tx_ticks``): each filter is predicted over those rows as if it had been there."""
+        n = len(t_tx_ticks)
+        dts = np.diff(t_tx_ticks, prepend=t_tx_ticks[:1])
+        prior, post = np.empty((5, n, len(cols))), np.empty((5, n, len(cols)))
+        innov, innov_var = np.empty((n, len(cols))), np.empty((n, len(cols)))
+        for j, c in enumerate(cols):
+            p0 = initial_covariance(c)
+            state = (0.0, 0.0, float(p0[0, 0]), 0.0, float(p0[1, 1]), False)
+            q = process_noise_ticks(dts, c)
+            steps = (dts.tolist(), q[:, 0, 0].tolist(), q[:, 0, 1].tolist(), q[:, 1, 1].tolist())
+            pr, po, y, s, state = _filter_column([math.nan] * n, steps, c, state)
+            prior[:, :, j], post[:, :, j] = pr, po
+            innov[:, j], innov_var[:, j] = y, s
+            self._state.append(state)
+        self.cols = self.cols + cols
+        self._shift = np.append(self._shift, np.zeros(len(cols)))
+        self._shifted = np.append(self._shifted, np.zeros(len(cols), dtype=bool))
+        self._count = np.append(self._count, np.zeros(len(cols), dtype=np.int64))
+        self._x_prior.widen(_state(prior))
+        self._p_prior.widen(_cov(prior))
+        self._x_post.widen(_state(post))
+        self._p_post.widen(_cov(post))
+        self._innov.widen(innov)
+        self._innov_var.widen(innov_var)
+        self._n_meas.widen(np.zeros((n, len(cols)), dtype=np.int64))
+
     def history(self) -> KfHistory:
         """Return the history of every SYNC row so far (views: valid until the next chunk)."""
         return KfHistory(
@@ -222,6 +251,19 @@ class KfStream:
             self.params,
             hist.params,
         )
+
+    def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
+              cols: tuple[ClockParams, ...] | None) -> None:
+        """Take the columns appended to the table: ``cols`` every column's parameters (None:
+        the fixed noise source's for the new ones)."""
+        old = len(self.buffer.anchors)
+        new = cols[old : len(anchors)] if cols is not None else (fixed_params(self.params),) * (
+            len(anchors) - old)
+        if len(new) != len(anchors) - old:
+            raise MethodError(f"clock parameters for {len(cols or ())} columns; the table has "
+                              f"{len(anchors)}")
+        self.filter.widen(new, self.buffer.table.t_tx_ticks)
+        self.buffer.widen(anchors, zeta_ticks)
 
     def trace(self) -> pd.DataFrame:
         """Return the clock trace of the SYNCs so far."""

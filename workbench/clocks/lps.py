@@ -113,6 +113,17 @@ class LpsStream:
         self._ratio.append(ratio)
         self._ok.append(ok)
 
+    def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
+              cols: tuple[ClockParams, ...] | None = None) -> None:
+        """Take the columns appended to the table (every column's ``anchors``, ``zeta``)."""
+        new = len(anchors) - len(self.buffer.anchors)
+        n = len(self.buffer)
+        self.buffer.widen(anchors, zeta_ticks)
+        self._ratio.widen(np.full((n, new), np.nan))
+        self._ok.widen(np.zeros((n, new), dtype=bool))
+        self._state += [(float("nan"), 0)] * new
+        self._last += [None] * new
+
     def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return (t_sync, var, status) (n, K) of receptions against the SYNCs so far."""
         return _map(self.buffer.table, self._ratio.view, self._ok.view, query_ticks,

@@ -81,6 +81,12 @@ class WholeTableClock:
         self._trace = (len(self.buffer), est.trace)
         return est.t_sync_ticks, est.var_ticks2, est.status
 
+    def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
+              cols: tuple[ClockParams, ...] | None = None) -> None:
+        """Take the columns appended to the table (every column's ``anchors``, ``zeta``)."""
+        self.buffer.widen(anchors, zeta_ticks)
+        self._trace = None
+
     def trace(self) -> pd.DataFrame:
         """Return the clock trace of the SYNCs so far."""
         if self._trace is None or self._trace[0] != len(self.buffer):

@@ -87,6 +87,11 @@ class TwoSyncStream:
         """Return the clock trace of the SYNCs so far."""
         return _trace(self.buffer.table, self.params)
 
+    def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
+              cols: tuple[ClockParams, ...] | None = None) -> None:
+        """Take the columns appended to the table (every column's ``anchors``, ``zeta``)."""
+        self.buffer.widen(anchors, zeta_ticks)
+
 
 def _map(
     syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from workbench.clocks.identify import ClockIdentification, ClockNoise, identify_clocks
-from workbench.epochs.tdoa import assemble_epochs
+from workbench.epochs.assembly import assemble_epochs
 from workbench.model.errors import WorkbenchError
 from workbench.model.survey import Survey
 from workbench.pipelines.config import MethodConfig

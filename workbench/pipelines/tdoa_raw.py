@@ -11,7 +11,8 @@ import pandas as pd
 from workbench.clocks.base import ClockEstimate, ClockParams, ClockStatus, SyncTable
 from workbench.clocks.noise import column_params
 from workbench.clocks.registry import ClockModel, open_clock
-from workbench.epochs.tdoa import Epochs, FrameTable, assemble_epochs
+from workbench.epochs.assembly import assemble_epochs
+from workbench.epochs.tdoa import Epochs, FrameTable
 from workbench.measurements.params import PairMode
 from workbench.measurements.tdoa import (
     TdoaBatch,
@@ -217,6 +218,13 @@ class TimeBaseSolver:
         margin_m = config.solver.bounds_margin_m
         self.bounds = survey.bounds_m(margin_m) if margin_m >= 0 else None
         self.starts: TrackStarts = {}
+
+    def widen(self, base: TimeBase, cols: tuple[ClockParams, ...] | None = None) -> None:
+        """Take the clock columns appended to the time base (``base`` has every column);
+        ``cols`` the Kalman clock's parameters of every column."""
+        if len(base.column_names) > len(self.base.column_names):
+            self.clock.widen(base.column_names, base.zeta_ticks, cols)
+        self.base = base
 
     def push(
         self,

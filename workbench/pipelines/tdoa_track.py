@@ -22,7 +22,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
-from workbench.epochs.tdoa import Epochs, assemble_epochs
+from workbench.epochs.assembly import assemble_epochs
+from workbench.epochs.tdoa import Epochs
 from workbench.measurements.tdoa import anchor_variances_m2
 from workbench.model.survey import Survey
 from workbench.pipelines.config import MethodConfig

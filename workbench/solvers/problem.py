@@ -113,9 +113,15 @@ def int_pairs(pair: np.ndarray, name: str, k: int) -> np.ndarray:
     return arr
 
 
+def anchor_centroid(anchors: np.ndarray) -> np.ndarray:
+    """Return the centroid of the distinct anchor positions: a restarted anchor's second
+    clock column is the same anchor, and does not pull it."""
+    return np.unique(anchors, axis=0).mean(axis=0)
+
+
 def _start_points(x0: np.ndarray | None, anchors: np.ndarray, n: int) -> np.ndarray:
     dims = anchors.shape[1]
-    start = np.tile(anchors.mean(axis=0), (n, 1))
+    start = np.tile(anchor_centroid(anchors), (n, 1))
     if x0 is None:
         return start
     x = np.asarray(x0, dtype=float)

@@ -30,6 +30,7 @@ from workbench.solvers.problem import (
     Loss,
     TdoaProblem,
     Whitener,
+    anchor_centroid,
     build_problem,
     int_pairs,
     loss_weights,
@@ -159,7 +160,7 @@ def _diverged(anchors: np.ndarray, x: np.ndarray) -> np.ndarray:
     towards infinity, where every difference tends to its baseline's projection and the cost
     keeps falling; such a "fix" is no position.
     """
-    centre = anchors.mean(axis=0)
+    centre = anchor_centroid(anchors)
     span = max(float(np.linalg.norm(anchors.max(axis=0) - anchors.min(axis=0))), 1.0)
     return np.linalg.norm(x - centre, axis=1) > _DIVERGED_SPANS * span
 

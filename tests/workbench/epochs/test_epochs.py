@@ -10,8 +10,9 @@ import pandas as pd
 import pytest
 
 from tests.support.tdoa_synth import SYNC_M, SynthLog, make_log
+from workbench.epochs.assembly import assemble_epochs
 from workbench.epochs.params import EpochParams
-from workbench.epochs.tdoa import Epochs, assemble_epochs
+from workbench.epochs.tdoa import Epochs
 from workbench.model.constants import C_AIR_M_S, TICK_S
 from workbench.model.errors import MethodError
 
@@ -71,8 +72,9 @@ def test_an_anchor_reboot_starts_a_new_clock_column() -> None:
     lg = make_log(6, duration_s=20.0, reboots={"B": 10.02})
     ep, counts = _one(lg)
     assert counts["clock_columns"] == 4
-    assert [ep.anchors[i] for i in ep.column_anchor] == ["A", "B", "B", "C"]
-    b_old, b_new = ep.syncs.rx_ticks[:, 1], ep.syncs.rx_ticks[:, 2]
+    # each anchor's first power-up is its own column; a later one is appended
+    assert [ep.anchors[i] for i in ep.column_anchor] == ["A", "B", "C", "B"]
+    b_old, b_new = ep.syncs.rx_ticks[:, 1], ep.syncs.rx_ticks[:, 3]
     assert np.isfinite(b_old[:100]).all() and np.isnan(b_old[100:]).all()
     assert np.isnan(b_new[:100]).all() and np.isfinite(b_new[100:]).all()
 

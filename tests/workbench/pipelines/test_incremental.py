@@ -11,7 +11,7 @@ import pytest
 
 from workbench.clocks.base import NoiseSource
 from workbench.clocks.noise import column_params
-from workbench.epochs.tdoa import assemble_epochs
+from workbench.epochs.assembly import assemble_epochs
 from workbench.logformat.reader import Log, read_log
 from workbench.model.errors import MethodError
 from workbench.pipelines.config import MethodConfig
@@ -138,7 +138,7 @@ def test_identified_noise_given_to_the_stream_gives_the_auto_replay(faulty: Log)
     first = whole.t_ns < parts[1].frames.t_ns[0]
     cols = column_params(parts[0].syncs, cfg.clock)
     windowed = run_windowed(faulty.rx, faulty.tx, faulty.survey, cfg, 1.0, boot=faulty.boot,
-                            cols=cols)
+                            cols=[cols, cols])
     np.testing.assert_array_equal(whole.fixes.xyz_m[first], windowed.fixes.xyz_m[first])
 
 

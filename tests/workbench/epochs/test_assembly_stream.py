@@ -1,0 +1,109 @@
+"""Epoch assembly fed in host-time windows hands out the one-window result: the same frames
+and SYNC rows whatever the window, across restarts, lost lines and missing sync_tx_ts; a
+reception later than the lag is counted, not placed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tests.support.tdoa_synth import SynthLog, make_log
+from workbench.epochs.assembly import (
+    EpochStream,
+    assemble_epochs,
+    join_parts,
+    stream_windows,
+)
+from workbench.epochs.params import EpochParams
+from workbench.epochs.tdoa import Epochs
+from workbench.model.errors import MethodError
+
+
+def _streamed(lg: SynthLog, window_s: float, lag_ns: int | None = None) -> tuple[
+        list[Epochs], dict[str, int], list[int]]:
+    stream = EpochStream(lg.survey, EpochParams(), lag_ns=lag_ns)
+    parts, columns = [], []
+    for rx, tx, boot, end in stream_windows(lg.rx, lg.tx, None, int(window_s * 1e9)):
+        got = stream.push(rx, tx, boot, end)
+        parts += got
+        columns += [len(p.epochs.column_anchor) for p in got]
+    parts += stream.close()
+    segments: dict[int, list[Epochs]] = {}
+    for p in parts:
+        segments.setdefault(p.segment, []).append(p.epochs)
+    return [join_parts(e) for _, e in sorted(segments.items())], stream.counts, columns
+
+
+def _same(a: Epochs, b: Epochs) -> None:
+    for got, want in ((a.frames.t_ns, b.frames.t_ns), (a.frames.tag, b.frames.tag),
+                      (a.frames.seq, b.frames.seq), (a.frames.rx_ticks, b.frames.rx_ticks),
+                      (a.frames.rxp_dbm, b.frames.rxp_dbm),
+                      (a.syncs.t_tx_ticks, b.syncs.t_tx_ticks),
+                      (a.syncs.rx_ticks, b.syncs.rx_ticks), (a.syncs.t_ns, b.syncs.t_ns),
+                      (a.column_anchor, b.column_anchor)):
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("window_s", [0.03, 0.4, 3.0])
+@pytest.mark.parametrize("extra", [True, False])
+def test_windows_hand_out_the_one_window_epochs(window_s: float, extra: bool) -> None:
+    # an anchor restart (a clock column appears mid-stream), 10 % lost lines, SYNCs matched
+    # by seq when the anchors do not report sync_tx_ts
+    lg = make_log(21, duration_s=15.0, loss_prob=0.1, reboots={"B": 7.03},
+                  with_sync_extra=extra)
+    whole, counts = assemble_epochs(lg.rx, lg.tx, lg.survey, EpochParams())
+    parts, stream_counts, columns = _streamed(lg, window_s)
+    assert stream_counts == counts and counts["clock_columns"] == 4
+    assert columns[0] == 3 and columns[-1] == 4  # B's second power-up appended as it came
+    assert len(parts) == len(whole) == 1
+    _same(parts[0], whole[0])
+
+
+def test_a_sync_node_restart_starts_a_second_time_base_in_the_stream() -> None:
+    lg = make_log(22, duration_s=12.0, reboots={"S": 6.05})
+    whole, counts = assemble_epochs(lg.rx, lg.tx, lg.survey, EpochParams())
+    parts, stream_counts, _ = _streamed(lg, 0.5)
+    assert counts["sync_clock_segments"] == 2 and stream_counts == counts
+    for a, b in zip(parts, whole, strict=True):
+        _same(a, b)
+
+
+def test_a_reception_later_than_the_lag_is_counted_and_left_out() -> None:
+    lg = make_log(23, duration_s=6.0)
+    rx = lg.rx.copy()
+    late = np.flatnonzero((rx["frame"] == "SYNC").to_numpy())[30]
+    # frame gaps of 50 ms, the shortest lag (100 ms): a SYNC epoch is handed out 50 ms after
+    # its first source, and this reception's gateway delivers it 200 ms late (less than the
+    # 250 ms that would read as a restart of the sync node's clock)
+    params = EpochParams(frame_gap_ms=50.0)
+    rx.loc[late, "t_ns"] += 200_000_000
+    rx = rx.sort_values("t_ns", kind="stable").reset_index(drop=True)
+    lg2 = SynthLog(**{**lg.__dict__, "rx": rx})
+    stream = EpochStream(lg.survey, params, lag_ns=100_000_000)
+    parts = []
+    for w_rx, w_tx, boot, end in stream_windows(lg2.rx, lg2.tx, None, 20_000_000):
+        parts += stream.push(w_rx, w_tx, boot, end)
+    parts += stream.close()
+    assert stream.counts["sync_receptions_late"] == 1
+    _, whole = assemble_epochs(lg2.rx, lg2.tx, lg2.survey, params)
+    assert whole["sync_receptions_late"] == 0  # one window: nothing is ever late
+
+
+def test_windows_must_come_in_time_order_and_the_lag_cover_two_frame_gaps() -> None:
+    lg = make_log(24, duration_s=2.0)
+    with pytest.raises(MethodError, match="at least two frame gaps"):
+        EpochStream(lg.survey, EpochParams(), lag_ns=600_000_000)
+    stream = EpochStream(lg.survey, EpochParams())
+    empty = lg.rx.iloc[:0]
+    stream.push(empty, lg.tx.iloc[:0], None, 2_000)
+    with pytest.raises(MethodError, match="time order"):
+        stream.push(empty, lg.tx.iloc[:0], None, 1_000)
+
+
+def test_tables_out_of_time_order_are_sorted_for_the_one_window_stream() -> None:
+    lg = make_log(25, duration_s=5.0)
+    shuffled = lg.rx.iloc[np.random.default_rng(0).permutation(len(lg.rx))]
+    a, _ = assemble_epochs(pd.DataFrame(shuffled), lg.tx, lg.survey, EpochParams())
+    b, _ = assemble_epochs(lg.rx, lg.tx, lg.survey, EpochParams())
+    _same(a[0], b[0])
