@@ -87,6 +87,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, metavar="N",
                    help="processes for the solve stage (default: one per core; 1: none)")
     p.add_argument("--list-methods", action="store_true", help="print the methods and exit")
+    p.add_argument("--stream", nargs="?", type=float, const=30.0, default=None,
+                   metavar="WINDOW_S",
+                   help="replay in bounded memory: read and solve in windows of WINDOW_S "
+                        "(default 30 s), estimates written as they come; causal forward-TDoA "
+                        "methods, no Rerun recording")
     for sink in SINKS:
         sink.add_arguments(p)
     add_rerun_arguments(p)
@@ -234,6 +239,8 @@ def run(args: argparse.Namespace) -> int:
     unknown = [n for n in names if n not in SUMMARIES]
     if unknown:  # before the pipelines load: a misspelt name answers at once
         raise WorkbenchError(f"unknown method {unknown[0]!r}; methods: {', '.join(SUMMARIES)}")
+    if args.stream is not None:
+        return _run_stream(args, names)
     from workbench.logformat.reader import read_log
     from workbench.model.survey import load_survey
     from workbench.pipelines.pool import warm
@@ -265,6 +272,46 @@ def run(args: argparse.Namespace) -> int:
     rrd = run_sinks(args, results, lg, default)
     if rrd is not None:
         print(f"rerun -> {rrd}  (open it with: rerun {rrd})")
+    return 0
+
+
+def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
+    """Replay each method over the log in windows (``--stream``) and print its summary."""
+    from analyses.metrics.accuracy import summarize
+    from workbench.model.survey import load_survey
+    from workbench.replay.run import estimates_format
+    from workbench.replay.stream import replay_stream
+
+    if args.rrd is not None or args.connect is not None or args.spawn:
+        raise WorkbenchError("--stream writes estimates and a summary, not a Rerun recording; "
+                             "replay the log whole for --rrd, --connect or --spawn")
+    if args.stream <= 0:
+        raise WorkbenchError(f"--stream window must be positive, got {args.stream} s")
+    if args.estimates is not None:
+        estimates_format(args.estimates)
+        if len(names) > 1:
+            raise WorkbenchError("--stream with --estimates takes one method at a time")
+    survey = None if args.survey is None else load_survey(args.survey)
+    blocks = []
+    for name in names:
+        r = replay_stream(args.log, name, config=args.config, survey=survey, tag=args.tag,
+                          estimates=args.estimates, window_s=args.stream)
+        lines = [f"method        {r.method}",
+                 f"fixes         {r.ok} ok of {r.fixes}",
+                 f"streamed      {r.events} radio events in {r.wall_s:.1f} s "
+                 f"({r.events / max(r.wall_s, 1e-9) / 1e3:.0f}k events/s), "
+                 f"peak RSS {r.peak_rss_mb:.0f} MB"]
+        if len(r.errors_m):
+            e = summarize(r.errors_m)
+            lines += [f"RMSE          {e.rmse_m:.3f} m", f"CEP50         {e.cep50_m:.3f} m",
+                      f"CEP95         {e.cep95_m:.3f} m"]
+        late = r.counts.get("sync_receptions_late", 0)
+        if late:
+            lines.append(f"late          {late} SYNC receptions after the stream's lag")
+        blocks.append("\n".join(lines))
+    print("\n\n".join(blocks))
+    if args.estimates is not None:
+        print(f"estimates -> {args.estimates}")
     return 0
 
 

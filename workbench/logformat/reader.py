@@ -275,6 +275,49 @@ def _make_log(scan: _LogScan, frames: dict[str, pd.DataFrame]) -> Log:
     )
 
 
+def tables_present(path: str | Path) -> set[str] | None:
+    """Return the tables the log at ``path`` holds rows of, from its summary's message
+    counts (None: no summary, as in a cut log)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import SeekingReader
+
+    try:
+        with Path(path).open("rb") as f:
+            summary = SeekingReader(f).get_summary()
+    except (McapError, ValueError, EOFError):
+        return None
+    except OSError as err:
+        raise LogFormatError(f"cannot read {path}: {err.strerror or err}") from err
+    if summary is None or summary.statistics is None:
+        return None
+    counts = summary.statistics.channel_message_counts
+    return {ch.topic for cid, ch in summary.channels.items()
+            if counts.get(cid, 0) and ch.topic in TABLES}
+
+
+def read_survey(path: str | Path) -> Survey | None:
+    """Return the survey attached to the log at ``path`` (None: none), read through the
+    summary's attachment index without reading the rest (a log without a summary is
+    walked)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import SeekingReader
+
+    p = Path(path)
+    try:
+        with p.open("rb") as f:
+            reader = SeekingReader(f)
+            if reader.get_summary() is not None:
+                for att in reader.iter_attachments():
+                    if att.name == SURVEY_ATTACHMENT:
+                        return parse_survey(att.data.decode("utf-8"), f"{p}:{SURVEY_ATTACHMENT}")
+                return None
+    except OSError as err:
+        raise LogFormatError(f"cannot read {p}: {err.strerror or err}") from err
+    except (McapError, ValueError, EOFError):
+        pass  # no readable summary (a cut log): walk it
+    return read_log(p, tables=set()).survey
+
+
 def iter_raw(path: str | Path, gateway: str | None = None) -> Iterator[RawChunk]:
     """Yield the raw byte chunks of ``gateway`` (or of every gateway) in file order."""
     scan = _LogScan(path)

@@ -1,0 +1,72 @@
+"""A streamed replay (chunks read in windows, estimates written by row group) gives the
+whole-log replay's estimates, bit for bit, with identified clocks too; what cannot stream
+is refused with one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from workbench.cli.replay import main as replay_main
+from workbench.logformat.reader import read_log
+from workbench.model.errors import MethodError
+from workbench.replay.run import replay
+from workbench.replay.stream import replay_stream
+
+SAMPLES = Path(__file__).resolve().parents[3] / "data_samples"
+
+
+@pytest.mark.parametrize(("name", "method", "window_s"), [
+    ("drone-flight", "tdoa-kf", 4.0),  # noise = "auto": identified in a first pass
+    ("paper-tdoa-300ms", "tdoa-lps", 7.0),
+    ("paper-tdoa-100ms", "tdoa-chan", 30.0),
+])
+def test_a_streamed_replay_writes_the_whole_log_estimates(
+        tmp_path: Path, name: str, method: str, window_s: float) -> None:
+    path = SAMPLES / f"{name}.mcap"
+    out = tmp_path / "fixes.parquet"
+    got = replay_stream(path, method, estimates=out, window_s=window_s)
+    want = replay(read_log(path), method).estimates
+    table = pd.read_parquet(out)
+    assert list(table.columns) == list(want.columns)
+    assert got.fixes == len(want) and got.ok == int((want["status"] == "ok").sum())
+    for col in want.columns:
+        a, b = table[col].to_numpy(), want[col].to_numpy()
+        if col in ("tag", "method", "status"):
+            np.testing.assert_array_equal(a.astype(str), b.astype(str))
+        else:
+            np.testing.assert_array_equal(a, b)
+    ok = want["status"] == "ok"
+    np.testing.assert_array_equal(np.sort(got.errors_m), np.sort(want["err_m"][ok].to_numpy()))
+
+
+def test_a_streamed_csv_matches_the_parquet(tmp_path: Path) -> None:
+    path = SAMPLES / "paper-tdoa-500ms.mcap"
+    replay_stream(path, "tdoa", estimates=tmp_path / "a.parquet", window_s=5.0)
+    replay_stream(path, "tdoa", estimates=tmp_path / "a.csv", window_s=5.0)
+    a, b = pd.read_parquet(tmp_path / "a.parquet"), pd.read_csv(tmp_path / "a.csv")
+    np.testing.assert_allclose(a["x_m"], b["x_m"], rtol=1e-15, atol=0)  # CSV: repr round trip
+    assert (a["status"].astype(str).to_numpy() == b["status"].to_numpy()).all()
+
+
+@pytest.mark.parametrize("method", ["tdoa-rts", "tdoa-smooth", "tdoa-meas", "twr-ekf"])
+def test_methods_that_need_the_whole_log_are_refused(method: str) -> None:
+    with pytest.raises(MethodError, match="cannot stream"):
+        replay_stream(SAMPLES / "paper-tdoa-300ms.mcap", method)
+
+
+def test_the_command_streams_and_refuses_a_rerun_output(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = str(SAMPLES / "paper-tdoa-300ms.mcap")
+    assert replay_main([log, "--method", "tdoa-kf", "--stream", "5",
+                        "--estimates", str(tmp_path / "f.parquet")]) == 0
+    out = capsys.readouterr().out
+    assert "streamed" in out and "peak RSS" in out and "RMSE" in out
+    assert replay_main([log, "--method", "tdoa-kf", "--stream", "--rrd",
+                        str(tmp_path / "x.rrd")]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a Rerun recording" in err
+    assert not (tmp_path / "x.rrd").exists()
