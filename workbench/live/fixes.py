@@ -1,0 +1,193 @@
+"""The fix message: one JSON object per fix, built from rows of an estimates table.
+
+The schema is documented in docs/recording.md ("Live output over MQTT"). The columns
+read here are those of ``workbench.replay.run.estimates_frame`` (docs/methods.md,
+"Estimates table"); they are spelled out rather than imported because the replay is a
+layer above this one, and tests/workbench/live/test_live_fixes.py holds the two to the
+same names.
+
+The columns are turned into Python lists once per batch (numpy does the NaN -> null and
+the covariance matrices); what is left per fix is building one dict and serialising it,
+with orjson when it is installed (``uwb-workbench[bench]``), else the standard library.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from workbench.live.errors import FixTableError
+
+try:  # orjson is optional: about 5x faster per message than json.dumps
+    import orjson
+except ImportError:  # pragma: no cover - depends on the installed extras
+    orjson = None
+
+#: Columns every batch must have (the estimates table's base and tail columns).
+REQUIRED_COLUMNS = (
+    "t_ns",
+    "tag",
+    "seq",
+    "method",
+    "x_m",
+    "y_m",
+    "z_m",
+    "cov_xx_m2",
+    "cov_xy_m2",
+    "cov_yy_m2",
+    "n_anchors",
+    "residual_rms_m",
+    "status",
+)
+#: The z covariance terms: present in 3-D tables only (all three or none).
+COV_Z_COLUMNS = ("cov_xz_m2", "cov_yz_m2", "cov_zz_m2")
+#: A track's velocity: present for track methods only (all three or none).
+VELOCITY_COLUMNS = ("vx_mps", "vy_mps", "vz_mps")
+
+#: The keys of every message, in order; ``velocity_mps`` follows for track methods.
+MESSAGE_KEYS = (
+    "tag",
+    "method",
+    "t_ns",
+    "t_s",
+    "seq",
+    "status",
+    "position_m",
+    "cov_m2",
+    "n_anchors",
+    "residual_rms_m",
+)
+
+# (row, col) of the covariance matrix -> column; the lower triangle mirrors the upper.
+_COV_TERMS = {
+    (0, 0): "cov_xx_m2",
+    (0, 1): "cov_xy_m2",
+    (1, 1): "cov_yy_m2",
+    (0, 2): "cov_xz_m2",
+    (1, 2): "cov_yz_m2",
+    (2, 2): "cov_zz_m2",
+}
+
+
+class EncodedFix(NamedTuple):
+    """One fix as sent: its tag and method (for the topic) and the JSON bytes."""
+
+    tag: str
+    method: str
+    payload: bytes
+
+
+def _check_columns(estimates: pd.DataFrame) -> None:
+    """Return if ``estimates`` has the columns a message needs; else FixTableError."""
+    have = set(estimates.columns)
+    missing = [c for c in REQUIRED_COLUMNS if c not in have]
+    for group in (COV_Z_COLUMNS, VELOCITY_COLUMNS):
+        present = [c for c in group if c in have]
+        if present and len(present) < len(group):
+            missing += [c for c in group if c not in have]
+    if missing:
+        raise FixTableError(
+            f"the fixes lack the estimates column(s) {', '.join(missing)}: pass rows of an "
+            "estimates table (docs/methods.md, 'Estimates table')"
+        )
+
+
+def _strings(column: pd.Series) -> list[str]:
+    """Return a string (or categorical) column as a list of str, decoding categories once."""
+    if isinstance(column.dtype, pd.CategoricalDtype):
+        names = np.asarray(column.cat.categories.astype(str), dtype=object)
+        codes = column.cat.codes.to_numpy()
+        if not len(names):
+            return ["nan"] * len(codes)
+        return np.where(codes >= 0, names[codes], "nan").tolist()  # type: ignore[no-any-return]
+    return column.astype(str).tolist()
+
+
+def _nullable(values: np.ndarray, nulls: bool) -> list[Any]:
+    """Return ``values`` (any shape, float) as nested lists, NaN and inf as None if ``nulls``.
+
+    Without ``nulls`` the floats stay as they are (orjson writes non-finite floats as null).
+    """
+    finite = np.isfinite(values)
+    if not nulls or finite.all():
+        return values.tolist()  # type: ignore[no-any-return]
+    out = values.astype(object)
+    out[~finite] = None
+    return out.tolist()  # type: ignore[no-any-return]
+
+
+def _covariances(estimates: pd.DataFrame) -> np.ndarray:
+    """Return the (n, 3, 3) covariance matrices in m^2, NaN where the table has no term."""
+    n = len(estimates)
+    cov = np.full((n, 3, 3), np.nan)
+    for (i, j), name in _COV_TERMS.items():
+        if name in estimates.columns:
+            cov[:, i, j] = cov[:, j, i] = estimates[name].to_numpy(dtype=float)
+    return cov
+
+
+def _columns(estimates: pd.DataFrame, nulls: bool) -> dict[str, list[Any]]:
+    """Return each message key's values for every row, as Python lists."""
+    t_ns = estimates["t_ns"].to_numpy(dtype=np.int64)
+    xyz = estimates[["x_m", "y_m", "z_m"]].to_numpy(dtype=float)
+    cols: dict[str, list[Any]] = {
+        "tag": _strings(estimates["tag"]),
+        "method": _strings(estimates["method"]),
+        "t_ns": t_ns.tolist(),
+        "t_s": (t_ns / 1e9).tolist(),
+        "seq": estimates["seq"].to_numpy(dtype=np.int64).tolist(),
+        "status": _strings(estimates["status"]),
+        "position_m": _nullable(xyz, nulls),
+        "cov_m2": _nullable(_covariances(estimates), nulls),
+        "n_anchors": estimates["n_anchors"].to_numpy(dtype=np.int64).tolist(),
+        "residual_rms_m": _nullable(estimates["residual_rms_m"].to_numpy(dtype=float), nulls),
+    }
+    if VELOCITY_COLUMNS[0] in estimates.columns:
+        v = estimates[list(VELOCITY_COLUMNS)].to_numpy(dtype=float)
+        cols["velocity_mps"] = _nullable(v, nulls)
+    return cols
+
+
+def _messages(estimates: pd.DataFrame, nulls: bool) -> list[dict[str, Any]]:
+    """Return one message dict per row (see ``fix_messages``)."""
+    _check_columns(estimates)
+    cols = _columns(estimates, nulls)
+    keys = tuple(cols)
+    return [dict(zip(keys, row)) for row in zip(*cols.values())]
+
+
+def fix_messages(estimates: pd.DataFrame) -> list[dict[str, Any]]:
+    """Return one message per row of ``estimates``: a dict with the keys of MESSAGE_KEYS.
+
+    ``estimates``: rows of an estimates table (docs/methods.md). ``position_m`` is
+    [x, y, z] and ``cov_m2`` the 3x3 covariance (both in the survey frame, m and m^2),
+    with None for what the fix has not (z in 2-D, a rejected fix); track methods add
+    ``velocity_mps`` [vx, vy, vz]. Raises FixTableError for missing columns.
+    """
+    return _messages(estimates, nulls=True)
+
+
+def _dumps_json(message: dict[str, Any]) -> bytes:
+    """Return ``message`` as compact JSON bytes (standard library)."""
+    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _encoder() -> tuple[Callable[[dict[str, Any]], bytes], bool]:
+    """Return (dumps, whether NaN must be turned into None before it)."""
+    if orjson is not None:
+        return orjson.dumps, False
+    return _dumps_json, True
+
+
+def encode_fixes(estimates: pd.DataFrame) -> list[EncodedFix]:
+    """Return each row of ``estimates`` as an EncodedFix: tag, method and the message's JSON.
+
+    The JSON is ``fix_messages``' dict, UTF-8, compact, non-finite floats as null.
+    Raises FixTableError for missing columns.
+    """
+    dumps, nulls = _encoder()
+    return [EncodedFix(m["tag"], m["method"], dumps(m)) for m in _messages(estimates, nulls)]
