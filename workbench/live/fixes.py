@@ -25,7 +25,7 @@ from workbench.live.errors import FixTableError
 try:  # orjson is optional: about 5x faster per message than json.dumps
     import orjson
 except ImportError:  # pragma: no cover - depends on the installed extras
-    orjson = None
+    orjson = None  # type: ignore[assignment]
 
 #: Columns every batch must have (the estimates table's base and tail columns).
 REQUIRED_COLUMNS = (
