@@ -128,6 +128,15 @@ class Outbox(Generic[T]):
             self._pending.clear()
         return self.counts()
 
+    def join(self, timeout_s: float) -> OutboxCounts:
+        """Return the counters after waiting at most ``timeout_s`` for the worker to stop.
+
+        For after ``close``: a send that was still running then (the sink was stuck) ends
+        counted as sent or refused, once the sink lets go.
+        """
+        self._worker.join(max(0.0, timeout_s))
+        return self.counts()
+
     def _take(self) -> list[T]:
         """Return [the next message to send], waiting for one; [] when the worker must stop."""
         with self._cond:

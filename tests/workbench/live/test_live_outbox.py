@@ -118,7 +118,7 @@ def test_close_with_a_stuck_sink_returns_in_time_and_discards_the_pending() -> N
     assert time.monotonic() - t < 2
     assert (c.sent, c.discarded, c.pending) == (0, 5, 1)  # 0 is still in the sink's hands
     sink.release.set()
-    c = _wait(box, 6)
+    c = box.join(5)  # the send in hand finishes, then the worker stops
     assert (c.sent, c.discarded, c.pending) == (1, 5, 0)
 
 
