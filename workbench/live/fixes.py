@@ -98,13 +98,11 @@ def _check_columns(estimates: pd.DataFrame) -> None:
 
 def _strings(column: pd.Series) -> list[str]:
     """Return a string (or categorical) column as a list of str, decoding categories once."""
-    if isinstance(column.dtype, pd.CategoricalDtype):
-        names = np.asarray(column.cat.categories.astype(str), dtype=object)
-        codes = column.cat.codes.to_numpy()
-        if not len(names):
-            return ["nan"] * len(codes)
-        return np.where(codes >= 0, names[codes], "nan").tolist()  # type: ignore[no-any-return]
-    return column.astype(str).tolist()
+    values = column.array
+    if isinstance(values, pd.Categorical):
+        names = np.array([str(c) for c in values.categories] + ["nan"], dtype=object)
+        return names[values.codes].tolist()  # type: ignore[no-any-return]  # code -1: "nan"
+    return [str(v) for v in values]
 
 
 def _nullable(values: np.ndarray, nulls: bool) -> list[Any]:
@@ -120,20 +118,30 @@ def _nullable(values: np.ndarray, nulls: bool) -> list[Any]:
     return out.tolist()  # type: ignore[no-any-return]
 
 
+def _floats(estimates: pd.DataFrame, names: tuple[str, ...]) -> np.ndarray:
+    """Return the columns ``names`` as an (n, len(names)) float array, NaN for absent ones.
+
+    One column at a time: selecting a list of columns costs pandas far more per batch.
+    """
+    out = np.full((len(estimates), len(names)), np.nan)
+    for j, name in enumerate(names):
+        if name in estimates.columns:
+            out[:, j] = estimates[name].to_numpy(dtype=float)
+    return out
+
+
 def _covariances(estimates: pd.DataFrame) -> np.ndarray:
     """Return the (n, 3, 3) covariance matrices in m^2, NaN where the table has no term."""
-    n = len(estimates)
-    cov = np.full((n, 3, 3), np.nan)
-    for (i, j), name in _COV_TERMS.items():
-        if name in estimates.columns:
-            cov[:, i, j] = cov[:, j, i] = estimates[name].to_numpy(dtype=float)
+    terms = _floats(estimates, tuple(_COV_TERMS.values()))
+    cov = np.empty((len(estimates), 3, 3))
+    for k, (i, j) in enumerate(_COV_TERMS):
+        cov[:, i, j] = cov[:, j, i] = terms[:, k]
     return cov
 
 
 def _columns(estimates: pd.DataFrame, nulls: bool) -> dict[str, list[Any]]:
     """Return each message key's values for every row, as Python lists."""
     t_ns = estimates["t_ns"].to_numpy(dtype=np.int64)
-    xyz = estimates[["x_m", "y_m", "z_m"]].to_numpy(dtype=float)
     cols: dict[str, list[Any]] = {
         "tag": _strings(estimates["tag"]),
         "method": _strings(estimates["method"]),
@@ -141,14 +149,13 @@ def _columns(estimates: pd.DataFrame, nulls: bool) -> dict[str, list[Any]]:
         "t_s": (t_ns / 1e9).tolist(),
         "seq": estimates["seq"].to_numpy(dtype=np.int64).tolist(),
         "status": _strings(estimates["status"]),
-        "position_m": _nullable(xyz, nulls),
+        "position_m": _nullable(_floats(estimates, ("x_m", "y_m", "z_m")), nulls),
         "cov_m2": _nullable(_covariances(estimates), nulls),
         "n_anchors": estimates["n_anchors"].to_numpy(dtype=np.int64).tolist(),
         "residual_rms_m": _nullable(estimates["residual_rms_m"].to_numpy(dtype=float), nulls),
     }
     if VELOCITY_COLUMNS[0] in estimates.columns:
-        v = estimates[list(VELOCITY_COLUMNS)].to_numpy(dtype=float)
-        cols["velocity_mps"] = _nullable(v, nulls)
+        cols["velocity_mps"] = _nullable(_floats(estimates, VELOCITY_COLUMNS), nulls)
     return cols
 
 
