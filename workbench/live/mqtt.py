@@ -31,8 +31,8 @@ import pandas as pd
 from workbench.live.errors import MqttUrlError, OutputOptionsError
 from workbench.live.fixes import EncodedFix, encode_fixes
 from workbench.live.outbox import DEFAULT_CAPACITY, Outbox
-from workbench.live.outputs import SinkCounts
 from workbench.live.target import MqttTarget, fix_topic, parse_mqtt_url
+from workbench.model.sinks import SinkCounts
 
 log = logging.getLogger(__name__)
 

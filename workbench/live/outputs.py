@@ -1,69 +1,24 @@
 """``LiveOutputs``: one batch of fixes fanned out to every live sink, and their counters.
 
-A sink is anything with the ``FixSink`` methods (the MQTT sink in
-:mod:`workbench.live.mqtt`; a Rerun live sink in the viewer can be one without either
-package importing the other). ``offer`` must return at once: each sink keeps its own
-bounded outbox and worker thread (:mod:`workbench.live.outbox`), so a slow or absent
-sink costs the caller only the time to encode and queue.
+A sink is anything with the ``FixSink`` methods (:mod:`workbench.model.sinks`): the MQTT
+sink in :mod:`workbench.live.mqtt`, or a Rerun live sink in the viewer, which implements
+the same contract without either package importing the other. ``offer`` must return at
+once: each sink keeps its own bounded outbox and worker thread
+(:mod:`workbench.live.outbox`), so a slow or absent sink costs the caller only the time
+to encode and queue.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
 from types import TracebackType
-from typing import Protocol
 
 import pandas as pd
 
+from workbench.model.sinks import FixSink, SinkCounts
+
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True, slots=True)
-class SinkCounts:
-    """A sink's counters for the live table and the final summary.
-
-    ``sent``: fixes the sink delivered (for MQTT QoS 0: written to the broker's socket);
-    ``dropped``: fixes that never went out (the oldest evicted from a full outbox,
-    refused while disconnected, lost in a broken connection, or left at close);
-    ``pending``: fixes waiting in the outbox; ``connected``: whether the sink can send now.
-    """
-
-    name: str
-    sent: int
-    dropped: int
-    pending: int
-    connected: bool
-
-    def summary(self) -> str:
-        """Return one line: ``NAME: S sent, D dropped, P pending (connected|disconnected)``."""
-        state = "connected" if self.connected else "disconnected"
-        return (
-            f"{self.name}: {self.sent} sent, {self.dropped} dropped, {self.pending} pending "
-            f"({state})"
-        )
-
-
-class FixSink(Protocol):
-    """What LiveOutputs needs of a sink."""
-
-    @property
-    def name(self) -> str:
-        """Return the sink's name for tables and logs (e.g. its URL)."""
-        ...
-
-    def offer(self, estimates: pd.DataFrame) -> None:
-        """Queue rows of an estimates table for sending; never waits for the sink."""
-        ...
-
-    def counts(self) -> SinkCounts:
-        """Return the counters now."""
-        ...
-
-    def close(self, timeout_s: float) -> SinkCounts:
-        """Return the final counters after sending what is pending for at most ``timeout_s``."""
-        ...
 
 
 class LiveOutputs:

@@ -10,8 +10,9 @@ import pytest
 from tests.support.estimates import seeded_estimates
 from workbench.live.errors import FixTableError
 from workbench.live.mqtt import MqttFixSink
-from workbench.live.outputs import LiveOutputs, SinkCounts
+from workbench.live.outputs import LiveOutputs
 from workbench.live.target import parse_mqtt_url
+from workbench.model.sinks import SinkCounts
 
 
 class ListSink:
