@@ -22,8 +22,9 @@ from workbench.live.mqtt import MqttFixSink, MqttOptions, open_mqtt_sink
 from workbench.live.outputs import LiveOutputs
 
 FAST = MqttOptions(reconnect_min_s=0.1, reconnect_max_s=0.2, keepalive_s=5)
-#: A put is an append under a lock; 50 ms leaves room for a loaded 2-core machine.
-PUT_BUDGET_S = 0.05
+#: A publish of 10 fixes costs under 1 ms, but the GIL is shared with the outbox's and
+#: paho's threads on a loaded 2-core machine; waiting on the broker would cost seconds.
+PUT_BUDGET_S = 0.2
 
 
 @pytest.fixture
