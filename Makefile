@@ -54,6 +54,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_import.py
 	$(BIN)/python benchmarks/bench_record.py
 	$(BIN)/python benchmarks/bench_startup.py
+	$(BIN)/python benchmarks/bench_live.py
 
 # The README picture: tdoa and tdoa-kf over the paper room at 300 ms, rendered headless
 # (installs Mesa's software Vulkan driver when missing).
