@@ -1,10 +1,7 @@
 """The fix message: one JSON object per fix, built from rows of an estimates table.
 
 The schema is documented in docs/recording.md ("Live output over MQTT"). The columns
-read here are those of ``workbench.replay.run.estimates_frame`` (docs/methods.md,
-"Estimates table"); they are spelled out rather than imported because the replay is a
-layer above this one, and tests/workbench/live/test_live_fixes.py holds the two to the
-same names.
+read are those of an estimates table (``workbench.pipelines.output``, docs/methods.md).
 
 The columns are turned into Python lists once per batch (numpy does the NaN -> null and
 the covariance matrices); what is left per fix is building one dict and serialising it,
@@ -21,32 +18,21 @@ import numpy as np
 import pandas as pd
 
 from workbench.live.errors import FixTableError
+from workbench.pipelines.output import (
+    BASE_COLUMNS,
+    COV_Z_COLUMNS,
+    TAIL_COLUMNS,
+    VELOCITY_COLUMNS,
+)
 
-try:  # orjson is optional: about 5x faster per message than json.dumps
+try:  # orjson is optional: 2-5x faster per message than json.dumps (bench_live.py)
     import orjson
 except ImportError:  # pragma: no cover - depends on the installed extras
     orjson = None  # type: ignore[assignment]
 
-#: Columns every batch must have (the estimates table's base and tail columns).
-REQUIRED_COLUMNS = (
-    "t_ns",
-    "tag",
-    "seq",
-    "method",
-    "x_m",
-    "y_m",
-    "z_m",
-    "cov_xx_m2",
-    "cov_xy_m2",
-    "cov_yy_m2",
-    "n_anchors",
-    "residual_rms_m",
-    "status",
-)
-#: The z covariance terms: present in 3-D tables only (all three or none).
-COV_Z_COLUMNS = ("cov_xz_m2", "cov_yz_m2", "cov_zz_m2")
-#: A track's velocity: present for track methods only (all three or none).
-VELOCITY_COLUMNS = ("vx_mps", "vy_mps", "vz_mps")
+#: Columns every batch must have (the estimates table's base and tail columns); the z
+#: covariance terms (3-D) and the velocity (tracks) are optional, all three or none.
+REQUIRED_COLUMNS = BASE_COLUMNS + TAIL_COLUMNS
 
 #: The keys of every message, in order; ``velocity_mps`` follows for track methods.
 MESSAGE_KEYS = (

@@ -12,6 +12,26 @@ import pandas as pd
 
 from workbench.solvers.fixes import FixBatch
 
+#: Columns of every estimates table (``replay.run.estimates_frame``), in order (3-D adds the z
+#: covariance terms, truth adds 4); docs/methods.md, "Estimates table".
+BASE_COLUMNS = (
+    "t_ns",
+    "tag",
+    "seq",
+    "method",
+    "x_m",
+    "y_m",
+    "z_m",
+    "cov_xx_m2",
+    "cov_xy_m2",
+    "cov_yy_m2",
+)
+COV_Z_COLUMNS = ("cov_xz_m2", "cov_yz_m2", "cov_zz_m2")
+TAIL_COLUMNS = ("n_anchors", "residual_rms_m", "status")
+TRUTH_COLUMNS = ("truth_x_m", "truth_y_m", "truth_z_m", "err_m")
+#: Columns of a track's estimates (after the tail columns): its velocity.
+VELOCITY_COLUMNS = ("vx_mps", "vy_mps", "vz_mps")
+
 
 @dataclass(frozen=True)
 class PipelineOutput:

@@ -17,7 +17,7 @@ import pandas as pd
 from workbench.model.errors import MethodError, WorkbenchError
 from workbench.model.survey import Survey, load_survey
 from workbench.pipelines.config import MethodConfig
-from workbench.pipelines.output import PipelineOutput, str_categorical
+from workbench.pipelines.output import VELOCITY_COLUMNS, PipelineOutput, str_categorical
 from workbench.pipelines.registry import (
     LogTables,
     Method,
@@ -29,25 +29,6 @@ from workbench.pipelines.registry import (
 from workbench.pipelines.solve import Progress
 
 logger = logging.getLogger(__name__)
-
-#: Columns of every estimates table, in order (3-D adds the z covariance terms, truth adds 4).
-BASE_COLUMNS = (
-    "t_ns",
-    "tag",
-    "seq",
-    "method",
-    "x_m",
-    "y_m",
-    "z_m",
-    "cov_xx_m2",
-    "cov_xy_m2",
-    "cov_yy_m2",
-)
-COV_Z_COLUMNS = ("cov_xz_m2", "cov_yz_m2", "cov_zz_m2")
-TAIL_COLUMNS = ("n_anchors", "residual_rms_m", "status")
-TRUTH_COLUMNS = ("truth_x_m", "truth_y_m", "truth_z_m", "err_m")
-#: Columns of a track's estimates (after the tail columns): its velocity.
-VELOCITY_COLUMNS = ("vx_mps", "vy_mps", "vz_mps")
 
 
 class EstimatesFormatError(WorkbenchError, ValueError):

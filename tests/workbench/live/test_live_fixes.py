@@ -13,7 +13,7 @@ from tests.support.estimates import seeded_estimates
 from workbench.live import fixes
 from workbench.live.errors import FixTableError
 from workbench.live.fixes import MESSAGE_KEYS, encode_fixes, fix_messages
-from workbench.replay.run import BASE_COLUMNS, COV_Z_COLUMNS, TAIL_COLUMNS, VELOCITY_COLUMNS
+from workbench.pipelines.output import VELOCITY_COLUMNS
 
 
 def _strict(name: str) -> Any:
@@ -26,12 +26,6 @@ def _decoded(estimates: pd.DataFrame) -> list[dict[str, Any]]:
 
 def _nan_to_none(values: np.ndarray) -> list[Any]:
     return [None if not np.isfinite(v) else float(v) for v in values]
-
-
-def test_the_message_reads_the_estimates_tables_own_columns() -> None:
-    assert fixes.REQUIRED_COLUMNS == BASE_COLUMNS + TAIL_COLUMNS
-    assert fixes.COV_Z_COLUMNS == COV_Z_COLUMNS
-    assert fixes.VELOCITY_COLUMNS == VELOCITY_COLUMNS
 
 
 def test_each_row_becomes_one_message_with_the_tables_values_in_3d() -> None:

@@ -14,7 +14,8 @@ from tests.workbench.pipelines.test_tdoa_meas import TAG_M, make_tdoa_log
 from workbench.importers.labyrinth import import_labyrinth
 from workbench.logformat.reader import read_log
 from workbench.model.errors import MethodError
-from workbench.replay.run import VELOCITY_COLUMNS, replay
+from workbench.pipelines.output import VELOCITY_COLUMNS
+from workbench.replay.run import replay
 
 
 def _circle(t_s: np.ndarray) -> np.ndarray:

@@ -25,11 +25,13 @@ from workbench.cli.replay import main
 from workbench.clocks.base import ClockParams
 from workbench.logformat.reader import Log, read_log
 from workbench.model.errors import MethodError
-from workbench.replay.run import (
+from workbench.pipelines.output import (
     BASE_COLUMNS,
     COV_Z_COLUMNS,
     TAIL_COLUMNS,
     TRUTH_COLUMNS,
+)
+from workbench.replay.run import (
     EstimatesFormatError,
     replay,
     truth_at,
