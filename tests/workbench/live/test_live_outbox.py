@@ -27,6 +27,15 @@ class GatedSink:
         return self.accept
 
 
+def _stuck(capacity: int) -> tuple[GatedSink, Outbox[int]]:
+    """Return a gated sink and its outbox, the worker holding message -1 in the stuck sink."""
+    sink = GatedSink()
+    box: Outbox[int] = Outbox(sink, capacity=capacity)
+    box.put(-1)
+    assert sink.first.wait(5)
+    return sink, box
+
+
 def _wait(outbox: Outbox[int], done: int, timeout_s: float = 5.0) -> OutboxCounts:
     """Return the counts once ``done`` messages are sent or dropped (or at the timeout)."""
     deadline = time.monotonic() + timeout_s
@@ -38,26 +47,20 @@ def _wait(outbox: Outbox[int], done: int, timeout_s: float = 5.0) -> OutboxCount
 
 
 def test_a_full_outbox_evicts_the_oldest_pending_and_counts_them() -> None:
-    sink = GatedSink()
-    box: Outbox[int] = Outbox(sink, capacity=3)
-    box.put(0)
-    assert sink.first.wait(5)  # the worker holds 0 in the stuck sink
-    for i in range(1, 10):
+    sink, box = _stuck(capacity=3)
+    for i in range(9):
         box.put(i)
     c = box.counts()
-    assert (c.sent, c.evicted, c.pending) == (0, 6, 4)  # 1..6 evicted; 0 in hand, 7, 8, 9 wait
+    assert (c.sent, c.evicted, c.pending) == (0, 6, 4)  # 0..5 evicted; -1 in hand, 6, 7, 8 wait
     sink.release.set()
     c = _wait(box, 10)
-    assert sink.got == [0, 7, 8, 9]
+    assert sink.got == [-1, 6, 7, 8]
     assert (c.sent, c.dropped, c.pending) == (4, 6, 0)
     box.close()
 
 
 def test_put_returns_at_once_while_the_sink_is_stuck() -> None:
-    sink = GatedSink()
-    box: Outbox[int] = Outbox(sink, capacity=100)
-    box.put(-1)
-    assert sink.first.wait(5)
+    sink, box = _stuck(capacity=100)
     worst = 0.0
     for i in range(5000):
         t = time.perf_counter()
@@ -70,10 +73,7 @@ def test_put_returns_at_once_while_the_sink_is_stuck() -> None:
 
 
 def test_put_many_beyond_the_capacity_keeps_the_newest() -> None:
-    sink = GatedSink()
-    box: Outbox[int] = Outbox(sink, capacity=4)
-    box.put(-1)
-    assert sink.first.wait(5)
+    sink, box = _stuck(capacity=4)
     box.put_many(range(10))
     sink.release.set()
     c = _wait(box, 11)
@@ -108,15 +108,12 @@ def test_close_drains_what_is_pending_then_discards_later_puts() -> None:
 
 
 def test_close_with_a_stuck_sink_returns_in_time_and_discards_the_pending() -> None:
-    sink = GatedSink()
-    box: Outbox[int] = Outbox(sink, capacity=10)
-    box.put(0)
-    assert sink.first.wait(5)
+    sink, box = _stuck(capacity=10)
     box.put_many(range(1, 6))
     t = time.monotonic()
     c = box.close(timeout_s=0.2)
     assert time.monotonic() - t < 2
-    assert (c.sent, c.discarded, c.pending) == (0, 5, 1)  # 0 is still in the sink's hands
+    assert (c.sent, c.discarded, c.pending) == (0, 5, 1)  # -1 is still in the sink's hands
     sink.release.set()
     c = box.join(5)  # the send in hand finishes, then the worker stops
     assert (c.sent, c.discarded, c.pending) == (1, 5, 0)
