@@ -41,7 +41,8 @@ from recorders.ports import (
     describe,
     open_port,
 )
-from workbench.gateway.ingest import GatewayStats
+from workbench.gateway.ingest import Batch, GatewayStats
+from workbench.logformat.schema import PARSE_WINDOW_NS
 from workbench.logformat.writer import LogWriter
 from workbench.model.errors import LogFormatError
 from workbench.model.survey import Survey
@@ -53,6 +54,8 @@ _END = object()
 #: At most this many queued items are taken at once, and merged into one chunk.
 _MAX_TAKE = 8192
 _MAX_RUN = 4096
+#: Host time after which a live recording parses a gateway's reads, ns.
+_LIVE_PARSE_NS = 20_000_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +73,9 @@ class RecordConfig:
     batch_s: float = 0.05
     #: When the writer is behind, a gateway's queued reads within this span become one chunk.
     coalesce_s: float = 0.25
+    #: Called by the writer thread with each parsed batch once it is in the file (live
+    #: localisation); it must return at once. A tap that raises is dropped with a warning.
+    tap: Callable[[Batch], None] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -152,8 +158,12 @@ class _WriterThread(threading.Thread):
     def __init__(
         self, writer: LogWriter, inbox: queue.Queue[object], stop: threading.Event,
         flush_interval_s: float, coalesce_s: float, batch_s: float,
+        tap: Callable[[Batch], None] | None = None,
     ) -> None:
         super().__init__(name="mcap-writer", daemon=True)
+        self.tap = tap
+        if tap is not None:
+            writer.on_batch = self._tapped
         self.writer, self.inbox, self.stop = writer, inbox, stop
         self.flush_interval_s = flush_interval_s
         self.coalesce_ns = round(coalesce_s * _NS_PER_S)
@@ -193,6 +203,17 @@ class _WriterThread(threading.Thread):
             while len(items) < _MAX_TAKE:
                 items.append(self.inbox.get_nowait())
         return items
+
+    def _tapped(self, batch: Batch) -> None:
+        """Hand a parsed batch to the tap; a tap that raises is dropped, the recording goes on."""
+        if self.tap is None:
+            return
+        try:
+            self.tap(batch)
+        except Exception as err:  # the recording goes on without it
+            log.warning("live output stopped (%s: %s); recording goes on",
+                        type(err).__name__, err)
+            self.tap = None
 
     def _handle(self, item: object) -> None:
         w = self.writer
@@ -246,14 +267,17 @@ class Recorder:
         _check_output(self.cfg.out, self.cfg.overwrite)
         first = _first_open(self.cfg.ports)
         try:
-            writer = LogWriter(self.cfg.out, survey=self.cfg.survey, source="uwb-record")
+            # a live pipeline gets the lines parsed every 20 ms, not every 0.5 s
+            writer = LogWriter(self.cfg.out, survey=self.cfg.survey, source="uwb-record",
+                               parse_window_ns=PARSE_WINDOW_NS if self.cfg.tap is None
+                               else _LIVE_PARSE_NS)
         except LogFormatError:
             _close_all([ser for ser, _ in first])
             raise
         for spec, (ser, _) in zip(self.cfg.ports, first, strict=True):
             writer.add_gateway(spec.gateway, spec.url, connected=ser is not None)
         self._writer = _WriterThread(writer, self._inbox, self.stop, self.cfg.flush_interval_s,
-                                     self.cfg.coalesce_s, self.cfg.batch_s)
+                                     self.cfg.coalesce_s, self.cfg.batch_s, self.cfg.tap)
         self._writer.start()
         inbox: queue.Queue[Chunk | LinkChange] = self._inbox  # type: ignore[assignment]
         for spec, (ser, why) in zip(self.cfg.ports, first, strict=True):

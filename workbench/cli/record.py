@@ -2,6 +2,8 @@
 
     uwb-record --out session.mcap --port URL [--port URL ...] [--survey site.toml]
                [--duration S] [--quiet] [--force] [--allow-absent]
+               [--live METHOD[,METHOD] [--mqtt mqtt://HOST[:PORT]/TOPIC] [--spawn]
+                [--connect [URL]] [--rrd OUT.rrd] [--config VARIANT.toml]]
     uwb-record recover BROKEN.mcap FIXED.mcap
 
 Ctrl-C or SIGTERM ends a recording properly. Errors are one line ``error: ...`` on
@@ -27,11 +29,16 @@ from typing import TYPE_CHECKING, Any
 
 from workbench.cli.guard import exit_status_help, guarded
 from workbench.model.errors import WorkbenchError
+from workbench.viewer.options import add_live_rerun_arguments, open_live_rerun
 
 if TYPE_CHECKING:  # the recorder and the log writer load when a session starts
     from rich.console import Console
 
     from recorders.session import RecordConfig, RecordResult
+    from workbench.live.outputs import LiveOutputs
+    from workbench.model.sinks import SinkCounts
+    from workbench.model.survey import Survey
+    from workbench.replay.live import LiveFeed, LiveThread
 
 #: Exit status of a session in which a port never opened (the log is still complete).
 EXIT_ABSENT = 3
@@ -76,6 +83,15 @@ def _record_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true",
                    help="no live table, warnings or summary; only errors")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    live = p.add_argument_group("live localisation (docs/recording.md, \"Live\")")
+    live.add_argument("--live", metavar="METHOD[,METHOD]",
+                      help="localise while recording with these causal TDoA methods "
+                           "(needs --survey); the recording always comes first")
+    live.add_argument("--config", type=Path, metavar="VARIANT.toml",
+                      help="parameter overrides for the --live methods")
+    live.add_argument("--mqtt", metavar="mqtt://HOST[:PORT]/TOPIC",
+                      help="publish each live fix as one JSON message (QoS 0)")
+    add_live_rerun_arguments(live)
     p.add_argument("--allow-absent", action="store_true",
                    help=f"a port that never opens is not an error (exit 0, not {EXIT_ABSENT}): "
                    "for gateways plugged in while recording, or not at all")
@@ -123,27 +139,42 @@ def _record(ns: argparse.Namespace) -> int:
     from recorders.session import RecordConfig, record
     from workbench.model.survey import load_survey
 
+    survey = load_survey(ns.survey) if ns.survey is not None else None
+    ports = tuple(parse_port_args(ns.port))
+    err_console = Console(stderr=True)
+    with _console_logging(err_console, ns.quiet):
+        live = open_live(ns, survey) if ns.live else None
+    if live is None and (ns.mqtt or ns.spawn or ns.connect is not None):
+        raise WorkbenchError("--mqtt, --spawn and --connect publish live fixes: add --live METHOD")
     cfg = RecordConfig(
         out=ns.out,
-        ports=tuple(parse_port_args(ns.port)),
-        survey=load_survey(ns.survey) if ns.survey is not None else None,
+        ports=ports,
+        survey=survey,
         duration_s=ns.duration,
         overwrite=ns.force,
+        tap=None if live is None else live.feed.put,
     )
-    err_console = Console(stderr=True)
     stop = threading.Event()
     previous = _install_signals(stop)
     try:
         with _console_logging(err_console, ns.quiet):
-            if ns.quiet or not err_console.is_terminal:
-                result = record(cfg, stop=stop)
-            else:
-                result = _record_live(cfg, stop, err_console)
+            if live is not None:
+                live.start()
+            try:
+                if ns.quiet or not err_console.is_terminal:
+                    result = record(cfg, stop=stop)
+                else:
+                    result = _record_live(cfg, stop, err_console, live)
+            finally:
+                if live is not None:
+                    live.finish()
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
     if not ns.quiet:
         _print_summary(result)
+        if live is not None:
+            print(live.summary())
     if result.error is not None:
         print(f"error: {result.error}", file=sys.stderr)
         return 1
@@ -176,8 +207,11 @@ def _print_summary(result: RecordResult) -> None:
     Console(file=sys.stdout, width=width).print(table)
 
 
-def _record_live(cfg: RecordConfig, stop: threading.Event, console: Console) -> RecordResult:
+def _record_live(cfg: RecordConfig, stop: threading.Event, console: Console,
+                 fixes: LiveSession | None = None) -> RecordResult:
+    from rich.console import Group
     from rich.live import Live
+    from rich.text import Text
 
     from recorders.session import Snapshot, record
     from recorders.status import RateMeter, live_table
@@ -186,7 +220,8 @@ def _record_live(cfg: RecordConfig, stop: threading.Event, console: Console) -> 
     with Live(console=console, refresh_per_second=4, transient=True) as live:
 
         def show(snap: Snapshot) -> None:
-            live.update(live_table(snap, meter.update(snap)))
+            table = live_table(snap, meter.update(snap))
+            live.update(table if fixes is None else Group(table, Text(fixes.status_line())))
 
         return record(cfg, stop=stop, on_tick=show)
 
@@ -218,6 +253,71 @@ def _install_signals(stop: threading.Event) -> dict[int, Any]:
         stop.set()
 
     return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
+class LiveSession:
+    """What ``--live`` runs beside the recording: the feed the writer thread fills, the
+    pipeline thread and the outputs; its status line and summary."""
+
+    def __init__(self, feed: LiveFeed, thread: LiveThread, outputs: LiveOutputs,
+                 methods: list[str]) -> None:
+        self.feed, self.thread, self.outputs, self.methods = feed, thread, outputs, methods
+        self.final: tuple[SinkCounts, ...] | None = None
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def finish(self) -> None:
+        self.thread.finish()
+        self.final = self.outputs.close()
+
+    def _sinks(self) -> str:
+        counts = self.final if self.final is not None else self.outputs.counts()
+        return "; ".join(c.summary() for c in counts)
+
+    def status_line(self) -> str:
+        p = self.thread.pipeline
+        lines = f"live {', '.join(self.methods)}: {p.published} fixes"
+        sinks = self._sinks()
+        return f"{lines}; {sinks}" if sinks else lines
+
+    def summary(self) -> str:
+        import numpy as np
+
+        p, feed = self.thread.pipeline, self.feed
+        lat = p.latency_ms()
+        text = [self.status_line()]
+        if len(lat):
+            text.append(f"live latency (first report -> published): p50 "
+                        f"{np.percentile(lat, 50):.0f} ms, p99 {np.percentile(lat, 99):.0f} ms, "
+                        f"max {lat.max():.0f} ms")
+        if feed.dropped_lines or feed.late_rows:
+            text.append(f"live input: {feed.dropped_lines} lines dropped (pipeline behind; "
+                        f"recorded), {feed.late_rows} lines late")
+        if self.thread.error:
+            text.append(f"live output stopped: {self.thread.error} (the recording is complete)")
+        return "\n".join(text)
+
+
+def open_live(ns: argparse.Namespace, survey: Survey | None) -> LiveSession:
+    """Return the live session of ``--live`` (methods checked, outputs open)."""
+    from workbench.live.mqtt import open_mqtt_sink
+    from workbench.live.outputs import LiveOutputs
+    from workbench.replay.live import LiveFeed, LivePipeline, LiveThread
+
+    if survey is None:
+        raise WorkbenchError("--live needs --survey site.toml: the anchors' positions")
+    methods = [m.strip() for m in ns.live.split(",") if m.strip()]
+    if not methods:
+        raise WorkbenchError("--live needs at least one method name")
+    sinks: list[Any] = []
+    if ns.mqtt:
+        sinks.append(open_mqtt_sink(ns.mqtt))
+    sinks += open_live_rerun(ns, survey, methods)
+    outputs = LiveOutputs(sinks)
+    pipeline = LivePipeline(survey, methods, outputs, ns.config)
+    feed = LiveFeed()
+    return LiveSession(feed, LiveThread(feed, pipeline), outputs, methods)
 
 
 if __name__ == "__main__":

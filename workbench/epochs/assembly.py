@@ -672,7 +672,7 @@ def stream_windows(
     end = start
     while end <= stop:
         end += window_ns
-        def rows(t: pd.DataFrame) -> pd.DataFrame:
+        def rows(t: pd.DataFrame, end: int = end) -> pd.DataFrame:
             if not len(t):
                 return t
             hi = int(np.searchsorted(cut[id(t)], end, side="left"))

@@ -15,7 +15,3 @@ class MqttUrlError(LiveOutputError, ValueError):
 
 class FixTableError(LiveOutputError, ValueError):
     """A batch of fixes lacks columns of the estimates table (docs/methods.md)."""
-
-
-class OutputOptionsError(LiveOutputError, ValueError):
-    """A live output option is out of range (a capacity below 1, reconnect delays disordered)."""

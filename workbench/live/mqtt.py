@@ -28,10 +28,11 @@ from dataclasses import dataclass
 import paho.mqtt.client as mqtt
 import pandas as pd
 
-from workbench.live.errors import MqttUrlError, OutputOptionsError
+from workbench.live.errors import MqttUrlError
 from workbench.live.fixes import EncodedFix, encode_fixes
-from workbench.live.outbox import DEFAULT_CAPACITY, Outbox
 from workbench.live.target import MqttTarget, fix_topic, parse_mqtt_url
+from workbench.model.errors import OutputOptionsError
+from workbench.model.outbox import DEFAULT_CAPACITY, Outbox
 from workbench.model.sinks import SinkCounts
 
 log = logging.getLogger(__name__)

@@ -4,7 +4,7 @@ A sink is anything with the ``FixSink`` methods (:mod:`workbench.model.sinks`): 
 sink in :mod:`workbench.live.mqtt`, or a Rerun live sink in the viewer, which implements
 the same contract without either package importing the other. ``offer`` must return at
 once: each sink keeps its own bounded outbox and worker thread
-(:mod:`workbench.live.outbox`), so a slow or absent sink costs the caller only the time
+(:mod:`workbench.model.outbox`), so a slow or absent sink costs the caller only the time
 to encode and queue.
 """
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -93,6 +93,7 @@ class LogWriter:
         chunk_size: int = 1 << 20,
         batch_events: int = 4096,
         batch_window_ns: int = 1_000_000_000,
+        parse_window_ns: int = PARSE_WINDOW_NS,
     ) -> None:
         if batch_events < 1 or batch_window_ns <= 0:
             raise LogFormatError(
@@ -100,9 +101,13 @@ class LogWriter:
                 "must be positive"
             )
         self._path = Path(path)
+        #: Called with every parsed batch as it is queued for writing (a live pipeline);
+        #: it must return at once.
+        self.on_batch: Callable[[Batch], None] | None = None
         self._failed: str | None = None
         self._closed = False
         self._batch_events = batch_events
+        self._parse_window_ns = parse_window_ns
         self._window_ns = batch_window_ns
         self._pending: dict[tuple[str, str | None], _Pending] = {}
         self._deadline_ns: int | None = None
@@ -176,8 +181,9 @@ class LogWriter:
         """Return what was parsed now, after writing ``data`` (received at ``t_ns``) losslessly.
 
         The raw chunk is written at once. Parsing it into the typed tables is deferred
-        until the gateway has ``PARSE_BYTES`` unparsed or ``PARSE_WINDOW_NS`` of host time
-        has passed (and at every flush, status, disconnect and close), so that the
+        until the gateway has ``PARSE_BYTES`` unparsed or ``parse_window_ns`` of host time
+        (default ``PARSE_WINDOW_NS``; a live recording parses sooner) has passed (and at
+        every flush, status, disconnect and close), so that the
         columnar parser sees many serial reads at once; each line keeps its chunk's time.
         """
         ingest = self._ingest_of(gateway)
@@ -189,7 +195,7 @@ class LogWriter:
         self._unparsed_bytes[gateway] = self._unparsed_bytes.get(gateway, 0) + len(data)
         batch = Batch(gateway, t_ns, {})
         if (self._unparsed_bytes[gateway] >= PARSE_BYTES
-                or t_ns - queue[0][0] >= PARSE_WINDOW_NS):
+                or t_ns - queue[0][0] >= self._parse_window_ns):
             batch = self._parse_unparsed(gateway)
         self._tick(t_ns)
         return batch
@@ -367,6 +373,8 @@ class LogWriter:
             self._add(self._channels[LINK_TOPIC], t_ns, t_ns, json.dumps(body).encode())
 
     def _add_batch(self, batch: Batch) -> None:
+        if self.on_batch is not None and batch.events:
+            self.on_batch(batch)
         for kind, cols in batch.events.items():
             self._queue(TABLE_OF_KIND[kind], batch.gateway, batch.t_ns, cols)
         if batch.rejects:

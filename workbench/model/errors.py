@@ -45,3 +45,7 @@ class CalibrationError(TwrError):
 
 class TrackError(MethodError):
     """A tracker's input or configuration is invalid."""
+
+
+class OutputOptionsError(WorkbenchError, ValueError):
+    """A live output option is out of range (a capacity below 1, reconnect delays disordered)."""

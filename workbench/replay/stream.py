@@ -40,10 +40,10 @@ from workbench.model.errors import MethodError
 from workbench.model.survey import Survey, load_survey
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import StreamSolver
-from workbench.pipelines.output import PipelineOutput, StageTimer
+from workbench.pipelines.output import TRUTH_COLUMNS, PipelineOutput, StageTimer
 from workbench.pipelines.registry import Layer, Method, method_label
 from workbench.pipelines.track_params import TrackMode
-from workbench.replay.run import TRUTH_COLUMNS, estimates_format, estimates_frame, resolve
+from workbench.replay.run import estimates_format, estimates_frame, resolve
 
 logger = logging.getLogger(__name__)
 
@@ -107,7 +107,7 @@ class _ParquetOut:
             self._writer.close()
 
 
-def _streamable(method: Method, config: MethodConfig) -> None:
+def streamable(method: Method, config: MethodConfig) -> None:
     if (method.layer is not Layer.RADIO or config.clock_model is ClockModel.RTS
             or config.track.mode is not TrackMode.OFF):
         raise MethodError(
@@ -151,7 +151,7 @@ def replay_stream(
     """
     t0 = time.perf_counter()
     m, cfg = resolve(method, config)
-    _streamable(m, cfg)
+    streamable(m, cfg)
     path = Path(path)
     site = survey if isinstance(survey, Survey) else (
         load_survey(survey) if survey is not None else read_survey(path))

@@ -64,3 +64,24 @@ def run_sinks(args: argparse.Namespace, results: Sequence[Any] | Any, log_: Any,
     report = log_replay(results, log_, rrd_path=rrd, connect_url=args.connect, spawn=args.spawn,
                         thin_hyperbolae_max=args.thin_hyperbolae or None)
     return report.rrd_path
+
+
+def add_live_rerun_arguments(group: Any) -> None:
+    """Add the live Rerun options to an argument group: --spawn, --connect [URL], --rrd."""
+    group.add_argument("--spawn", action="store_true",
+                       help="start a local Rerun viewer and stream the live fixes to it")
+    group.add_argument("--connect", nargs="?", const=DEFAULT_CONNECT_URL, default=None,
+                       metavar="URL", help="stream the live fixes to a running Rerun viewer "
+                       f"(default {DEFAULT_CONNECT_URL})")
+    group.add_argument("--rrd", type=Path, metavar="OUT.rrd",
+                       help="also write the live recording to this file")
+
+
+def open_live_rerun(args: argparse.Namespace, survey: Any, methods: Sequence[str]) -> list[Any]:
+    """Return the live Rerun sink the options ask for (none without --spawn/--connect/--rrd)."""
+    if not (args.spawn or args.connect is not None or args.rrd is not None):
+        return []
+    from workbench.viewer.live import LiveRerunSink
+
+    return [LiveRerunSink(survey, list(methods), spawn=args.spawn, connect_url=args.connect,
+                          rrd_path=args.rrd)]

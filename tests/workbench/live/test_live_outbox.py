@@ -7,8 +7,8 @@ import time
 
 import pytest
 
-from workbench.live.errors import OutputOptionsError
-from workbench.live.outbox import Outbox, OutboxCounts
+from workbench.model.errors import OutputOptionsError
+from workbench.model.outbox import Outbox, OutboxCounts
 
 
 class GatedSink:

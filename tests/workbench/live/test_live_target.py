@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from workbench.live.errors import MqttUrlError, OutputOptionsError
+from workbench.live.errors import MqttUrlError
 from workbench.live.mqtt import MqttOptions, open_mqtt_sink
 from workbench.live.target import MqttTarget, fix_topic, parse_mqtt_url, topic_level
+from workbench.model.errors import OutputOptionsError
 
 
 @pytest.mark.parametrize(

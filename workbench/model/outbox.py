@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-from workbench.live.errors import OutputOptionsError
+from workbench.model.errors import OutputOptionsError
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,247 @@
+"""Live localisation: the incremental causal pipeline fed windows of lines as they arrive.
+
+:class:`LivePipeline` is what ``uwb-record --live`` and ``uwb-live`` run: per method an
+:class:`~workbench.epochs.assembly.EpochStream` and a
+:class:`~workbench.pipelines.incremental.StreamSolver` (the code of ``uwb-replay
+--stream``, no second implementation), and every fix offered to the live outputs
+(:class:`~workbench.live.outputs.LiveOutputs`: MQTT, Rerun), which never wait.
+
+:class:`LiveFeed` carries the recorder's parsed lines to the pipeline's thread: the
+recorder's writer thread puts each parsed batch and goes on; when the pipeline is behind
+the oldest batches are dropped and counted (the recording keeps every line). Each
+:meth:`LiveFeed.window` ends where every gateway has delivered its rows (a watermark:
+the earliest of the gateways' latest read times).
+
+Latency: a frame is published once it is closed (no report of it for one frame gap) and
+the stream's lag has passed, so a fix comes about ``lag`` (two frame gaps, 1 s with the
+defaults) after its first report; docs/recording.md, "Live".
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from workbench.clocks.base import NoiseSource
+from workbench.clocks.registry import ClockModel
+from workbench.epochs.assembly import EpochStream
+from workbench.gateway.ingest import TABLE_OF_KIND, Batch
+from workbench.live.outputs import LiveOutputs
+from workbench.logformat.tables import empty_table
+from workbench.model.survey import Survey
+from workbench.pipelines.incremental import StreamSolver
+from workbench.pipelines.output import StageTimer
+from workbench.pipelines.registry import method_label
+from workbench.replay.run import estimates_frame, resolve
+from workbench.replay.stream import streamable
+
+log = logging.getLogger(__name__)
+
+_TABLES = ("rx", "tx", "boot")
+
+
+@dataclass
+class _Run:
+    label: str
+    stream: EpochStream
+    solver: StreamSolver
+    timer: StageTimer = field(default_factory=StageTimer)
+
+
+def live_config(method: str, config: str | Path | None) -> tuple[Any, Any]:
+    """Return (method, config) for a live run: a Kalman clock with ``noise = "auto"`` runs
+    with the TCXO preset (a live stream cannot identify the oscillators before it has
+    seen them), said in one warning line."""
+    m, cfg = resolve(method, config)
+    streamable(m, cfg)
+    if cfg.clock_model is ClockModel.KF and cfg.clock.noise is NoiseSource.AUTO:
+        log.warning("%s live: the oscillators cannot be identified before the SYNCs are seen;"
+                    " the Kalman clock uses the TCXO preset ([clock] noise sets another)",
+                    m.name)
+        cfg = replace(cfg, clock=replace(cfg.clock, noise=NoiseSource.TCXO))
+    return m, cfg
+
+
+class LivePipeline:
+    """The causal pipeline of each method over windows of lines; fixes go to ``outputs``.
+
+    :meth:`push` takes the next window's RX, TX and BOOT rows (each sorted by host time)
+    ending at ``end_ns``; :meth:`close` publishes what the stream still holds. Counters:
+    :attr:`published` fixes, per-fix latency (publish time - host time of the frame's
+    first report) in :attr:`latency_ns`.
+    """
+
+    def __init__(self, survey: Survey, methods: Sequence[str], outputs: LiveOutputs,
+                 config: str | Path | None = None, lag_ns: int | None = None) -> None:
+        self.outputs = outputs
+        self.runs = []
+        for name in methods:
+            m, cfg = live_config(name, config)
+            lag = lag_ns if lag_ns is not None else int(2 * cfg.epochs.frame_gap_ms * 1e6)
+            self.runs.append(_Run(method_label(m, cfg),
+                                  EpochStream(survey, cfg.epochs, None,
+                                              cfg.gating.nlos_gap_db, lag),
+                                  StreamSolver(survey, cfg)))
+        self.published = 0
+        self.latency_ns: list[np.ndarray] = []
+        self.estimates: list[pd.DataFrame] = []
+        self.keep = False  # keep every estimate (tests, uwb-live --estimates)
+
+    def push(self, rx: pd.DataFrame, tx: pd.DataFrame, boot: pd.DataFrame | None,
+             end_ns: int) -> int:
+        """Return the fixes published after the window ending at ``end_ns``."""
+        return sum(self._publish(run, run.stream.push(rx, tx, boot, end_ns)) for run in self.runs)
+
+    def close(self) -> int:
+        """Return the fixes published when the stream ends (every frame still held)."""
+        return sum(self._publish(run, run.stream.close()) for run in self.runs)
+
+    def _publish(self, run: _Run, parts: list[Any]) -> int:
+        n = 0
+        for out in run.solver.take(parts, run.timer):
+            est = estimates_frame(out, run.label, None)
+            if not len(est):
+                continue
+            self.outputs.publish(est)
+            self.latency_ns.append(time.time_ns() - est["t_ns"].to_numpy())
+            if self.keep:
+                self.estimates.append(est)
+            n += len(est)
+        self.published += n
+        return n
+
+    def latency_ms(self) -> np.ndarray:
+        """Return every published fix's latency so far, ms."""
+        return np.concatenate(self.latency_ns) * 1e-6 if self.latency_ns else np.empty(0)
+
+
+def batch_tables(batches: Sequence[Batch]) -> dict[str, pd.DataFrame]:
+    """Return the RX, TX and BOOT rows of parsed batches as tables sorted by host time."""
+    cols: dict[str, list[dict[str, np.ndarray]]] = {t: [] for t in _TABLES}
+    for b in batches:
+        for kind, c in b.events.items():
+            table = TABLE_OF_KIND[kind]
+            if table in cols:
+                cols[table].append(c)
+    out = {}
+    for table, parts in cols.items():
+        if not parts:
+            out[table] = empty_table(table)
+            continue
+        frame = pd.DataFrame({k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
+        t = frame["t_ns"].to_numpy()
+        if not bool(np.all(t[1:] >= t[:-1])):
+            frame = frame.iloc[np.argsort(t, kind="stable")].reset_index(drop=True)
+        out[table] = frame
+    return out
+
+
+class LiveFeed:
+    """Parsed batches from the recorder to the pipeline thread, bounded; :meth:`put` never
+    waits. ``capacity`` batches (about 50 ms of one gateway each) are held at most.
+
+    A gateway's batches come in the order its bytes were read, each row stamped with its
+    read time, so once a gateway has delivered rows up to time t, none of its rows before t
+    is still to come. A window therefore ends at the earliest of the gateways' latest row
+    times, over the gateways heard within ``silent_s`` of the latest one (a gateway that
+    went quiet does not hold the others back). A row older than a window already handed
+    on (its gateway was quiet and came back with older rows) is left out and counted.
+    """
+
+    def __init__(self, capacity: int = 2000, silent_s: float = 1.0) -> None:
+        self._items: deque[Batch] = deque()
+        self._capacity = capacity
+        self._lock = threading.Lock()
+        self.silent_ns = int(silent_s * 1e9)
+        self.dropped_batches = 0
+        self.dropped_lines = 0
+        self.late_rows = 0
+        self._held: dict[str, pd.DataFrame] = {}
+        self._latest: dict[str, int] = {}
+        self._end = -(2**62)
+
+    def put(self, batch: Batch) -> None:
+        """Take a parsed batch (the recorder's writer thread); drop the oldest when full."""
+        if not batch.n_events:
+            return
+        with self._lock:
+            if len(self._items) >= self._capacity:
+                old = self._items.popleft()
+                self.dropped_batches += 1
+                self.dropped_lines += old.n_events
+            self._items.append(batch)
+
+    def window(self, closing: bool = False) -> tuple[dict[str, pd.DataFrame], int]:
+        """Return (tables, end) of the rows no later row can precede: the next window for
+        :meth:`LivePipeline.push` (every row held when ``closing``)."""
+        with self._lock:
+            batches = list(self._items)
+            self._items.clear()
+        for b in batches:
+            last = max(int(c["t_ns"].max()) for c in b.events.values())
+            self._latest[b.gateway] = max(self._latest.get(b.gateway, last), last)
+        tables = batch_tables(batches)
+        if closing:
+            last_rows = [int(t["t_ns"].iloc[-1]) for t in (*tables.values(), *self._held.values())
+                         if len(t)]
+            end = max([self._end, *last_rows]) + 1 if last_rows else self._end
+        elif self._latest:
+            newest = max(self._latest.values())
+            end = min(t for t in self._latest.values() if t >= newest - self.silent_ns)
+        else:
+            end = self._end
+        end = max(end, self._end)
+        ready = {}
+        for name in _TABLES:
+            rows = tables[name]
+            held = self._held.get(name)
+            if held is not None and len(held):
+                rows = pd.concat([held, rows], ignore_index=True) if len(rows) else held
+                t = rows["t_ns"].to_numpy()
+                if not bool(np.all(t[1:] >= t[:-1])):
+                    rows = rows.iloc[np.argsort(t, kind="stable")].reset_index(drop=True)
+            t = rows["t_ns"].to_numpy() if len(rows) else np.empty(0, dtype=np.int64)
+            late = t < self._end
+            if late.any():
+                self.late_rows += int(late.sum())
+                rows, t = rows[~late].reset_index(drop=True), t[~late]
+            cut = int(np.searchsorted(t, end, side="left"))
+            ready[name], self._held[name] = rows.iloc[:cut], rows.iloc[cut:]
+        self._end = end
+        return ready, end
+
+
+class LiveThread(threading.Thread):
+    """Runs the pipeline on the feed every ``period_s`` until stopped, then on the rest."""
+
+    def __init__(self, feed: LiveFeed, pipeline: LivePipeline, period_s: float = 0.05) -> None:
+        super().__init__(name="live-pipeline", daemon=True)
+        self.feed, self.pipeline, self.period_s = feed, pipeline, period_s
+        self.stop_event = threading.Event()
+        self.error: str | None = None
+
+    def run(self) -> None:
+        try:
+            while not self.stop_event.wait(self.period_s):
+                tables, end = self.feed.window()
+                self.pipeline.push(tables["rx"], tables["tx"], tables["boot"], end)
+            tables, end = self.feed.window(closing=True)
+            self.pipeline.push(tables["rx"], tables["tx"], tables["boot"], end)
+            self.pipeline.close()
+        except Exception as err:  # the recorder goes on: say why the live output stopped
+            self.error = f"{type(err).__name__}: {err}"
+            log.error("live output stopped: %s", self.error)
+
+    def finish(self, timeout_s: float = 30.0) -> None:
+        """Stop after the rest of the feed is through, waiting at most ``timeout_s``."""
+        self.stop_event.set()
+        self.join(timeout_s)
