@@ -38,9 +38,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from scipy.optimize import nnls
 
 from workbench.clocks.base import SyncTable
+from workbench.clocks.nnls import nnls
 from workbench.clocks.whittle import whittle_fit
 from workbench.model.constants import TICK_S
 

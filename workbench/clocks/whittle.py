@@ -34,7 +34,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.optimize import nnls
+
+from workbench.clocks.nnls import nnls
 
 #: Fisher-scoring steps from the Allan fit's start.
 _ITERATIONS = 6
