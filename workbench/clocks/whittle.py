@@ -41,6 +41,8 @@ from workbench.clocks.nnls import nnls
 _ITERATIONS = 6
 #: A parameter is not moved below this fraction of its start's total spectrum (keeps S proper).
 _FLOOR = 1e-6
+#: ... and not below this fraction of its column's own white level (a degenerate start).
+_LEVEL_FLOOR = 1e-12
 #: Share of a column's span tapered at each end.
 _TAPER = 0.1
 
@@ -107,12 +109,14 @@ def whittle_fit(
     keep = keep.copy()
     theta = np.where(keep, theta0, 0.0)
     scale = np.array([float(np.max(gdiag[t])) for t in range(4)])
+    level = _white_level(per, gdiag)
     for _ in range(_ITERATIONS):
-        theta = _floored(theta, keep, scale, k, blocks)
+        theta = _floored(theta, keep, scale, level, blocks)
         w = np.linalg.inv(_model(theta, gdiag, g, k, with_common))
         fisher, rhs = _normal_equations(w, per, gdiag, g, k, with_common)
         theta = _nonnegative_solve(fisher, rhs, keep)
-    w = np.linalg.inv(_model(_floored(theta, keep, scale, k, blocks), gdiag, g, k, with_common))
+    theta_w = _floored(theta, keep, scale, level, blocks)
+    w = np.linalg.inv(_model(theta_w, gdiag, g, k, with_common))
     fisher, _ = _normal_equations(w, per, gdiag, g, k, with_common)
     fisher = fisher * _efficiency(weight, k, with_common)
     se = np.full(len(theta), np.nan)
@@ -171,14 +175,28 @@ def _efficiency(weight: np.ndarray, k: int, with_common: bool) -> np.ndarray:
     return np.sqrt(np.outer(per_param, per_param))
 
 
+def _white_level(per: np.ndarray, gdiag: np.ndarray) -> np.ndarray:
+    """Return (K,) the white-PM coefficient of each column that explains its periodogram."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.einsum("faa->fa", per) / gdiag[0]
+    return np.nan_to_num(np.nanmedian(np.where(gdiag[0] > 0, ratio, np.nan), axis=0))
+
+
 def _floored(
-    theta: np.ndarray, keep: np.ndarray, scale: np.ndarray, k: int, blocks: int
+    theta: np.ndarray, keep: np.ndarray, scale: np.ndarray, level: np.ndarray, blocks: int
 ) -> np.ndarray:
-    """Return ``theta`` with each own white-PM term at least a tiny share (S stays invertible)."""
+    """Return ``theta`` with each own white-PM term at least a tiny share (S stays invertible).
+
+    The share is of the start's total spectrum, and at least :data:`_LEVEL_FLOOR` of the
+    column's own white level (``level`` (K,), :func:`_white_level`): a degenerate start (an
+    Allan fit that put a whole block, or everything, at zero: one of several solutions of
+    equal residual) would otherwise leave S singular and the step overflowing.
+    """
+    k = len(level)
     th = theta.copy().reshape(blocks, 4)
     total = float(np.sum(th * scale))
     floor = _FLOOR * max(total, 1e-300) / max(scale[0], 1e-300) / blocks
-    th[:k, 0] = np.maximum(th[:k, 0], floor)
+    th[:k, 0] = np.maximum(th[:k, 0], np.maximum(floor, _LEVEL_FLOOR * level))
     return th.ravel() * keep
 
 
