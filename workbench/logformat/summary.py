@@ -62,14 +62,23 @@ def _duration_s(log: Log) -> float:
     return float(t.max() - t.min()) / 1e9
 
 
+def _distinct(col: pd.Series) -> set[str]:
+    """Return the set of a column's values as strings.
+
+    Only the distinct values are converted and iterated: Python-level iteration over a
+    string column costs about a microsecond a row.
+    """
+    return set(col.drop_duplicates().astype(str))
+
+
 def _roles(log: Log) -> dict[str, str]:
     """Return each node's role: from its BOOT line, else the survey, else its traffic."""
     roles: dict[str, str] = {}
     for node, role in zip(log.boot["node"].astype(str), log.boot["role"].astype(str)):
         roles[node] = f"{role} (BOOT)"
-    reporting = set(log.rx["node"].astype(str)) | set(log.tx["node"].astype(str))
-    reporting |= set(log.hb["node"].astype(str))
-    heard = {src for src, frame in zip(log.rx["src"].astype(str), log.rx["frame"].astype(str))
+    reporting = _distinct(log.rx["node"]) | _distinct(log.tx["node"]) | _distinct(log.hb["node"])
+    pairs = log.rx[["src", "frame"]].drop_duplicates().astype(str)
+    heard = {src for src, frame in zip(pairs["src"], pairs["frame"])
              if frame in _TAG_FRAMES} - reporting
     for node in sorted(reporting | heard):
         if node in roles:
@@ -84,9 +93,9 @@ def _roles(log: Log) -> dict[str, str]:
 
 
 def _traffic_role(log: Log, node: str) -> str:
-    tx = log.tx[log.tx["node"] == node]["frame"].astype(str)
-    rx = log.rx[log.rx["node"] == node]["frame"].astype(str)
-    seen = {("TX", f) for f in set(tx)} | {("RX", f) for f in set(rx)}
+    tx = _distinct(log.tx[log.tx["node"] == node]["frame"])
+    rx = _distinct(log.rx[log.rx["node"] == node]["frame"])
+    seen = {("TX", f) for f in tx} | {("RX", f) for f in rx}
     return Role.SYNC.value if seen & _SYNC_EVIDENCE else Role.ANCHOR.value
 
 
@@ -108,7 +117,7 @@ def summarize(log: Log) -> LogSummary:
         rx_frames=_value_counts(log.rx["frame"]),
         tx_frames=_value_counts(log.tx["frame"]),
         rejects=_value_counts(log.rejects["reason"]),
-        truth_tags=tuple(sorted(set(log.truth["tag"].astype(str)))),
+        truth_tags=tuple(sorted(_distinct(log.truth["tag"]))),
         survey_name=None if log.survey is None else log.survey.name,
         sensor_rates_hz={t: _rate_hz(log.table(t)) for t in SENSOR_TABLES if len(log.table(t))},
     )
