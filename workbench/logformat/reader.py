@@ -271,7 +271,7 @@ def _make_log(scan: _LogScan, frames: dict[str, pd.DataFrame]) -> Log:
         scenario_toml=None if scenario is None else scenario.decode("utf-8"),
         gateways=dict(scan.gateways),
         truncated=scan.stream.cut is not None,
-        **{t: frames.get(t, empty_table(t)) for t in TABLES},
+        **{t: frames[t] if t in frames else empty_table(t) for t in TABLES},
     )
 
 
