@@ -20,6 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 SAMPLE = ROOT / "data_samples" / "paper-tdoa-100ms.mcap"
+FLIGHT = ROOT / "data_samples" / "drone-flight.mcap"
 COMMANDS = [
     ["uwb-replay", "--help"],
     ["uwb-replay", "--list-methods"],
@@ -31,6 +32,7 @@ COMMANDS = [
     ["uwb-calibrate", "--help"],
     ["uwb-table2", "--help"],
     ["uwb-log", "info", str(SAMPLE)],
+    ["uwb-log", "info", str(FLIGHT)],
 ]
 
 
