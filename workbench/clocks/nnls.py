@@ -18,11 +18,15 @@ equal residual, and the likelihood stage after it starts from the one chosen):
 * an infeasible passive solution moves towards it only as far as feasibility allows, and the
   coefficients that reach zero leave the passive set.
 
-Each passive least-squares problem is solved afresh by a Householder QR of the passive
-columns (numpy's ``qr``): the problems are small, and a fresh factorisation cannot drift.
+A tall problem is first reduced to its triangle (one QR: the same duals, the same
+solutions). The passive columns' orthonormal basis grows by one column as a variable joins
+and is factorised afresh (numpy's Householder ``qr``) when variables leave, so that round-
+off cannot pile up over the steps.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -52,13 +56,13 @@ def nnls(a: np.ndarray, b: np.ndarray, maxiter: int | None = None) -> tuple[np.n
         q, r = np.linalg.qr(a)
         a, b = r, q.T @ b
     x = np.zeros(n)
-    passive = _Passive(a, b, [])
+    passive = _Passive.of(a, b, [])
     steps = 0
     while len(passive.cols) < min(m, n):
         j = _entering(a, b, x, passive)
         if j < 0:
             break
-        passive = _Passive(a, b, [*passive.cols, j])
+        passive = passive.joined(a, b, j)
         while True:  # back into the feasible region, dropping the coefficients that hit 0
             steps += 1
             if steps >= budget:
@@ -71,22 +75,45 @@ def nnls(a: np.ndarray, b: np.ndarray, maxiter: int | None = None) -> tuple[np.n
             k, alpha = step
             x[p] += alpha * (passive.z - x[p])
             x[p[k]] = 0.0  # the one that reached the boundary, exactly
-            passive = _Passive(a, b, [i for i in passive.cols if x[i] > 0.0])
+            passive = _Passive.of(a, b, [i for i in passive.cols if x[i] > 0.0])
         x[:] = 0.0
         x[passive.cols] = passive.z
     return x, float(np.linalg.norm(a_in @ x - b_in))
 
 
 class _Passive:
-    """The passive columns, their orthonormal basis ``q`` and least-squares coefficients ``z``."""
+    """The passive columns, an orthonormal basis ``q`` of them (``a[:, cols] = q r``) and
+    their least-squares coefficients ``z``."""
 
-    def __init__(self, a: np.ndarray, b: np.ndarray, cols: list[int]) -> None:
-        self.cols = cols
-        if cols:
-            self.q, r = np.linalg.qr(a[:, cols])
-            self.z = np.linalg.solve(r, self.q.T @ b)
-        else:
-            self.q, self.z = np.zeros((len(b), 0)), np.zeros(0)
+    def __init__(self, cols: list[int], q: np.ndarray, r: np.ndarray, qtb: np.ndarray) -> None:
+        self.cols, self.q, self.r, self.qtb = cols, q, r, qtb
+        self.z = np.linalg.solve(r, qtb) if cols else np.zeros(0)
+
+    @classmethod
+    def of(cls, a: np.ndarray, b: np.ndarray, cols: list[int]) -> _Passive:
+        """Return the passive set of ``cols``, factorised afresh (Householder QR)."""
+        if not cols:
+            return cls(cols, np.zeros((len(b), 0)), np.zeros((0, 0)), np.zeros(0))
+        q, r = np.linalg.qr(a[:, cols])
+        return cls(cols, q, r, q.T @ b)
+
+    def joined(self, a: np.ndarray, b: np.ndarray, j: int) -> _Passive:
+        """Return the passive set with column ``j`` (independent of the others) added last.
+
+        Gram-Schmidt against the basis, twice: the second pass removes what round-off left
+        of the span, so the grown basis is orthonormal to round-off as a fresh one is.
+        """
+        inside = self.q.T @ a[:, j]
+        outside = a[:, j] - self.q @ inside
+        again = self.q.T @ outside
+        outside -= self.q @ again
+        rho = math.sqrt(outside @ outside)
+        u = outside / rho
+        p = len(self.cols)
+        r = np.zeros((p + 1, p + 1))
+        r[:p, :p], r[:p, p], r[p, p] = self.r, inside + again, rho
+        return _Passive([*self.cols, j], np.column_stack([self.q, u]), r,
+                        np.append(self.qtb, u @ b))
 
 
 def _entering(a: np.ndarray, b: np.ndarray, x: np.ndarray, passive: _Passive) -> int:
@@ -94,21 +121,19 @@ def _entering(a: np.ndarray, b: np.ndarray, x: np.ndarray, passive: _Passive) ->
 
     The candidates go in order of their dual; one is refused when its column is (to round-
     off) in the span of the passive ones or when its coefficient on joining would not be
-    positive: ``outside^T b / |outside|^2``, ``outside`` its part orthogonal to the span.
+    positive: the sign of ``outside^T b``, ``outside`` its part orthogonal to the span.
     """
     w = a.T @ (b - a @ x)
     w[passive.cols] = 0.0
-    inside = passive.q.T @ a
-    outside = a - passive.q @ inside
-    norm_out = np.linalg.norm(outside, axis=0)
-    norm_in = np.linalg.norm(inside, axis=0)
-    independent = norm_out > 100.0 * np.where(norm_in > 0.0, np.spacing(norm_in), 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        joins_positive = outside.T @ b / (norm_out * norm_out) > 0.0
     for j in np.argsort(-w, kind="stable"):
         if w[j] <= 0.0:
             break
-        if independent[j] and joins_positive[j]:
+        col = a[:, j]
+        inside = passive.q.T @ col
+        outside = col - passive.q @ inside
+        norm_in = math.sqrt(inside @ inside)
+        if math.sqrt(outside @ outside) > 100.0 * (math.ulp(norm_in) if norm_in else 0.0) \
+                and outside @ b > 0.0:
             return int(j)
     return -1
 
