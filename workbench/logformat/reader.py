@@ -33,9 +33,9 @@ from workbench.logformat.schema import (
     SCENARIO_ATTACHMENT,
     SURVEY_ATTACHMENT,
     TABLES,
+    object_column,
 )
 from workbench.logformat.tables import Rows, TableDecoder, empty_table
-from workbench.logformat.writer import _objects
 from workbench.model.errors import LogFormatError
 from workbench.model.survey import Survey, parse_survey
 
@@ -326,7 +326,7 @@ class _Reparser:
                 "t_ns": np.full(n, batch.t_ns, dtype=np.int64),
                 "gateway": np.full(n, batch.gateway, dtype=object),
                 "reason": np.array([r.reason.value for r in batch.rejects], dtype=object),
-                "line": _objects([r.line for r in batch.rejects]),
+                "line": object_column([r.line for r in batch.rejects]),
             })
 
     def _tick(self, t_ns: int) -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from workbench.gateway.ingest import (
     EVENT_COLUMNS,
     TABLE_OF_KIND,
@@ -112,3 +114,10 @@ _LINK_SCHEMA = {
     },
     "required": ["gateway", "t_ns", "event", "reason", "connection"],
 }
+
+
+def object_column(values: list[Any]) -> np.ndarray:
+    """Return a 1-D object array of ``values`` (numpy would not nest bytes, but be explicit)."""
+    out = np.empty(len(values), dtype=object)
+    out[:] = values
+    return out

@@ -35,8 +35,8 @@ from workbench.logformat.schema import (
     _Y,
     TABLES,
     _message_columns,
+    object_column,
 )
-from workbench.logformat.writer import _objects
 from workbench.model.errors import LogFormatError
 
 
@@ -263,7 +263,7 @@ def arrow_to_numpy(arr: pa.Array, ctype: ColumnType) -> Any:
         return _Codes(np.array(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int32),
                       enc.dictionary.to_pylist())
     if ctype is ColumnType.BYTES:
-        return _objects([s.encode("latin-1") for s in arr.to_pylist()])
+        return object_column([s.encode("latin-1") for s in arr.to_pylist()])
     if ctype is ColumnType.INT:
         arr = pc.fill_null(arr, -1)
     dtype = {_I: np.int64, _F: np.float64, _B: bool}[ctype]
@@ -308,7 +308,7 @@ def compact(table: str, parts: list[Columns]) -> dict[str, Any]:
             cats, codes = np.unique(values.astype(str), return_inverse=True)
             group[name] = _Codes(codes.astype(np.int32), cats.tolist())
         elif ctype is ColumnType.BYTES:
-            group[name] = _objects(list(values))
+            group[name] = object_column(list(values))
         else:
             group[name] = values.astype({_I: np.int64, _F: np.float64, _B: bool}[ctype])
     return group

@@ -40,6 +40,7 @@ from workbench.logformat.schema import (
     TABLES,
     _message_columns,
     json_schema,
+    object_column,
 )
 from workbench.model.errors import LogFormatError
 from workbench.model.survey import Survey
@@ -57,13 +58,6 @@ def _encode_column(values: np.ndarray, ctype: ColumnType) -> list[Any]:
     if ctype is ColumnType.BYTES:
         return [bytes(v).decode("latin-1") for v in values]
     return values.tolist()
-
-
-def _objects(values: list[Any]) -> np.ndarray:
-    """Return a 1-D object array of ``values`` (numpy would not nest bytes, but be explicit)."""
-    out = np.empty(len(values), dtype=object)
-    out[:] = values
-    return out
 
 
 @dataclass(slots=True)
@@ -376,7 +370,7 @@ class LogWriter:
             self._queue("rejects", batch.gateway, batch.t_ns, {
                 "t_ns": t_rej,
                 "reason": np.array([r.reason.value for r in batch.rejects], dtype=object),
-                "line": _objects([r.line for r in batch.rejects]),
+                "line": object_column([r.line for r in batch.rejects]),
             })
 
     def _write_table(self, table: str, cols: Columns) -> None:
