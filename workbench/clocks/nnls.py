@@ -6,9 +6,11 @@ of unknowns. ``scipy.optimize.nnls`` solves them too, but importing ``scipy.opti
 more than a quarter of a second, most of what ``uwb-log info`` spends beyond reading the log.
 
 This is the active-set method of Lawson and Hanson (*Solving Least Squares Problems*, 1974,
-ch. 23), the one scipy implements, with the same choices at every step so that it walks the
-same path where the answer is not unique (a degenerate Allan fit has several solutions of
-equal residual, and the likelihood stage after it starts from the one chosen):
+ch. 23), the one scipy implements, with the same choices at every step. Where the answer is
+unique the path does not matter; where a fit is degenerate (several solutions of equal
+residual, and the likelihood stage after the Allan fit starts from the one chosen) the path
+decides, and this one is scipy's up to round-off (an exact tie, two identical columns, may
+go either way):
 
 * the variable that joins the passive set is the one with the largest positive dual
   ``w = A^T (b - A x)``, none when no entry is positive (the KKT certificate);
@@ -68,7 +70,7 @@ def nnls(a: np.ndarray, b: np.ndarray, maxiter: int | None = None) -> tuple[np.n
             if steps >= budget:
                 raise NnlsError(f"nnls: no solution within {budget} passive-set steps "
                                 f"({m} x {n} problem); raise maxiter")
-            p = np.array(passive.cols)
+            p = np.array(passive.cols, dtype=np.intp)
             step = _step_to_feasible(x[p], passive.z)
             if step is None:
                 break
