@@ -33,9 +33,9 @@ from workbench.logformat.schema import (
     SCENARIO_ATTACHMENT,
     SURVEY_ATTACHMENT,
     TABLES,
+    object_column,
 )
 from workbench.logformat.tables import Rows, TableDecoder, empty_table
-from workbench.logformat.writer import _objects
 from workbench.model.errors import LogFormatError
 from workbench.model.survey import Survey, parse_survey
 
@@ -271,7 +271,7 @@ def _make_log(scan: _LogScan, frames: dict[str, pd.DataFrame]) -> Log:
         scenario_toml=None if scenario is None else scenario.decode("utf-8"),
         gateways=dict(scan.gateways),
         truncated=scan.stream.cut is not None,
-        **{t: frames.get(t, empty_table(t)) for t in TABLES},
+        **{t: frames[t] if t in frames else empty_table(t) for t in TABLES},
     )
 
 
@@ -369,7 +369,7 @@ class _Reparser:
                 "t_ns": np.full(n, batch.t_ns, dtype=np.int64),
                 "gateway": np.full(n, batch.gateway, dtype=object),
                 "reason": np.array([r.reason.value for r in batch.rejects], dtype=object),
-                "line": _objects([r.line for r in batch.rejects]),
+                "line": object_column([r.line for r in batch.rejects]),
             })
 
     def _tick(self, t_ns: int) -> None:
