@@ -33,8 +33,8 @@ from tests.support.broker import Subscriber, running_broker  # noqa: E402
 from tests.support.estimates import seeded_estimates  # noqa: E402
 from workbench.live import fixes  # noqa: E402
 from workbench.live.mqtt import MqttOptions, open_mqtt_sink  # noqa: E402
-from workbench.live.outbox import Outbox  # noqa: E402
 from workbench.live.outputs import LiveOutputs  # noqa: E402
+from workbench.model.outbox import Outbox  # noqa: E402
 
 BATCH = 10  # fixes per publish: a gateway batch of 10 tags
 
