@@ -41,7 +41,7 @@ import pandas as pd
 from workbench.clocks.base import SyncTable
 from workbench.epochs.corrections import power_bias_ticks
 from workbench.epochs.params import EpochParams
-from workbench.epochs.tables import codes_of
+from workbench.epochs.tables import codes_of, column_rows
 from workbench.epochs.tdoa import Epochs, FrameTable, first_per_cell, frames_of, nlos_mask
 from workbench.epochs.unwrap import group_starts, group_time_order, segment_starts, unwrap_groups
 from workbench.model.constants import C_AIR_M_S, TICK_S
@@ -79,23 +79,27 @@ class _Clocks:
         a stretch continues the group's column from the previous window.
         """
         carried = np.flatnonzero(self.has)
-        all_ts = np.concatenate([self.last_ts[carried], ts])
-        all_t = np.concatenate([self.last_t[carried], t_ns])
-        all_g = np.concatenate([carried, group])
+        if len(carried):
+            all_ts = np.concatenate([self.last_ts[carried], ts])
+            all_t = np.concatenate([self.last_t[carried], t_ns])
+            all_g = np.concatenate([carried, group])
+        else:  # the first window (a whole log): nothing to prepend
+            all_ts, all_t, all_g = ts, t_ns, group
         order = group_time_order(all_t, all_g)
         s_ts, s_t, s_g = all_ts[order], all_t[order], all_g[order]
         unw = unwrap_groups(s_ts, s_t, s_g)
-        is_carry = order < len(carried)
-        # a carried row starts its group: shift the group onto the carried unwrapped value
-        shift = np.zeros(len(self.has), dtype=np.int64)
-        shift[carried] = self.last_unw[carried] - self.last_ts[carried]
-        unw += shift[s_g]
+        if len(carried):
+            # a carried row starts its group: shift the group onto its carried unwrapped value
+            shift = np.zeros(len(self.has), dtype=np.int64)
+            shift[carried] = self.last_unw[carried] - self.last_ts[carried]
+            unw += shift[s_g]
         pending = self.boots + boots
         b_t = np.array([b[0] for b in pending], dtype=np.int64)
         b_g = np.array([b[1] for b in pending], dtype=np.int64)
         restart = segment_starts(unw, s_t, s_g, params.clock_jump_ms * 1e-3, b_t, b_g)
         starts = group_starts(s_g) | restart
         stretch = np.cumsum(starts) - 1
+        is_carry = order < len(carried)
         continues = is_carry[starts]
         self._keep_boots(pending, s_t, s_g)
         # the last row of each group is the next window's carried row
@@ -105,6 +109,8 @@ class _Clocks:
         self.has[g_last] = True
         self.last_ts[g_last], self.last_t[g_last] = s_ts[last], s_t[last]
         self.last_unw[g_last] = unw[last]
+        if not len(carried):
+            return order, unw, stretch, continues
         keep = ~is_carry
         return order[keep] - len(carried), unw[keep], stretch[keep], continues
 
@@ -129,7 +135,8 @@ class _OpenSync:
 
 @dataclass
 class _Reports:
-    """RANGE reports of frames not handed out yet (columns of equal length)."""
+    """RANGE reports of frames not handed out yet (columns of equal length; ``tag`` the
+    stream's tag codes)."""
 
     tag: np.ndarray
     seq: np.ndarray
@@ -140,7 +147,7 @@ class _Reports:
 
     @classmethod
     def empty(cls) -> _Reports:
-        return cls(np.empty(0, dtype=object), np.empty(0, np.int64), np.empty(0, np.int64),
+        return cls(np.empty(0, dtype=np.int64), np.empty(0, np.int64), np.empty(0, np.int64),
                    np.empty(0, np.int64), np.empty(0), np.empty(0))
 
     def __add__(self, other: _Reports) -> _Reports:
@@ -208,6 +215,8 @@ class EpochStream:
         self._reports = _Reports.empty()
         self._heard: set[str] = set()
         self._tags: set[str] = set()
+        self._tag_code: dict[str, int] = {}
+        self._tag_names: list[str] = []
         self._seen = {"range": False, "sync": False}
         self._sync_sources: set[str] = set()
         self.counts = dict.fromkeys(
@@ -310,8 +319,9 @@ class EpochStream:
         k_rx, k_tx = codes_of(rx["node"], self.anchors), codes_of(tx["node"], self.anchors)
         rx_rows = np.flatnonzero((k_rx >= 0) & (rx["ts"].to_numpy() >= 0))
         tx_rows = np.flatnonzero((k_tx >= 0) & (tx["ts"].to_numpy() >= 0))
-        ts = np.concatenate([rx["ts"].to_numpy()[rx_rows], tx["ts"].to_numpy()[tx_rows]])
-        t_ns = np.concatenate([rx["t_ns"].to_numpy()[rx_rows], tx["t_ns"].to_numpy()[tx_rows]])
+        ts = np.concatenate([column_rows(rx, "ts", rx_rows), column_rows(tx, "ts", tx_rows)])
+        t_ns = np.concatenate([column_rows(rx, "t_ns", rx_rows),
+                               column_rows(tx, "t_ns", tx_rows)])
         group = np.concatenate([k_rx[rx_rows], k_tx[tx_rows]])
         clocks = self._anchor_clocks
         order, unw, stretch, continues = clocks.run(
@@ -349,8 +359,25 @@ class EpochStream:
         of_row[target] = row_column[from_rx]
         local[target] = since[from_rx].astype(float)
         if self.params.power_bias_correction:
-            local[rx_rows] += power_bias_ticks(rx["rxp_dbm"].to_numpy(dtype=float)[rx_rows])
+            rxp = rx["rxp_dbm"].to_numpy(dtype=float)
+            if len(rx_rows) == len(rx):  # every row: no gather and scatter
+                local += power_bias_ticks(rxp)
+            else:
+                local[rx_rows] += power_bias_ticks(rxp[rx_rows])
         return of_row, local
+
+    def _tag_codes(self, column: pd.Series, rows: np.ndarray) -> np.ndarray:
+        """Return the stream's code (order of first appearance) of the tag of each row."""
+        cat = column if isinstance(column.dtype, pd.CategoricalDtype) else column.astype(
+            "category")
+        lut = np.empty(len(cat.cat.categories), dtype=np.int64)
+        for i, name in enumerate(cat.cat.categories):
+            code = self._tag_code.get(str(name))
+            if code is None:
+                code = self._tag_code[str(name)] = len(self._tag_names)
+                self._tag_names.append(str(name))
+            lut[i] = code
+        return lut[cat.cat.codes.to_numpy()[rows]]
 
     @staticmethod
     def _boots(boot: pd.DataFrame | None, names: tuple[str, ...]) -> list[tuple[int, int]]:
@@ -386,8 +413,12 @@ class EpochStream:
         src_seg = np.empty(len(ts), dtype=np.int64)
         src_tick = np.empty(len(ts), dtype=np.int64)
         src_seg[order], src_tick[order] = segment, unw
-        for s, k, t in zip(src_seg.tolist(), src_tick.tolist(), t_ns.tolist()):
-            self._source(s, k, t)
+        if len(ts):  # one call per distinct epoch, at the earliest host time of its sources
+            keys, inverse = _unique_pairs(src_seg, src_tick)
+            first_t = np.full(len(keys), np.iinfo(np.int64).max)
+            np.minimum.at(first_t, inverse, t_ns)
+            for s, k, t in zip(keys[:, 0].tolist(), keys[:, 1].tolist(), first_t.tolist()):
+                self._source(s, k, t)
         n_tx = len(tx_rows)
         for i, row in enumerate(with_extra.tolist()):
             self._reception(src_seg[n_tx + i], src_tick[n_tx + i], row, of_row, local, nlos)
@@ -507,7 +538,7 @@ class EpochStream:
         self.counts["range_reports_nlos"] += int((is_range & nlos & (of_row >= 0)).sum())
         rows = np.flatnonzero(is_range & ~nlos & (of_row >= 0))
         self._reports = self._reports + _Reports(
-            _names_at(rx["src"], rows),
+            self._tag_codes(rx["src"], rows),
             rx["seq"].to_numpy()[rows].astype(np.int64),
             rx["t_ns"].to_numpy()[rows].astype(np.int64),
             of_row[rows], local[rows], rx["rxp_dbm"].to_numpy(dtype=float)[rows])
@@ -516,7 +547,10 @@ class EpochStream:
         """Return the frames ready to hand out (time order) and carry the other reports."""
         rep = self._reports
         c_count = self.n_columns
-        names, tag_code = np.unique(rep.tag.astype(str), return_inverse=True)
+        # tag codes in the order of the sorted names: equal times go by tag name
+        order_of = np.argsort(np.argsort(np.array(self._tag_names, dtype=object)))
+        tag_code = order_of[rep.tag] if len(rep.tag) else rep.tag
+        names = np.array(sorted(self._tag_names), dtype=object)
         order, frame, firsts = frames_of(tag_code, rep.seq, rep.t_ns, float(self.gap_ns))
         n_frames = len(firsts)
         last_t = np.full(n_frames, np.iinfo(np.int64).min)
@@ -579,11 +613,16 @@ class EpochStream:
                          np.empty(0, dtype=np.int64))
 
 
-def _names_at(column: pd.Series, rows: np.ndarray) -> np.ndarray:
-    """Return the values of a string column at ``rows`` as an object array (via its codes)."""
-    cat = column if isinstance(column.dtype, pd.CategoricalDtype) else column.astype("category")
-    names = np.asarray(cat.cat.categories, dtype=object)
-    return names[cat.cat.codes.to_numpy()[rows]]
+def _unique_pairs(major: np.ndarray, minor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (the distinct (major, minor) rows in lexicographic order (m, 2), each row's
+    index among them (n,))."""
+    order = np.lexsort((minor, major))
+    ma, mi = major[order], minor[order]
+    new = np.ones(len(order), dtype=bool)
+    new[1:] = (ma[1:] != ma[:-1]) | (mi[1:] != mi[:-1])
+    inverse = np.empty(len(order), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return np.column_stack([ma[new], mi[new]]).astype(np.int64), inverse
 
 
 def _subset_order(order: np.ndarray, take: np.ndarray) -> np.ndarray:
