@@ -105,9 +105,11 @@ def snapshots(layout: Lockstep, t_s: np.ndarray, fixes: FixBatch, tag: np.ndarra
 
 
 def _fq(res: TrackResult, dims: int, cfg: TrackConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Return (F, Q) (T, E, nx, nx) of the filter's prediction into each epoch."""
+    """Return (F, Q) (T, E, nx, nx) of the filter's prediction into each epoch, Q with the
+    adaptive scale the filter used (the smoother runs on the filter's Q sequence)."""
     t_count, e_count = res.dt_s.shape
-    f, q = cfg.transition(np.minimum(res.dt_s.ravel(), cfg.max_dt_s), dims)
+    scale = np.nan_to_num(res.q_scale.ravel(), nan=1.0)
+    f, q = cfg.transition(np.minimum(res.dt_s.ravel(), cfg.max_dt_s), dims, scale)
     nx = f.shape[-1]
     return f.reshape(t_count, e_count, nx, nx), q.reshape(t_count, e_count, nx, nx)
 
@@ -141,11 +143,14 @@ def _at_rate(res: TrackResult, x: np.ndarray, p: np.ndarray, t_s: np.ndarray, ra
     ti = np.concatenate(tags) if tags else np.empty(0, np.int64)
     tau = np.concatenate(taus) if taus else np.empty(0)
     k = np.concatenate(ks) if ks else np.empty(0, np.int64)
-    f_to, q_to = cfg.transition(np.minimum(tau - t_s[ti, k], cfg.max_dt_s), dims)
     e_count = res.live.shape[1]
     nxt = np.minimum(k + 1, e_count - 1)
-    has_next = smooth & (k + 1 < e_count) & ~_boundary(res, cfg)[ti, nxt]
-    f_from, q_from = cfg.transition(np.where(has_next, t_s[ti, nxt] - tau, 0.0), dims)
+    follows = (k + 1 < e_count) & ~_boundary(res, cfg)[ti, nxt]
+    # between two epochs, the level the filter predicted the next one with (set after epoch k)
+    scale = np.nan_to_num(np.where(follows, res.q_scale[ti, nxt], res.q_scale[ti, k]), nan=1.0)
+    f_to, q_to = cfg.transition(np.minimum(tau - t_s[ti, k], cfg.max_dt_s), dims, scale)
+    has_next = smooth & follows
+    f_from, q_from = cfg.transition(np.where(has_next, t_s[ti, nxt] - tau, 0.0), dims, scale)
     xs, ps = smooth_at(res.x[ti, k] if smooth else x[ti, k], res.p[ti, k] if smooth else p[ti, k],
                        res.x_pred[ti, nxt], res.p_pred[ti, nxt], x[ti, nxt], p[ti, nxt],
                        f_to, q_to, f_from, q_from, has_next)

@@ -61,6 +61,9 @@ class TrackParams:
     imm_to_high_per_s: float = _EKF.imm_to_high_per_s
     imm_to_low_per_s: float = _EKF.imm_to_low_per_s
     imm_init_high: float = _EKF.imm_init_high
+    adapt_tau_s: float = _EKF.adapt_tau_s
+    adapt_min: float = _EKF.adapt_min
+    adapt_max: float = _EKF.adapt_max
     #: Output at this fixed rate per tag, Hz; 0: one row per frame (or logged sample).
     rate_hz: float = 0.0
     #: Logged samples: 1-sigma of a sample, m; 0 takes each sample's var_m2 (else window.sigma_m).

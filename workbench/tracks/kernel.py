@@ -19,11 +19,15 @@ import math
 import numpy as np
 from numba import njit
 
-from workbench.tracks import imm
+from workbench.tracks import adaptive, imm
 
 #: Layout of the float parameters array (``fpar``).
 F_GATE, F_HUBER_K, F_SNAP_GATE, F_LOST_VAR, F_REACQ_AGE, F_VEL_VAR, F_ACC_VAR = range(7)
 F_REOPEN_VAR, F_MAX_DT, F_NLOS = range(7, 10)
+#: The adaptive process noise (workbench/tracks/adaptive.py): memory tau (0: off), the scale's
+#: bounds, c(g) = E[min(chi2_1, g^2)] and the sums a track starts with.
+F_ADAPT_TAU, F_ADAPT_MIN, F_ADAPT_MAX, F_CHI2_CAP, F_ADAPT_START = range(10, 15)
+N_FPAR = 15
 #: Layout of the integer parameters array (``ipar``).
 I_ORDER, I_HUBER_ITERS, I_RESET_AFTER = range(3)
 
@@ -199,6 +203,25 @@ def _update_coef(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, coef: np.nda
 
 
 @njit(cache=True)
+def _capped_nis(y: float, s_var: float, gate: float) -> float:
+    """Return min(y^2 / S, gate^2), one scalar's term of the adaptive level (adaptive.py)."""
+    return min(y * y / s_var, gate**2)
+
+
+@njit(cache=True)
+def _adapt(e: float, n: float, nis: float, count: float, dt: float, fpar: np.ndarray
+           ) -> tuple[float, float, float]:
+    """Return (e, n, scale) after an epoch (adaptive.step); scale 1 where it is off."""
+    if fpar[F_ADAPT_TAU] <= 0:
+        return e, n, 1.0
+    alpha = math.exp(-dt / fpar[F_ADAPT_TAU])
+    e = alpha * e + nis
+    n = alpha * n + count * fpar[F_CHI2_CAP]
+    lam = min(max(e / n, fpar[F_ADAPT_MIN]), fpar[F_ADAPT_MAX])
+    return e, n, math.floor(lam * adaptive.GRID + 0.5) / adaptive.GRID
+
+
+@njit(cache=True)
 def _loglik(y: float, s_var: float, gate: float) -> float:
     """Return the capped Gaussian log-likelihood of one innovation (imm.log_likelihood)."""
     return -0.5 * (min(y * y / s_var, gate**2) + math.log(2.0 * np.pi * s_var))
@@ -281,12 +304,13 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
                damping: np.ndarray, fpar: np.ndarray, ipar: np.ndarray, out_x: np.ndarray,
                out_p: np.ndarray, out_xp: np.ndarray, out_pp: np.ndarray, out_dt: np.ndarray,
                segment: np.ndarray, live_all: np.ndarray, innov: np.ndarray,
-               sig: np.ndarray, rej: np.ndarray, lost: np.ndarray) -> None:
+               sig: np.ndarray, rej: np.ndarray, lost: np.ndarray, q_scale: np.ndarray) -> None:
     """Run the track of T tags over E epochs; fill the (T, E, ...) outputs (NaN-initialised).
 
     Arrays as in tdoa_ekf.run_track: t_s, a, b, z, var, ok (T, E); snap_t (T, F),
     snap_xyz (T, F, dims), snap_var (T, F); at_xyz (T, E, dims), at_var (T, E) the snapshot
-    fix made at each epoch (NaN: none); psd, damping (dims,) per axis.
+    fix made at each epoch (NaN: none); psd, damping (dims,) per axis; q_scale (T, E) the
+    adaptive factor on the process noise of each prediction.
     """
     dims = anchors.shape[1]
     m = ipar[I_ORDER]
@@ -296,6 +320,7 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
     for i in range(t_s.shape[0]):
         x, p = np.zeros(nx), np.eye(nx)
         live, t_last, gated_run, apart_run = False, np.nan, 0, 0
+        nis_e, nis_n, lam = 0.0, 0.0, 1.0
         n_snap = 0
         while n_snap < snap_t.shape[1] and np.isfinite(snap_t[i, n_snap]):
             n_snap += 1
@@ -308,10 +333,15 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
                               fpar, segment, lost):
                     continue
                 live, t_last, gated_run, apart_run = True, t, 0, 0
-            _predict(x, p, t - t_last, dims, m, psd, damping, fpar, fa, qa, f, tmp)
+                nis_e, nis_n, lam = fpar[F_ADAPT_START], fpar[F_ADAPT_START], 1.0
+            if t - t_last > fpar[F_MAX_DT]:  # a velocity restart restarts the level
+                nis_e, nis_n, lam = fpar[F_ADAPT_START], fpar[F_ADAPT_START], 1.0
+            _predict(x, p, t - t_last, dims, m, psd * lam, damping, fpar, fa, qa, f, tmp)
             out_xp[i, k] = x
             out_pp[i, k] = p
             out_dt[i, k] = t - t_last
+            q_scale[i, k] = lam
+            nis, count = 0.0, 0.0
             if ok[i, k]:
                 y, s_var, gated = _update(x, p, anchors, a[i, k], b[i, k], z[i, k],
                                           var[i, k], dims, fpar, ipar, pht)
@@ -319,6 +349,8 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
                 sig[i, k] = math.sqrt(s_var)
                 rej[i, k] = gated
                 gated_run = gated_run + 1 if gated else 0
+                nis, count = _capped_nis(y, s_var, fpar[F_GATE]), 1.0
+            nis_e, nis_n, lam = _adapt(nis_e, nis_n, nis, count, t - t_last, fpar)
             apart_run = _apart(x, p, at_xyz[i, k], at_var[i, k], apart_run, dims, fpar)
             t_last = t
             out_x[i, k] = x
@@ -374,9 +406,10 @@ def _frame_update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, toa: np.nda
                   var: np.ndarray, heard: np.ndarray, dims: int, fpar: np.ndarray,
                   ipar: np.ndarray, pht: np.ndarray, pa: np.ndarray, pb: np.ndarray,
                   innov: np.ndarray, sig: np.ndarray, rej: np.ndarray
-                  ) -> tuple[bool, bool, float]:
+                  ) -> tuple[bool, bool, float, float, float]:
     """Update with one frame's reference pairs, whitened; fill the pair slots (M,); return
-    (any measurement used, any rejected, the log-likelihood of the pairs).
+    (any measurement used, any rejected, the log-likelihood of the pairs, the sum of their
+    capped normalized innovations squared, their count).
 
     toa, var, heard (K,) the frame's arrivals x c, their variances and which are finite.
     The pairs, their whitening by the Cholesky factor of R = diag(v_b) + v_ref 1 1^T and
@@ -402,6 +435,7 @@ def _frame_update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, toa: np.nda
         gated_any = gated_any or (heard[k] and not keep[k])
     used_any = False
     loglik = 0.0
+    nis = 0.0
     if n_b > 0:
         v_ref = var[ref]
         chol = np.zeros((n_b, n_b))
@@ -437,6 +471,7 @@ def _frame_update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, toa: np.nda
             gated, y, s_var = _update_coef(x, p, anchors, coef_w[j], z_w[j], dims, fpar, ipar,
                                            pht)
             loglik += _loglik(y, s_var, fpar[F_GATE])
+            nis += _capped_nis(y, s_var, fpar[F_GATE])
             rej[j] = gated
             used_any = used_any or not gated
             gated_any = gated_any or gated
@@ -449,7 +484,7 @@ def _frame_update(x: np.ndarray, p: np.ndarray, anchors: np.ndarray, toa: np.nda
             rej[slot] = True
             innov[slot] = (toa[c] - toa[ref0]) - (r[c] - r[ref0])
             slot += 1
-    return used_any, gated_any, loglik
+    return used_any, gated_any, loglik, nis, float(n_b)
 
 
 @njit(cache=True)
@@ -460,7 +495,7 @@ def frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.n
                 out_x: np.ndarray, out_p: np.ndarray, out_xp: np.ndarray, out_pp: np.ndarray,
                 out_dt: np.ndarray, segment: np.ndarray, live_all: np.ndarray,
                 pa: np.ndarray, pb: np.ndarray, innov: np.ndarray, sig: np.ndarray,
-                rej: np.ndarray, lost: np.ndarray) -> None:
+                rej: np.ndarray, lost: np.ndarray, q_scale: np.ndarray) -> None:
     """Run the track of T tags over E frames; fill the outputs (NaN / -1 / False-initialised).
 
     toa, var (T, E, K) the frames' arrivals x c and variances (NaN: not heard); pa, pb,
@@ -476,6 +511,7 @@ def frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.n
     for i in range(t_s.shape[0]):
         x, p = np.zeros(nx), np.eye(nx)
         live, t_last, gated_run, apart_run = False, np.nan, 0, 0
+        nis_e, nis_n, lam = 0.0, 0.0, 1.0
         n_snap = 0
         while n_snap < snap_t.shape[1] and np.isfinite(snap_t[i, n_snap]):
             n_snap += 1
@@ -488,15 +524,20 @@ def frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.n
                               fpar, segment, lost):
                     continue
                 live, t_last, gated_run, apart_run = True, t, 0, 0
-            _predict(x, p, t - t_last, dims, m, psd, damping, fpar, fa, qa, f, tmp)
+                nis_e, nis_n, lam = fpar[F_ADAPT_START], fpar[F_ADAPT_START], 1.0
+            if t - t_last > fpar[F_MAX_DT]:  # a velocity restart restarts the level
+                nis_e, nis_n, lam = fpar[F_ADAPT_START], fpar[F_ADAPT_START], 1.0
+            _predict(x, p, t - t_last, dims, m, psd * lam, damping, fpar, fa, qa, f, tmp)
             out_xp[i, k] = x
             out_pp[i, k] = p
             out_dt[i, k] = t - t_last
+            q_scale[i, k] = lam
             for c in range(n_k):
                 heard[c] = np.isfinite(toa[i, k, c])
-            used_any, gated_any, _ = _frame_update(x, p, anchors, toa[i, k], var[i, k], heard,
-                                                   dims, fpar, ipar, pht, pa[i, k], pb[i, k],
-                                                   innov[i, k], sig[i, k], rej[i, k])
+            used_any, gated_any, _, nis, count = _frame_update(
+                x, p, anchors, toa[i, k], var[i, k], heard, dims, fpar, ipar, pht, pa[i, k],
+                pb[i, k], innov[i, k], sig[i, k], rej[i, k])
+            nis_e, nis_n, lam = _adapt(nis_e, nis_n, nis, count, t - t_last, fpar)
             if used_any:
                 gated_run = 0
             elif gated_any:
@@ -607,9 +648,9 @@ def imm_frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: 
                 b_in[j] = np.nan
                 b_sig[j] = np.nan
                 b_rej[j] = False
-                used, gated, ll[j] = _frame_update(xj, pj, anchors, toa[i, k], var[i, k], heard,
-                                                   dims, fpar, ipar, pht, b_pa[j], b_pb[j],
-                                                   b_in[j], b_sig[j], b_rej[j])
+                used, gated, ll[j], _, _ = _frame_update(
+                    xj, pj, anchors, toa[i, k], var[i, k], heard, dims, fpar, ipar, pht,
+                    b_pa[j], b_pb[j], b_in[j], b_sig[j], b_rej[j])
                 flags[j, 0], flags[j, 1] = used, gated
                 xm[j] = xj
                 pm[j] = pj

@@ -48,7 +48,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from workbench.model.errors import TrackError
-from workbench.tracks import imm
+from workbench.tracks import adaptive, imm
 from workbench.tracks.motion import MotionModel, axis_damping, axis_psd, order, transition
 
 
@@ -58,8 +58,9 @@ class TrackConfig:
 
     model: MotionModel = MotionModel.CV
     #: Spectral density of the driving noise: m^2/s^3 (white acceleration, CV) or m^2/s^5
-    #: (white jerk, CA).
-    psd: float = 5.0
+    #: (white jerk, CA); with adaptive noise the nominal level the scale multiplies
+    #: (docs/methods.md, "Adaptive process noise").
+    psd: float = 10.0
     #: The vertical axis's spectral density as a fraction of ``psd`` (3-D; 1: the same as across).
     vertical_psd_ratio: float = 1.0
     #: The velocity's correlation time, s (Ornstein-Uhlenbeck); 0: undamped. CV only: the
@@ -91,6 +92,12 @@ class TrackConfig:
     imm_to_low_per_s: float = 2.0
     #: IMM: the manoeuvring model's probability when a track starts or reacquires.
     imm_init_high: float = 0.2
+    #: Adaptive process noise (workbench/tracks/adaptive.py): the memory of the innovation
+    #: average, s; 0: off (the spectral density stays ``psd``). CV and CA; the IMM ignores it.
+    adapt_tau_s: float = 0.5
+    #: The bounds of the adaptive scale of ``psd`` (docs/methods.md derives all three).
+    adapt_min: float = 0.2
+    adapt_max: float = 5.0
 
     def __post_init__(self) -> None:
         positive = ("psd", "gate_sigma", "lost_sigma_m", "reacquire_age_s", "init_vel_sigma_m_s",
@@ -101,19 +108,37 @@ class TrackConfig:
             if not np.isfinite(value) or value <= 0:
                 raise TrackError(f"track: {name} must be a positive number, got {value!r}")
         for name in ("huber_k", "nlos_sigma", "snapshot_gate_sigma", "vertical_psd_ratio",
-                     "damping_s", "vertical_damping_s"):
+                     "damping_s", "vertical_damping_s", "adapt_tau_s"):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise TrackError(f"track: {name} must be a number >= 0, got {value!r}")
         if self.reset_after < 1 or self.huber_iters < 1:
             raise TrackError("track: reset_after and huber_iters must be >= 1")
+        if not (np.isfinite(self.adapt_min) and np.isfinite(self.adapt_max)
+                and 0.0 < self.adapt_min <= 1.0 <= self.adapt_max):
+            raise TrackError("track: adapt_min and adapt_max must satisfy 0 < adapt_min <= 1 <= "
+                             f"adapt_max, got {self.adapt_min!r}, {self.adapt_max!r}")
         if not 0.0 < self.imm_init_high < 1.0:
             raise TrackError(f"track: imm_init_high must be in (0, 1), got {self.imm_init_high!r}")
 
-    def transition(self, dt_s: np.ndarray, dims: int) -> tuple[np.ndarray, np.ndarray]:
-        """Return (F, Q) (n, nx, nx) of this configuration's motion model over dt_s (n,)."""
-        return transition(dt_s, dims, self.model, self.psd, self.vertical_psd_ratio,
-                          self.damping_s, self.vertical_damping_s)
+    @property
+    def adaptive(self) -> bool:
+        """Return True where the process noise adapts (not the IMM, not with adapt_tau_s 0)."""
+        return self.adapt_tau_s > 0 and self.model is not MotionModel.IMM
+
+    def transition(self, dt_s: np.ndarray, dims: int, scale: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Return (F, Q) (n, nx, nx) of this configuration's motion model over dt_s (n,);
+        ``scale`` (n,) multiplies each Q (the adaptive level, :mod:`workbench.tracks.adaptive`)."""
+        if scale is None:
+            return transition(dt_s, dims, self.model, self.psd, self.vertical_psd_ratio,
+                              self.damping_s, self.vertical_damping_s)
+        f, q = transition(dt_s, dims, self.model, 1.0, 1.0, self.damping_s,
+                          self.vertical_damping_s)
+        # Q's blocks are per axis: row r is axis r % dims; (psd_axis x scale) as the kernel does
+        per_axis = axis_psd(dims, self.psd, self.vertical_psd_ratio)
+        fac = per_axis[np.arange(q.shape[-1]) % dims][None, :] * np.asarray(scale, float)[:, None]
+        return f, q * fac[:, :, None]
 
 
 @dataclass(frozen=True)
@@ -169,7 +194,9 @@ class TrackResult:
     (-1: none), innovation_m (prediction residual of the pair), sigma_m (its predicted
     sigma), rejected (gated: Mahalanobis or NLOS). lost (T,) times each track was lost.
     model_prob (T, E, 2): the IMM's model probabilities (quiet, manoeuvring) after each
-    epoch (NaN where no state); (T, E, 0) for a single model.
+    epoch (NaN where no state); (T, E, 0) for a single model. q_scale (T, E): the factor
+    on the process noise of the prediction into each epoch (1 where it does not adapt; NaN
+    where no state), which the smoother uses too.
     """
 
     x: np.ndarray
@@ -186,6 +213,7 @@ class TrackResult:
     rejected: np.ndarray
     lost: np.ndarray
     model_prob: np.ndarray
+    q_scale: np.ndarray
 
 
 @dataclass
@@ -199,6 +227,9 @@ class _State:
     gated_run: np.ndarray  # (T,) int
     lost: np.ndarray  # (T,) int
     apart_run: np.ndarray  # (T,) int: snapshot fixes in a row the track disagreed with
+    nis_e: np.ndarray  # (T,) the adaptive level's fading sums (adaptive.py)
+    nis_n: np.ndarray
+    scale: np.ndarray  # (T,) the factor on the process noise of the next prediction
 
 
 def _initial_cov(var_pos: float, dims: int, cfg: TrackConfig) -> np.ndarray:
@@ -233,12 +264,16 @@ def _acquire(st: _State, need: np.ndarray, t: np.ndarray, snaps: Snapshots, dims
         st.t_last[i] = t[i]
         st.gated_run[i] = 0
         st.apart_run[i] = 0
+        st.nis_e[i], st.nis_n[i] = adaptive.start(cfg.gate_sigma)
+        st.scale[i] = 1.0
         started[i] = True
     return started
 
 
-def _predict(st: _State, dt: np.ndarray, dims: int, cfg: TrackConfig) -> None:
-    """Predict every live track by dt (T,) seconds; a gap over max_dt_s restarts the velocity."""
+def _predict(st: _State, dt: np.ndarray, dims: int, cfg: TrackConfig,
+             scale: np.ndarray | None = None) -> None:
+    """Predict every live track by dt (T,) seconds, the process noise times ``scale`` (T,);
+    a gap over max_dt_s restarts the velocity."""
     long_gap = dt > cfg.max_dt_s
     if long_gap.any():
         v = slice(dims, st.x.shape[1])
@@ -247,7 +282,7 @@ def _predict(st: _State, dt: np.ndarray, dims: int, cfg: TrackConfig) -> None:
         st.p[long_gap, :, v] = 0.0
         rest = np.arange(dims, st.x.shape[1])
         st.p[np.ix_(long_gap, rest, rest)] = _initial_cov(1.0, dims, cfg)[dims:, dims:]
-    f, q = cfg.transition(np.minimum(dt, cfg.max_dt_s), dims)
+    f, q = cfg.transition(np.minimum(dt, cfg.max_dt_s), dims, scale)
     st.x = (f @ st.x[:, :, None])[:, :, 0]
     p = f @ st.p @ f.transpose(0, 2, 1) + q
     st.p = 0.5 * (p + p.transpose(0, 2, 1))
@@ -402,13 +437,17 @@ def _kernel_params(cfg: TrackConfig, dims: int
     """Return (psd (dims,), damping (dims,), fpar, ipar) of the compiled loop (kernel.py)."""
     from workbench.tracks import kernel  # imports numba: only when a track runs
 
-    fpar = np.zeros(10)
+    fpar = np.zeros(kernel.N_FPAR)
     fpar[[kernel.F_GATE, kernel.F_HUBER_K, kernel.F_SNAP_GATE, kernel.F_LOST_VAR,
           kernel.F_REACQ_AGE, kernel.F_VEL_VAR, kernel.F_ACC_VAR, kernel.F_REOPEN_VAR,
           kernel.F_MAX_DT, kernel.F_NLOS]] = (
         cfg.gate_sigma, cfg.huber_k, cfg.snapshot_gate_sigma, cfg.lost_sigma_m**2,
         cfg.reacquire_age_s, cfg.init_vel_sigma_m_s**2, cfg.init_acc_sigma_m_s2**2,
         cfg.reopen_pos_sigma_m**2, cfg.max_dt_s, cfg.nlos_sigma)
+    fpar[[kernel.F_ADAPT_TAU, kernel.F_ADAPT_MIN, kernel.F_ADAPT_MAX, kernel.F_CHI2_CAP,
+          kernel.F_ADAPT_START]] = (
+        cfg.adapt_tau_s if cfg.adaptive else 0.0, cfg.adapt_min, cfg.adapt_max,
+        adaptive.capped_chi2_mean(cfg.gate_sigma), adaptive.start(cfg.gate_sigma)[0])
     ipar = np.zeros(3, np.int64)
     ipar[[kernel.I_ORDER, kernel.I_HUBER_ITERS, kernel.I_RESET_AFTER]] = (
         order(cfg.model), cfg.huber_iters, cfg.reset_after)
@@ -446,20 +485,21 @@ def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, di
     out_x, out_p, out_xp, out_pp, dt_all, segment, live, lost = state
     innov, sig = np.full((t_count, e_count), np.nan), np.full((t_count, e_count), np.nan)
     rej = np.zeros((t_count, e_count), bool)
+    q_scale = np.full((t_count, e_count), np.nan)
     f64 = np.ascontiguousarray
     kernel.pair_track(
         f64(anchors), f64(pairs.t_s, float), f64(np.where(ok, pairs.a, 0), np.int64),
         f64(np.where(ok, pairs.b, 0), np.int64), f64(np.where(ok, pairs.z_m, 0.0), float),
         f64(np.where(ok, pairs.var_m2, 1.0), float), f64(ok),
         *_snapshot_args(pairs.t_s, snaps, dims), *bounds, *_kernel_params(cfg, dims),
-        out_x, out_p, out_xp, out_pp, dt_all, segment, live, innov, sig, rej, lost)
+        out_x, out_p, out_xp, out_pp, dt_all, segment, live, innov, sig, rej, lost, q_scale)
     valid = live & ok
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live,
                        np.where(valid, pairs.a, -1)[..., None],
                        np.where(valid, pairs.b, -1)[..., None],
                        np.where(valid, innov, np.nan)[..., None],
                        np.where(valid, sig, np.nan)[..., None], (rej & valid)[..., None], lost,
-                       np.zeros((t_count, e_count, 0)))
+                       np.zeros((t_count, e_count, 0)), q_scale)
 
 
 def _compiled_frames(anchors: np.ndarray, frames: FrameEpochs, snaps: Snapshots, dims: int,
@@ -474,30 +514,32 @@ def _compiled_frames(anchors: np.ndarray, frames: FrameEpochs, snaps: Snapshots,
     pa, pb = np.full((t_count, e_count, m), -1), np.full((t_count, e_count, m), -1)
     innov, sig = np.full((t_count, e_count, m), np.nan), np.full((t_count, e_count, m), np.nan)
     rej = np.zeros((t_count, e_count, m), bool)
+    q_scale = np.full((t_count, e_count), np.nan)
     f64 = np.ascontiguousarray
     args = (f64(anchors), f64(frames.t_s, float), f64(frames.toa_m, float),
             f64(frames.var_m2, float), *_snapshot_args(frames.t_s, snaps, dims), *bounds)
     psd, damping, fpar, ipar = _kernel_params(cfg, dims)
     if cfg.model is not MotionModel.IMM:
         kernel.frame_track(*args, psd, damping, fpar, ipar, out_x, out_p, out_xp, out_pp,
-                           dt_all, segment, live, pa, pb, innov, sig, rej, lost)
+                           dt_all, segment, live, pa, pb, innov, sig, rej, lost, q_scale)
         return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live, pa, pb, innov,
-                           sig, rej, lost, np.zeros((t_count, e_count, 0)))
+                           sig, rej, lost, np.zeros((t_count, e_count, 0)), q_scale)
     psd2 = np.stack([psd, axis_psd(dims, cfg.imm_psd_high, cfg.vertical_psd_ratio)])
     imm_par = np.array([cfg.imm_to_high_per_s, cfg.imm_to_low_per_s, cfg.imm_init_high])
     prob = np.full((t_count, e_count, 2), np.nan)
     kernel.imm_frame_track(*args, psd2, damping, fpar, ipar, imm_par, out_x, out_p, out_xp,
                            out_pp, dt_all, segment, live, pa, pb, innov, sig, rej, lost, prob)
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live, pa, pb, innov,
-                       sig, rej, lost, prob)
+                       sig, rej, lost, prob, np.where(live, 1.0, np.nan))
 
 
 def _measure_frame(st: _State, anchors: np.ndarray, toa_raw: np.ndarray, var_raw: np.ndarray,
                    live: np.ndarray, x_pred: np.ndarray, dims: int, cfg: TrackConfig,
-                   out: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   out: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
     """Update the live tracks with one frame each; fill the pair slots ``out`` (pa, pb,
-    innovation, sigma, rejected; (T, M) each); return (used_any, gated_any, log-likelihood),
-    (T,). toa_raw, var_raw (T, K) the frame; x_pred (T, nx) the prediction."""
+    innovation, sigma, rejected; (T, M) each); return (used_any, gated_any, log-likelihood,
+    the sum of the capped normalized innovations squared, their count), (T,) each.
+    toa_raw, var_raw (T, K) the frame; x_pred (T, nx) the prediction."""
     pa, pb, innov, sig, rej = out
     t_count, m = pa.shape
     heard = live[:, None] & np.isfinite(toa_raw)
@@ -515,7 +557,7 @@ def _measure_frame(st: _State, anchors: np.ndarray, toa_raw: np.ndarray, var_raw
     late = heard & ~keep
     used_any = np.zeros(t_count, bool)
     gated_any = late.any(1)
-    loglik = np.zeros(t_count)
+    loglik, nis, count = np.zeros(t_count), np.zeros(t_count), np.zeros(t_count)
     for j in range(m):
         ok = valid[:, j] & live
         y, s_var, g, used = _scalar_update(st, anchors, coef_w[:, j], z_w[:, j],
@@ -524,6 +566,8 @@ def _measure_frame(st: _State, anchors: np.ndarray, toa_raw: np.ndarray, var_raw
         used_any |= used
         gated_any |= g
         loglik += imm.log_likelihood(y, s_var, ok, cfg.gate_sigma)
+        nis += _capped_nis(y, s_var, ok, cfg)
+        count += ok
     # a late anchor is rejected with the pair it would have made with the reference
     lr, lc = np.nonzero(late)
     for i, c in zip(lr.tolist(), lc.tolist()):
@@ -534,13 +578,19 @@ def _measure_frame(st: _State, anchors: np.ndarray, toa_raw: np.ndarray, var_raw
             rej[i, slot[0]] = True
             r_i, _ = _ranges(x_pred[i][None], anchors, dims)
             innov[i, slot[0]] = (toa_raw[i, c] - toa_raw[i, ref_i]) - (r_i[0, c] - r_i[0, ref_i])
-    return used_any, gated_any, loglik
+    return used_any, gated_any, loglik, nis, count
+
+
+def _capped_nis(y: np.ndarray, s_var: np.ndarray, valid: np.ndarray, cfg: TrackConfig
+                ) -> np.ndarray:
+    """Return (T,) min(y^2 / S, gate_sigma^2) where ``valid``, else 0 (adaptive.py)."""
+    return np.where(valid, np.minimum(y * y / s_var, cfg.gate_sigma**2), 0.0)
 
 
 def _measure_pair(st: _State, anchors: np.ndarray, coef: np.ndarray, z: np.ndarray,
                   var: np.ndarray, valid: np.ndarray, a: np.ndarray, b: np.ndarray,
                   dims: int, cfg: TrackConfig, out: tuple[np.ndarray, ...]
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  ) -> tuple[np.ndarray, ...]:
     """Update the tracks ``valid`` with one logged sample each (coef (T, K), z, var (T,));
     fill ``out`` (pa, pb, innovation, sigma, rejected; (T, 1) each); return as
     :func:`_measure_frame`."""
@@ -550,7 +600,8 @@ def _measure_pair(st: _State, anchors: np.ndarray, coef: np.ndarray, z: np.ndarr
     sig[:, 0] = np.where(valid, np.sqrt(s_var), np.nan)
     pa[:, 0], pb[:, 0] = np.where(valid, a, -1), np.where(valid, b, -1)
     rej[:, 0] = g
-    return used, g, imm.log_likelihood(y, s_var, valid, cfg.gate_sigma)
+    return (used, g, imm.log_likelihood(y, s_var, valid, cfg.gate_sigma),
+            _capped_nis(y, s_var, valid, cfg), valid.astype(float))
 
 
 @dataclass
@@ -564,8 +615,7 @@ class _Models:
 
 def _imm_epoch(st: _State, models: _Models, started: np.ndarray, live: np.ndarray,
                dt: np.ndarray, dims: int, cfg: TrackConfig,
-               measure: Callable[[_State, tuple[np.ndarray, ...]],
-                                 tuple[np.ndarray, np.ndarray, np.ndarray]],
+               measure: Callable[[_State, tuple[np.ndarray, ...]], tuple[np.ndarray, ...]],
                out: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Run one IMM epoch (imm.py) on the live tracks: mix, predict and update both models,
     new probabilities, combined estimate into ``st``. Returns the combined prediction
@@ -584,7 +634,7 @@ def _imm_epoch(st: _State, models: _Models, started: np.ndarray, live: np.ndarra
         _predict(mst, dt, dims, replace(cfg, psd=psd))
         xp[j], pp[j] = mst.x, mst.p
         buf = tuple(np.empty_like(o) for o in out)
-        used, gated, loglik[j] = measure(mst, buf)
+        used, gated, loglik[j], _, _ = measure(mst, buf)
         bufs.append(buf)
         flags.append((used, gated))
         models.x[j], models.p[j] = mst.x, mst.p
@@ -626,7 +676,8 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
     nx = order(cfg.model) * dims
     st = _State(np.zeros((t_count, nx)), np.tile(np.eye(nx), (t_count, 1, 1)),
                 np.zeros(t_count, bool), np.full(t_count, np.nan), np.zeros(t_count, np.int64),
-                np.zeros(t_count, np.int64), np.zeros(t_count, np.int64))
+                np.zeros(t_count, np.int64), np.zeros(t_count, np.int64), np.zeros(t_count),
+                np.zeros(t_count), np.ones(t_count))
     models = _Models(np.zeros((2, t_count, nx)), np.tile(np.eye(nx), (2, t_count, 1, 1)),
                      np.tile([1.0 - cfg.imm_init_high, cfg.imm_init_high], (t_count, 1)))
     snap_xyz, snap_var = _snapshot_at_epochs(epochs.t_s, snaps, dims)
@@ -640,6 +691,7 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
     innov, sig = np.full((t_count, e_count, m), np.nan), np.full((t_count, e_count, m), np.nan)
     rej = np.zeros((t_count, e_count, m), bool)
     prob = np.full((t_count, e_count, 2 if is_imm else 0), np.nan)
+    q_scale = np.full((t_count, e_count), np.nan)
     eye_k = np.eye(k_count)
     if pairs is not None:
         ok = _pairs_ok(pairs)
@@ -661,12 +713,12 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
         out_k = (pa[:, k], pb[:, k], innov[:, k], sig[:, k], rej[:, k])
         if frames is not None:
             def measure(s: _State, o: tuple[np.ndarray, ...], k: int = k,
-                        live: np.ndarray = live) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        live: np.ndarray = live) -> tuple[np.ndarray, ...]:
                 return _measure_frame(s, anchors, frames.toa_m[:, k], frames.var_m2[:, k],
                                       live, s.x.copy(), dims, cfg, o)
         else:
             def measure(s: _State, o: tuple[np.ndarray, ...], k: int = k,
-                        live: np.ndarray = live) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        live: np.ndarray = live) -> tuple[np.ndarray, ...]:
                 a_i, b_i = pair_a[:, k], pair_b[:, k]
                 return _measure_pair(s, anchors, eye_k[b_i] - eye_k[a_i], pair_z[:, k],
                                      pair_var[:, k], live & ok[:, k], a_i, b_i, dims, cfg, o)
@@ -676,16 +728,28 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
             used_any, gated_any = flags
             prob[:, k] = models.mu
         else:
-            _predict(st, dt, dims, cfg)
+            # a gap that restarts the velocity restarts the level: the innovations before it
+            # say nothing about the motion after it
+            gap = live & (dt > cfg.max_dt_s)
+            st.scale[gap] = 1.0
+            st.nis_e[gap], st.nis_n[gap] = adaptive.start(cfg.gate_sigma)
+            _predict(st, dt, dims, cfg, st.scale)
             out_xp[:, k], out_pp[:, k] = st.x, st.p
-            used_any, gated_any, _ = measure(st, out_k)
+            used_any, gated_any, _, nis, count = measure(st, out_k)
+            if cfg.adaptive:
+                e, n, lam = adaptive.step(st.nis_e, st.nis_n, nis, count, dt, cfg.adapt_tau_s,
+                                          cfg.gate_sigma, cfg.adapt_min, cfg.adapt_max)
+                q_scale[:, k] = st.scale
+                st.nis_e, st.nis_n = np.where(live, e, st.nis_e), np.where(live, n, st.nis_n)
+                st.scale = np.where(live, lam, st.scale)
+        q_scale[:, k] = np.where(np.isnan(q_scale[:, k]), 1.0, q_scale[:, k])
         dt_all[:, k] = dt
         st.gated_run = np.where(used_any, 0, st.gated_run + (gated_any & ~used_any))
         _apart(st, snap_xyz[:, k], snap_var[:, k], live, dims, cfg)
         st.t_last = np.where(live, t, st.t_last)
         out_x[:, k], out_p[:, k] = st.x, st.p
         live_all[:, k] = live
-    for out in (out_x, out_p, out_xp, out_pp, prob):
+    for out in (out_x, out_p, out_xp, out_pp, prob, q_scale):
         out[~live_all] = np.nan
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live_all, pa, pb, innov,
-                       sig, rej, st.lost, prob)
+                       sig, rej, st.lost, prob, q_scale)

@@ -84,7 +84,7 @@ def _rmse_per_tag(res: TrackResult, truth: np.ndarray) -> np.ndarray:
 
 def test_imm_beats_both_of_its_models_on_straight_runs_and_sharp_turns() -> None:
     frames, snaps, truth = _frames(1)
-    runs = [run_track(ANCHORS, frames, snaps, dims=3, cfg=TrackConfig(nlos_sigma=0.0, **kw))
+    runs = [run_track(ANCHORS, frames, snaps, dims=3, cfg=TrackConfig(nlos_sigma=0.0, adapt_tau_s=0.0, **kw))
             for kw in ({"psd": PSD_LOW}, {"psd": PSD_HIGH},
                        {"model": MotionModel.IMM, "psd": PSD_LOW, "imm_psd_high": PSD_HIGH})]
     low, high, both = (_rmse_per_tag(res, truth) for res in runs)

@@ -27,6 +27,9 @@ CONFIGS = {
     "damped-vertical": TrackConfig(damping_s=3.0, vertical_damping_s=1.0, vertical_psd_ratio=0.2),
     "no-huber-no-snapshot-gate": TrackConfig(huber_k=0.0, snapshot_gate_sigma=0.0),
     "no-nlos-gate": TrackConfig(nlos_sigma=0.0),
+    "fixed-noise": TrackConfig(adapt_tau_s=0.0),
+    "adaptive-fast-wide": TrackConfig(adapt_tau_s=0.1, adapt_min=0.02, adapt_max=50.0, psd=2.0),
+    "adaptive-ca": TrackConfig(model=MotionModel.CA, psd=20.0, adapt_tau_s=0.3),
 }
 
 
@@ -39,12 +42,22 @@ def _assert_same(a: TrackResult, b: TrackResult) -> None:
             np.testing.assert_array_equal(u, v, err_msg=name)
 
 
+def _check_scale(res: TrackResult, cfg: TrackConfig) -> None:
+    """The adaptive configurations do move the process noise (else the comparison is idle)."""
+    scale = res.q_scale[res.live]
+    if cfg.adaptive:
+        assert np.ptp(scale) > 0.1
+    else:
+        np.testing.assert_array_equal(scale, 1.0)
+
+
 @pytest.mark.parametrize("name", CONFIGS)
 def test_compiled_loop_equals_the_numpy_loop(name: str) -> None:
     epochs, snaps, _, _ = _pair_stream(11, tags=2, n=1500)
     cfg = CONFIGS[name]
-    _assert_same(run_track(ANCHORS, epochs, snaps, cfg=cfg, compiled=True),
-                 run_track(ANCHORS, epochs, snaps, cfg=cfg, compiled=False))
+    compiled = run_track(ANCHORS, epochs, snaps, cfg=cfg, compiled=True)
+    _check_scale(compiled, cfg)
+    _assert_same(compiled, run_track(ANCHORS, epochs, snaps, cfg=cfg, compiled=False))
 
 
 def test_compiled_loop_equals_the_numpy_loop_through_loss_gaps_and_padding() -> None:
@@ -91,6 +104,7 @@ def test_compiled_frame_loop_equals_the_numpy_loop(name: str) -> None:
     cfg = CONFIGS[name]
     compiled = run_track(ANCHORS, epochs, snaps, cfg=cfg, compiled=True)
     assert compiled.rejected.any() and (compiled.pair_a >= 0).sum() > 4 * compiled.live.sum()
+    _check_scale(compiled, cfg)
     _assert_same(compiled, run_track(ANCHORS, epochs, snaps, cfg=cfg, compiled=False))
 
 
