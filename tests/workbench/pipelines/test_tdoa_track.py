@@ -15,6 +15,11 @@ from workbench.importers.labyrinth import import_labyrinth
 from workbench.logformat.reader import read_log
 from workbench.model.errors import MethodError
 from workbench.replay.run import VELOCITY_COLUMNS, replay
+from workbench.sim.scenario import parse_scenario
+from workbench.sim.session import deliver_world, write_log
+from workbench.sim.world import simulate
+
+BENCH_SCENARIOS = Path(__file__).resolve().parents[3] / "benchmarks" / "scenarios"
 
 
 def _circle(t_s: np.ndarray) -> np.ndarray:
@@ -101,3 +106,36 @@ def test_bad_track_values_are_refused(key: str, value: object, match: str) -> No
     lg, _ = make_tdoa_log(1, n=50)
     with pytest.raises(MethodError, match=match):
         replay(lg, "tdoa-meas-track", config={"track": {key: value}})
+
+
+@pytest.fixture(scope="module")
+def hall(tmp_path_factory: pytest.TempPathFactory):
+    # benchmarks/scenarios/moving-fast.toml (2 m/s, the pillar and a second NLOS block) on
+    # another seed and for 30 s: a session the benchmark does not run
+    text = (BENCH_SCENARIOS / "moving-fast.toml").read_text(encoding="utf-8")
+    text = text.replace("seed = 7", "seed = 3").replace("duration_s = 60.0", "duration_s = 30.0")
+    world = simulate(parse_scenario(text))
+    path = tmp_path_factory.mktemp("hall") / "hall.mcap"
+    write_log(path, world, deliver_world(world))
+    return read_log(path)
+
+
+def _ratio_and_se(snap, track) -> tuple[float, float]:
+    """Return (RMSE ratio track / snapshot over the frames both fixed, its jackknife standard
+    error over 1 s blocks: the errors of neighbouring frames are correlated, blocks are not)."""
+    a, b = snap.estimates, track.estimates
+    both = (a["status"] == "ok").to_numpy() & (b["status"] == "ok").to_numpy()
+    block = ((a["t_ns"].to_numpy() - a["t_ns"].min()) // 1_000_000_000)[both]
+    sa = np.bincount(block, a["err_m"].to_numpy()[both] ** 2)
+    sb = np.bincount(block, b["err_m"].to_numpy()[both] ** 2)
+    ratio = float(np.sqrt(sb.sum() / sa.sum()))
+    leave_one = np.sqrt((sb.sum() - sb) / (sa.sum() - sa))
+    n = len(sa)
+    return ratio, float(np.sqrt((n - 1) / n * ((leave_one - leave_one.mean()) ** 2).sum()))
+
+
+def test_smooth_ratio_target_on_a_seeded_nlos_session(hall) -> None:
+    # tdoa-smooth at most 0.6x tdoa-rts by more than two standard errors of the ratio (seed
+    # 11 of the same scenario misses it, 0.67: docs/results.md, "Tracks")
+    ratio, se = _ratio_and_se(replay(hall, "tdoa-rts"), replay(hall, "tdoa-smooth"))
+    assert ratio + 2 * se <= 0.6, (ratio, se)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.linalg import expm
@@ -84,7 +86,9 @@ def _rmse_per_tag(res: TrackResult, truth: np.ndarray) -> np.ndarray:
 
 def test_imm_beats_both_of_its_models_on_straight_runs_and_sharp_turns() -> None:
     frames, snaps, truth = _frames(1)
-    runs = [run_track(ANCHORS, frames, snaps, dims=3, cfg=TrackConfig(nlos_sigma=0.0, adapt_tau_s=0.0, **kw))
+    # the IMM's two models are fixed-noise CVs (the IMM ignores the adaptive level)
+    fixed = TrackConfig(nlos_sigma=0.0, adapt_tau_s=0.0)
+    runs = [run_track(ANCHORS, frames, snaps, dims=3, cfg=replace(fixed, **kw))
             for kw in ({"psd": PSD_LOW}, {"psd": PSD_HIGH},
                        {"model": MotionModel.IMM, "psd": PSD_LOW, "imm_psd_high": PSD_HIGH})]
     low, high, both = (_rmse_per_tag(res, truth) for res in runs)
