@@ -16,7 +16,9 @@ Part 2 replays the bundled drone flight and the two scenarios of benchmarks/scen
 tdoa-smooth. RMSE is printed over the frames both methods of a pair fixed ("common": a
 snapshot method cannot fix a frame with too few anchors, a track reports every frame) and
 over every row of the track; the ratio is the common one. Part 3: the final fix of the
-static Crazyflie recording (log05) with tdoa-meas-track.
+static Crazyflie recording (log05) with tdoa-meas-track. ``--sensitivity``: instead, the six
+ratios and log05's final fix for the process-noise settings of SENSITIVITY (fixed levels,
+and the adaptive level's nominal psd, memory and bounds).
 """
 
 from __future__ import annotations
@@ -50,6 +52,24 @@ ANCHORS = np.array([[0, 0, 0.3], [12, 0, 3.5], [12, 10, 0.3], [0, 10, 3.5], [6, 
 PAIRS = (("tdoa-kf", "tdoa-track", 0.8), ("tdoa-rts", "tdoa-smooth", 0.6))
 VARIANTS = {"defaults": None,
             "level-flight": ROOT / "benchmarks" / "variants" / "level-flight.toml"}
+#: [track] settings of the sensitivity table (label, keys); the defaults are psd 10,
+#: adapt_tau_s 0.5, adapt_min 0.2, adapt_max 5.
+SENSITIVITY: tuple[tuple[str, dict[str, float]], ...] = (
+    ("fixed psd 2", {"psd": 2.0, "adapt_tau_s": 0.0}),
+    ("fixed psd 5 (before)", {"psd": 5.0, "adapt_tau_s": 0.0}),
+    ("fixed psd 10", {"psd": 10.0, "adapt_tau_s": 0.0}),
+    ("fixed psd 20", {"psd": 20.0, "adapt_tau_s": 0.0}),
+    ("adaptive psd 5", {"psd": 5.0}),
+    ("adaptive psd 7", {"psd": 7.0}),
+    ("adaptive (defaults)", {}),
+    ("adaptive psd 14", {"psd": 14.0}),
+    ("adaptive psd 20", {"psd": 20.0}),
+    ("adaptive tau 0.25 s", {"adapt_tau_s": 0.25}),
+    ("adaptive tau 1 s", {"adapt_tau_s": 1.0}),
+    ("adaptive tau 2 s", {"adapt_tau_s": 2.0}),
+    ("adaptive [0.1, 10]", {"adapt_min": 0.1, "adapt_max": 10.0}),
+    ("adaptive [1, 5] (up only)", {"adapt_min": 1.0}),
+)
 
 
 def _stream(tags: int, n: int, seed: int = 1) -> tuple[PairEpochs, Snapshots]:
@@ -184,11 +204,38 @@ def _accuracy_rows(name: str, log: LogTables, config: Path | None) -> None:
               f"{rb / ra:>6.2f} {'<= ' + str(target):>7} {mark}")
 
 
-def static_log05(tmp: Path) -> None:
+def _ratio(log: LogTables, snap: str, track: str, config: dict[str, object] | None) -> float:
+    a, b = replay(log, snap).estimates, replay(log, track, config=config).estimates
+    both = (a["status"] == "ok").to_numpy() & (b["status"] == "ok").to_numpy()
+    return _rmse(b["err_m"].to_numpy()[both]) / _rmse(a["err_m"].to_numpy()[both])
+
+
+def _log05(tmp: Path) -> LogTables:
     data = ROOT / "data_samples" / "real" / "crazyflie-log05"
     path = tmp / "cf05.mcap"
     import_crazyflie(data / "log05", data / "anchor_positions.yaml", path)
-    log = read_log(path)
+    return read_log(path)
+
+
+def sensitivity(tmp: Path) -> None:
+    """Print the ratios (track / snapshot, common frames) and log05's final fix per setting."""
+    logs = {name: read_log(path) for name, path in _sessions(tmp, False).items()}
+    cf05 = _log05(tmp)
+    print("ratios track / snapshot (tdoa-track / tdoa-kf, tdoa-smooth / tdoa-rts), targets "
+          "0.8 and 0.6; log05: tdoa-meas-track's final fix, m from the origin (<= 0.30)")
+    print(f"{'[track]':<27}" + "".join(f"{n[:12] + ' kf':>16}{'rts':>6}" for n in logs)
+          + f"{'log05':>7}")
+    for label, keys in SENSITIVITY:
+        cfg = {"track": keys}
+        cells = [_ratio(log, s, t, cfg) for log in logs.values() for s, t, _ in PAIRS]
+        e = replay(cf05, "tdoa-meas-track", config=cfg).estimates
+        final = e.loc[e["status"] == "ok", ["x_m", "y_m", "z_m"]].to_numpy()[-1]
+        row = "".join(f"{c:>16.3f}" if i % 2 == 0 else f"{c:>6.3f}" for i, c in enumerate(cells))
+        print(f"{label:<27}{row}{np.linalg.norm(final):>7.3f}", flush=True)
+
+
+def static_log05(tmp: Path) -> None:
+    log = _log05(tmp)
     for method, variant in (("tdoa-meas", "defaults"), ("tdoa-meas-track", "defaults"),
                             ("tdoa-meas-smooth", "defaults"), ("tdoa-meas-track", "level-flight")):
         e = replay(log, method, config=VARIANTS[variant]).estimates
@@ -203,8 +250,14 @@ def static_log05(tmp: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short streams, bundled log only")
+    parser.add_argument("--sensitivity", action="store_true",
+                        help="only the process-noise sensitivity table")
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
+    if args.sensitivity:
+        with tempfile.TemporaryDirectory() as tmp:
+            sensitivity(Path(tmp))
+        return
     throughput(args.quick)
     with tempfile.TemporaryDirectory() as tmp:
         accuracy(Path(tmp), args.quick)
