@@ -5,7 +5,7 @@ A variant TOML changes any of them by name, for example::
     method = "tdoa-smooth"
     [track]
     model = "ca"          # constant acceleration (agile vehicles); "imm": two CV models
-    psd = 20.0            # m^2/s^5 for "ca", m^2/s^3 for "cv" (and "imm"'s quiet model)
+    psd = 20.0            # m^2/s^5 for "ca", m^2/s^3 for "cv" ("imm": imm_psd_low, _high)
     rate_hz = 50.0        # output at a fixed rate instead of per frame / sample
 
 ``mode`` is what the registry sets per method: "off" (a snapshot fix per frame),
@@ -57,6 +57,7 @@ class TrackParams:
     init_vel_sigma_m_s: float = _EKF.init_vel_sigma_m_s
     reopen_pos_sigma_m: float = _EKF.reopen_pos_sigma_m
     max_dt_s: float = _EKF.max_dt_s
+    imm_psd_low: float = _EKF.imm_psd_low
     imm_psd_high: float = _EKF.imm_psd_high
     imm_to_high_per_s: float = _EKF.imm_to_high_per_s
     imm_to_low_per_s: float = _EKF.imm_to_low_per_s

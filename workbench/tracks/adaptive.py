@@ -16,8 +16,9 @@ over the m_k scalar updates of epoch k (gated ones included: a rejected innovati
 evidence too, capped at the gate g = ``gate_sigma`` so one outlier moves lambda by a bounded
 amount), and the next prediction uses the spectral density lambda_k q on every axis. The
 memory ``tau`` is in seconds, so the adaptation does not depend on the measurement rate. A
-track starts (and reacquires) with e = n = n0 c(g), lambda = 1: n0 = 8 scalars, the count
-at which the ratio's relative standard error sqrt(2 / n) of a chi-square average is 1/2.
+track starts (reacquires, restarts its velocity after a gap) with e = n = n0 c(g), lambda =
+1: n0 = 8 scalars, the count at which the ratio's relative standard error sqrt(2 / n) of a
+chi-square average is 1/2. docs/methods.md derives the default tau and bounds.
 
 Stability: with S = S0 + lambda G (G >= 0 the process noise's share), the map lambda ->
 E[y^2] / S(lambda) is decreasing, with slope of modulus lambda G / (S0 + lambda G) < 1 at

@@ -84,6 +84,9 @@ class TrackConfig:
     init_acc_sigma_m_s2: float = 2.0
     reopen_pos_sigma_m: float = 1.0
     max_dt_s: float = 2.0
+    #: IMM (model "imm"): the quiet CV model's spectral density, m^2/s^3 (``psd`` is the
+    #: single models' level).
+    imm_psd_low: float = 5.0
     #: IMM (model "imm"): the manoeuvring CV model's spectral density, m^2/s^3 (``psd`` is
     #: the quiet model's).
     imm_psd_high: float = 100.0
@@ -100,9 +103,9 @@ class TrackConfig:
     adapt_max: float = 5.0
 
     def __post_init__(self) -> None:
-        positive = ("psd", "gate_sigma", "lost_sigma_m", "reacquire_age_s", "init_vel_sigma_m_s",
-                    "init_acc_sigma_m_s2", "reopen_pos_sigma_m", "max_dt_s", "imm_psd_high",
-                    "imm_to_high_per_s", "imm_to_low_per_s")
+        positive = ("psd", "imm_psd_low", "gate_sigma", "lost_sigma_m", "reacquire_age_s",
+                    "init_vel_sigma_m_s", "init_acc_sigma_m_s2", "reopen_pos_sigma_m",
+                    "max_dt_s", "imm_psd_high", "imm_to_high_per_s", "imm_to_low_per_s")
         for name in positive:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
@@ -122,6 +125,12 @@ class TrackConfig:
             raise TrackError(f"track: imm_init_high must be in (0, 1), got {self.imm_init_high!r}")
 
     @property
+    def level(self) -> float:
+        """Return the spectral density of the motion model: ``psd``, the IMM's quiet model's
+        ``imm_psd_low``."""
+        return self.imm_psd_low if self.model is MotionModel.IMM else self.psd
+
+    @property
     def adaptive(self) -> bool:
         """Return True where the process noise adapts (not the IMM, not with adapt_tau_s 0)."""
         return self.adapt_tau_s > 0 and self.model is not MotionModel.IMM
@@ -131,12 +140,12 @@ class TrackConfig:
         """Return (F, Q) (n, nx, nx) of this configuration's motion model over dt_s (n,);
         ``scale`` (n,) multiplies each Q (the adaptive level, :mod:`workbench.tracks.adaptive`)."""
         if scale is None:
-            return transition(dt_s, dims, self.model, self.psd, self.vertical_psd_ratio,
+            return transition(dt_s, dims, self.model, self.level, self.vertical_psd_ratio,
                               self.damping_s, self.vertical_damping_s)
         f, q = transition(dt_s, dims, self.model, 1.0, 1.0, self.damping_s,
                           self.vertical_damping_s)
         # Q's blocks are per axis: row r is axis r % dims; (psd_axis x scale) as the kernel does
-        per_axis = axis_psd(dims, self.psd, self.vertical_psd_ratio)
+        per_axis = axis_psd(dims, self.level, self.vertical_psd_ratio)
         fac = per_axis[np.arange(q.shape[-1]) % dims][None, :] * np.asarray(scale, float)[:, None]
         return f, q * fac[:, :, None]
 
@@ -451,7 +460,7 @@ def _kernel_params(cfg: TrackConfig, dims: int
     ipar = np.zeros(3, np.int64)
     ipar[[kernel.I_ORDER, kernel.I_HUBER_ITERS, kernel.I_RESET_AFTER]] = (
         order(cfg.model), cfg.huber_iters, cfg.reset_after)
-    return (axis_psd(dims, cfg.psd, cfg.vertical_psd_ratio),
+    return (axis_psd(dims, cfg.level, cfg.vertical_psd_ratio),
             axis_damping(dims, cfg.damping_s, cfg.vertical_damping_s, cfg.model), fpar, ipar)
 
 
@@ -628,10 +637,10 @@ def _imm_epoch(st: _State, models: _Models, started: np.ndarray, live: np.ndarra
                         imm.transition_matrix(dt, cfg.imm_to_high_per_s, cfg.imm_to_low_per_s))
     bufs, flags, loglik = [], [], np.zeros((2, len(dt)))
     xp, pp = np.empty_like(x0), np.empty_like(p0)
-    for j, psd in enumerate((cfg.psd, cfg.imm_psd_high)):
+    for j, psd in enumerate((cfg.imm_psd_low, cfg.imm_psd_high)):
         mst = replace(st, x=np.where(live[:, None], x0[j], models.x[j]),
                       p=np.where(live[:, None, None], p0[j], models.p[j]))
-        _predict(mst, dt, dims, replace(cfg, psd=psd))
+        _predict(mst, dt, dims, replace(cfg, model=MotionModel.CV, psd=psd))
         xp[j], pp[j] = mst.x, mst.p
         buf = tuple(np.empty_like(o) for o in out)
         used, gated, loglik[j], _, _ = measure(mst, buf)

@@ -90,7 +90,8 @@ def test_imm_beats_both_of_its_models_on_straight_runs_and_sharp_turns() -> None
     fixed = TrackConfig(nlos_sigma=0.0, adapt_tau_s=0.0)
     runs = [run_track(ANCHORS, frames, snaps, dims=3, cfg=replace(fixed, **kw))
             for kw in ({"psd": PSD_LOW}, {"psd": PSD_HIGH},
-                       {"model": MotionModel.IMM, "psd": PSD_LOW, "imm_psd_high": PSD_HIGH})]
+                       {"model": MotionModel.IMM, "imm_psd_low": PSD_LOW,
+                        "imm_psd_high": PSD_HIGH})]
     low, high, both = (_rmse_per_tag(res, truth) for res in runs)
     assert both.max() < 1.5 * SIGMA_M
     for single in (low, high):
@@ -140,8 +141,8 @@ def test_a_smoothed_imm_track_is_refused() -> None:
         validate_track(TrackParams(mode=TrackMode.SMOOTH, model=MotionModel.IMM), "variant.toml")
 
 
-@pytest.mark.parametrize("field,value", [("imm_psd_high", 0.0), ("imm_to_low_per_s", -1.0),
-                                         ("imm_init_high", 1.0)])
+@pytest.mark.parametrize("field,value", [("imm_psd_low", 0.0), ("imm_psd_high", 0.0),
+                                         ("imm_to_low_per_s", -1.0), ("imm_init_high", 1.0)])
 def test_bad_imm_configuration_is_refused(field: str, value: float) -> None:
     with pytest.raises(TrackError, match=field):
         TrackConfig(model=MotionModel.IMM, **{field: value})

@@ -129,7 +129,7 @@ def test_compiled_frame_loop_equals_the_numpy_loop_through_loss_gaps_and_padding
 @pytest.mark.parametrize("gaps", [False, True])
 def test_compiled_imm_frame_loop_equals_the_numpy_loop(gaps: bool) -> None:
     epochs, snaps, _ = _frame_stream(15)
-    cfg = TrackConfig(model=MotionModel.IMM, psd=0.5, imm_psd_high=30.0,
+    cfg = TrackConfig(model=MotionModel.IMM, imm_psd_low=0.5, imm_psd_high=30.0,
                       vertical_psd_ratio=0.3, damping_s=2.0)
     if gaps:
         t = epochs.t_s.copy()
