@@ -5,7 +5,7 @@ A variant TOML changes any of them by name, for example::
     method = "tdoa-smooth"
     [track]
     model = "ca"          # constant acceleration (agile vehicles); "imm": two CV models
-    psd = 20.0            # m^2/s^5 for "ca", m^2/s^3 for "cv" (and "imm"'s quiet model)
+    psd = 20.0            # m^2/s^5 for "ca", m^2/s^3 for "cv" ("imm": imm_psd_low, _high)
     rate_hz = 50.0        # output at a fixed rate instead of per frame / sample
 
 ``mode`` is what the registry sets per method: "off" (a snapshot fix per frame),
@@ -57,10 +57,14 @@ class TrackParams:
     init_vel_sigma_m_s: float = _EKF.init_vel_sigma_m_s
     reopen_pos_sigma_m: float = _EKF.reopen_pos_sigma_m
     max_dt_s: float = _EKF.max_dt_s
+    imm_psd_low: float = _EKF.imm_psd_low
     imm_psd_high: float = _EKF.imm_psd_high
     imm_to_high_per_s: float = _EKF.imm_to_high_per_s
     imm_to_low_per_s: float = _EKF.imm_to_low_per_s
     imm_init_high: float = _EKF.imm_init_high
+    adapt_tau_s: float = _EKF.adapt_tau_s
+    adapt_min: float = _EKF.adapt_min
+    adapt_max: float = _EKF.adapt_max
     #: Output at this fixed rate per tag, Hz; 0: one row per frame (or logged sample).
     rate_hz: float = 0.0
     #: Logged samples: 1-sigma of a sample, m; 0 takes each sample's var_m2 (else window.sigma_m).
