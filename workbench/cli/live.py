@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
             pipeline.push(w.table("rx"), w.table("tx"), w.table("boot"), w.end_ns)
         pipeline.close()
     finally:
-        counts = outputs.close()
+        counts = outputs.close(timeout_s=30.0)  # a recording or file takes what is pending
     print(f"live {', '.join(methods)}: {pipeline.published} fixes published")
     for c in counts:
         print(c.summary())

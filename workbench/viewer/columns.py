@@ -78,7 +78,10 @@ def sender(path: str, times: bp.Times, columns: Any, static: Any = None) -> Send
 
 def scalar_item(path: str, panel: str, times: bp.Times, values: np.ndarray,
                  names: list[str], rgbs: list[tuple[int, int, int]]) -> Item | None:
-    """Return a time series: values (n,) or (n, k) with k names; NaN rows (first column) dropped."""
+    """Return a time series: values (n,) or (n, k) with k names; NaN rows (first column) dropped
+    (None: no row left)."""
+    if not len(values):
+        return None
     v = values.reshape(len(values), -1)
     keep = np.isfinite(v[:, 0])
     if not keep.any():

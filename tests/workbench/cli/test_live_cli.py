@@ -1,0 +1,68 @@
+"""``uwb-live``: a recorded log through the live pipeline to a Rerun file; bad options are one
+line. The fixes it publishes are the streamed replay's (the same stages, fed 50 ms windows)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tests.support.paths import SAMPLES
+from workbench.cli.live import WINDOW_NS
+from workbench.cli.live import main as live_main
+from workbench.live.outputs import LiveOutputs
+from workbench.logformat.stream import iter_windows
+from workbench.replay.live import LivePipeline
+from workbench.replay.stream import replay_stream
+
+LOG = SAMPLES / "paper-tdoa-300ms.mcap"
+
+
+def test_a_log_played_live_to_a_rerun_file(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                           caplog: pytest.LogCaptureFixture) -> None:
+    rrd = tmp_path / "live.rrd"
+    # as fast as it goes: the viewer sink cannot keep up, so it drops its oldest batches
+    # (counted), but every batch it takes is sent, including those without one good fix
+    assert live_main([str(LOG), "--method", "tdoa,tdoa-lps", "--speed", "0",
+                      "--rrd", str(rrd)]) == 0
+    out = capsys.readouterr().out
+    assert "2342 fixes published" in out  # 1171 frames, two methods
+    line = next(ln for ln in out.splitlines() if ln.startswith("rerun"))
+    sent = int(line.split(": ", 1)[1].split(" sent")[0])
+    assert sent > 100 and " 0 pending" in line and rrd.stat().st_size > 20_000
+    assert not [r for r in caplog.records if "could not be sent" in r.getMessage()]
+
+
+def test_the_live_pipeline_publishes_the_streamed_replays_fixes(tmp_path: Path) -> None:
+    variant = {"clock": {"noise": "tcxo"}}
+    replay_stream(LOG, "tdoa-kf", config=variant, estimates=tmp_path / "s.parquet")
+    want = pd.read_parquet(tmp_path / "s.parquet")
+    pipe = LivePipeline(read_survey_of(LOG), ["tdoa-kf"], LiveOutputs([]))
+    pipe.keep = True
+    for w in iter_windows(LOG, WINDOW_NS, tables={"rx", "tx", "boot"}):
+        pipe.push(w.table("rx"), w.table("tx"), w.table("boot"), w.end_ns)
+    pipe.close()
+    got = pd.concat(pipe.estimates, ignore_index=True)
+    np.testing.assert_array_equal(got["t_ns"], want["t_ns"])
+    np.testing.assert_array_equal(got["x_m"], want["x_m"])
+    np.testing.assert_array_equal(got["y_m"], want["y_m"])
+
+
+def read_survey_of(path: Path):  # type: ignore[no-untyped-def]
+    from workbench.logformat.reader import read_survey
+
+    return read_survey(path)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--method", "tdoa", "--speed", "-1"], "--speed must be >= 0"),
+    (["--method", "tdoa-rts"], "cannot stream"),
+    (["--method", "tdoa", "--mqtt", "mqtt://"], "mqtt"),
+])
+def test_bad_options_are_one_line_errors(args: list[str], message: str,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    assert live_main([str(LOG), *args]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
