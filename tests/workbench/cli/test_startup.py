@@ -25,7 +25,7 @@ print("loaded:" + ",".join(m for m in {heavy!r} if m in sys.modules))
 @pytest.mark.parametrize(
     ("command", "args"),
     [(c, ["--help"]) for c in ("sim", "calibrate", "importing", "table2", "record", "compare",
-                               "replay", "log")]
+                               "replay", "log", "live")]
     + [("replay", ["--list-methods"]), ("replay", ["x.mcap", "--method", "tdoa-kf,nope"])],
 )
 def test_help_and_argument_errors_load_none_of_the_numeric_stack(command: str,
