@@ -99,6 +99,9 @@ class ClockParams:
     #: A reception later than this after the anchor's last SYNC is not mapped.
     max_extrapolation_s: float = 2.0
     backend: KfBackend = KfBackend.NUMPY
+    #: The smoothing clock in windows (``uwb-replay --stream``): a reception is mapped once
+    #: the SYNCs of this long after it are in (a fixed-lag smoother), s.
+    smooth_lag_s: float = 10.0
     #: Bitcraze LPS clock-ratio estimator (RADIO.md).
     lps_accept_ppm: float = 0.03
     lps_blend_old: float = 0.1

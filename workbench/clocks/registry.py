@@ -22,7 +22,7 @@ from workbench.clocks.history import ClockStream, SyncBuffer
 from workbench.clocks.kf import KfStream, kalman
 from workbench.clocks.lps import LpsStream, lps
 from workbench.clocks.noise import fixed_params
-from workbench.clocks.rts import rts
+from workbench.clocks.rts import FixedLagRtsStream, rts
 from workbench.clocks.two_sync import TwoSyncStream, two_sync
 from workbench.model.errors import MethodError
 
@@ -112,6 +112,10 @@ def open_clock(
         return TwoSyncStream(params, anchors, zeta_ticks)
     if model is ClockModel.LPS:
         return LpsStream(params, anchors, zeta_ticks)
+    if model is ClockModel.RTS and params.backend is KfBackend.NUMPY and (
+            cols is not None or params.noise is not NoiseSource.AUTO):
+        return FixedLagRtsStream(params, cols or (fixed_params(params),) * len(anchors),
+                                 anchors, zeta_ticks)
     if model is ClockModel.KF and params.backend is KfBackend.NUMPY:
         if cols is None:
             if params.noise is NoiseSource.AUTO:

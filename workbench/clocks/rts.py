@@ -20,6 +20,7 @@ the state at tau.
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 
 from workbench.clocks.base import (
     ClockEstimate,
@@ -29,7 +30,9 @@ from workbench.clocks.base import (
     SyncTable,
     process_noise_ticks,
 )
+from workbench.clocks.history import SyncBuffer, sync_rows
 from workbench.clocks.kf import (
+    KfFilter,
     KfHistory,
     causal_map,
     kf_trace,
@@ -37,6 +40,7 @@ from workbench.clocks.kf import (
     local_times_ticks,
     run_filter,
 )
+from workbench.clocks.noise import fixed_params
 
 
 def smooth(syncs: SyncTable, hist: KfHistory, params: ClockParams) -> tuple[np.ndarray, np.ndarray]:
@@ -107,6 +111,19 @@ def rts(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> Clock
     """Return the receptions ``query_ticks`` (n, K) mapped with the smoothed (two-sided) clock."""
     hist = run_filter(syncs, params)
     x_s, p_s = smooth(syncs, hist, params)
+    t_out, v_out, s_out = smoothed_map(syncs, hist, x_s, p_s, query_ticks, params)
+    return ClockEstimate(t_out, v_out, s_out, kf_trace(syncs, hist, x_s, p_s))
+
+
+def smoothed_map(
+    syncs: SyncTable,
+    hist: KfHistory,
+    x_s: np.ndarray,
+    p_s: np.ndarray,
+    query_ticks: np.ndarray,
+    params: ClockParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (t_sync, var, status) (n, K): receptions mapped with the smoothed states."""
     t_out, v_out, s_out = causal_map(
         syncs, x_s, p_s, hist.n_meas, hist.shift_ticks, query_ticks, params, hist.params
     )
@@ -120,7 +137,82 @@ def rts(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> Clock
         q = query_ticks[rows, k]
         t, v = _interpolate(syncs, hist, x_s, p_s, local, k, j, q, hist.params[k])
         t_out[rows, k], v_out[rows, k] = t, v
-    return ClockEstimate(t_out, v_out, s_out, kf_trace(syncs, hist, x_s, p_s))
+    return t_out, v_out, s_out
+
+
+class FixedLagRtsStream:
+    """The smoothing clock fed in windows (:class:`workbench.clocks.history.ClockStream`):
+    a fixed-lag smoother.
+
+    The forward filter is carried (:class:`workbench.clocks.kf.KfFilter`); :meth:`estimate`
+    runs the backward pass from the last SYNC so far down to the rows its receptions need
+    (a margin of ``_BACK_ROWS`` before the earliest), which is exactly the whole-table
+    smoother of the SYNCs so far on those rows. A caller that maps a reception only once
+    the SYNCs of ``lag`` after it are in (:class:`workbench.pipelines.incremental.
+    StreamSolver`) gets the whole-log result but for the SYNCs later than that.
+    """
+
+    def __init__(self, params: ClockParams, cols: tuple[ClockParams, ...],
+                 anchors: tuple[str, ...], zeta_ticks: np.ndarray) -> None:
+        self.params = params
+        self.buffer = SyncBuffer(anchors, zeta_ticks)
+        self.filter = KfFilter(cols)
+
+    def advance(self, chunk: SyncTable) -> None:
+        """Take the next rows of the SYNC table."""
+        self.buffer.append(chunk)
+        self.filter.advance(chunk)
+
+    def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
+              cols: tuple[ClockParams, ...] | None) -> None:
+        """Take the columns appended to the table (``cols``: every column's parameters)."""
+        old = len(self.buffer.anchors)
+        new = cols[old : len(anchors)] if cols is not None else (fixed_params(self.params),) * (
+            len(anchors) - old)
+        self.filter.widen(new, self.buffer.table.t_tx_ticks)
+        self.buffer.widen(anchors, zeta_ticks)
+
+    def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (t_sync, var, status) (n, K) of receptions, smoothed over the SYNCs so far."""
+        syncs, hist = self.buffer.table, self.filter.history()
+        lo = self._first_row(syncs, hist, query_ticks)
+        part, h = sync_rows(syncs, lo, len(syncs.t_tx_ticks)), _rows_of(hist, lo)
+        x_s, p_s = smooth(part, h, self.params)
+        return smoothed_map(part, h, x_s, p_s, query_ticks, self.params)
+
+    def trace(self) -> pd.DataFrame:
+        """Return the clock trace of every SYNC so far, smoothed over all of them."""
+        syncs, hist = self.buffer.table, self.filter.history()
+        x_s, p_s = smooth(syncs, hist, self.params)
+        return kf_trace(syncs, hist, x_s, p_s)
+
+    @staticmethod
+    def _first_row(syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray) -> int:
+        """Return the first SYNC row the queries can need: ``_BACK_ROWS`` before the last
+        one preceding the earliest query of any column (by the filtered local times)."""
+        if not len(query_ticks) or not len(syncs.t_tx_ticks):
+            return 0
+        local = local_times_ticks(syncs, hist.x_post, hist.shift_ticks)
+        first = len(syncs.t_tx_ticks)
+        for k in range(query_ticks.shape[1]):
+            q = query_ticks[:, k]
+            q = q[np.isfinite(q)]
+            if not len(q):
+                continue
+            j = last_started_before(local[:, k], hist.n_meas[:, k], q.min(keepdims=True))[0]
+            first = min(first, max(int(j), 0))
+        return max(first - _BACK_ROWS, 0)
+
+
+#: SYNC rows smoothed before the last one preceding a window's earliest reception.
+_BACK_ROWS = 8
+
+
+def _rows_of(hist: KfHistory, lo: int) -> KfHistory:
+    """Return the history from row ``lo`` on (views)."""
+    return KfHistory(hist.shift_ticks, hist.x_prior[lo:], hist.p_prior[lo:], hist.x_post[lo:],
+                     hist.p_post[lo:], hist.innov_ticks[lo:], hist.innov_var_ticks2[lo:],
+                     hist.n_meas[lo:], hist.params)
 
 
 def _interpolate(

@@ -14,11 +14,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import pandas as pd
 
-from workbench.clocks.base import ClockParams
+from workbench.clocks.base import ClockParams, SyncTable
 from workbench.clocks.registry import ClockModel
 from workbench.epochs.assembly import EpochStream, StreamPart, stream_windows
+from workbench.epochs.tdoa import FrameTable
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
 from workbench.pipelines.config import MethodConfig
@@ -35,15 +37,20 @@ class StreamSolver:
 
     ``cols``: the Kalman clock's per-column parameters of each time base (required with
     ``noise = "auto"``, which a stream cannot identify before it has seen the SYNCs; else
-    from the fixed noise source). The smoothing clock (``rts``) is not causal: refused.
+    from the fixed noise source). The smoothing clock (``rts``) runs as a fixed-lag
+    smoother: a frame is mapped once the SYNCs of ``[clock] smooth_lag_s`` after it are
+    in, and :meth:`flush` maps the rest when the stream ends.
     """
 
     def __init__(self, survey: Survey, config: MethodConfig, cols: ColumnParams | None = None):
-        if config.clock_model is ClockModel.RTS:
-            raise MethodError("the rts clock smooths over later SYNCs: it cannot run in windows")
         self.survey, self.config, self.cols = survey, config, cols
         self.solvers: dict[int, TimeBaseSolver] = {}
         self.gated = 0
+        #: The smoothing clock maps a frame once the SYNCs of ``smooth_lag_s`` after it are in.
+        self.smoothing = config.clock_model is ClockModel.RTS
+        self.lag_ns = int(config.clock.smooth_lag_s * 1e9) if self.smoothing else 0
+        self._held: dict[int, list[FrameTable]] = {}
+        self._last_sync_ns: dict[int, int] = {}
 
     def _cols(self, segment: int, n: int) -> tuple[ClockParams, ...] | None:
         if self.cols is None:
@@ -58,6 +65,8 @@ class StreamSolver:
         """Return the fixes of the frames of ``parts`` (clock traces empty)."""
         outs = []
         for part in parts:
+            if self.smoothing:  # an earlier time base gets no more SYNCs: map what it holds
+                outs += self.flush(timer, progress, before=part.segment)
             ep = part.epochs
             base = TimeBase.of(ep)
             solver = self.solvers.get(part.segment)
@@ -70,7 +79,43 @@ class StreamSolver:
                     self.solvers[part.segment] = solver
                 else:
                     solver.widen(base, cols)
-            out = solver.step(ep.syncs, ep.frames, timer, progress)[0]
+            frames = self._release(part.segment, ep.syncs, ep.frames)
+            out = solver.step(ep.syncs, frames, timer, progress)[0]
+            self.gated += out.counts["measurements_gated_physical"]
+            outs.append(out)
+        return outs
+
+    def _release(self, segment: int, syncs: SyncTable, frames: FrameTable) -> FrameTable:
+        """Return the frames to map now: all of them, or for the smoothing clock those with
+        the SYNCs of the lag after them in (the others are held)."""
+        if not self.smoothing:
+            return frames
+        if len(syncs.t_ns):
+            self._last_sync_ns[segment] = int(syncs.t_ns.max())
+        every = join_frames([*self._held.get(segment, []), frames],
+                            len(self.solvers[segment].base.column_names))
+        threshold = self._last_sync_ns.get(segment, -(2**62)) - self.lag_ns
+        cut = int(np.searchsorted(every.t_ns, threshold, side="right"))  # frames are in time order
+        self._held[segment] = [every.rows(np.arange(cut, len(every)))]
+        return every.rows(np.arange(cut))
+
+    def flush(self, timer: StageTimer, progress: Progress | None = None,
+              before: int | None = None) -> list[PipelineOutput]:
+        """Return the fixes of the frames still held (the stream has ended), or those of the
+        time bases before ``before``."""
+        outs = []
+        for segment, held in sorted(self._held.items()):
+            if before is not None and segment >= before:
+                continue
+            solver = self.solvers[segment]
+            frames = join_frames(held, len(solver.base.column_names))
+            self._held[segment] = []
+            if not len(frames):
+                continue
+            empty = SyncTable(solver.base.column_names, np.empty(0),
+                              np.empty((0, len(solver.base.column_names))),
+                              solver.base.zeta_ticks, np.empty(0, dtype=np.int64))
+            out = solver.step(empty, frames, timer, progress)[0]
             self.gated += out.counts["measurements_gated_physical"]
             outs.append(out)
         return outs
@@ -105,10 +150,30 @@ def run_windowed(
         pieces += solver.take(parts, timer, progress)
     with timer.stage("epochs"):
         parts = stream.close()
-    pieces += solver.take(parts, timer, progress)
+    pieces += solver.take(parts, timer, progress) + solver.flush(timer, progress)
     with timer.stage("clock"):
         trace = solver.traces()
     return finish(pieces, trace, stream.counts, solver.gated, survey.dimensions, timer)
+
+
+def join_frames(parts: list[FrameTable], c_count: int) -> FrameTable:
+    """Return consecutive frame tables as one, ``c_count`` clock columns wide."""
+    def wide(a: np.ndarray) -> np.ndarray:
+        out = np.full((len(a), c_count), np.nan)
+        out[:, : a.shape[1]] = a
+        return out
+
+    if not parts:
+        return FrameTable(np.empty(0, dtype=np.int64), np.empty(0, dtype=object),
+                          np.empty(0, dtype=np.int64), np.empty((0, c_count)),
+                          np.empty((0, c_count)))
+    return FrameTable(
+        np.concatenate([p.t_ns for p in parts]).astype(np.int64),
+        np.concatenate([p.tag for p in parts]),
+        np.concatenate([p.seq for p in parts]).astype(np.int64),
+        np.concatenate([wide(p.rx_ticks) for p in parts]),
+        np.concatenate([wide(p.rxp_dbm) for p in parts]),
+    )
 
 
 def finish(pieces: list[PipelineOutput], trace: pd.DataFrame, counts: dict[str, int],

@@ -37,6 +37,7 @@ from workbench.epochs.assembly import EpochStream
 from workbench.gateway.ingest import TABLE_OF_KIND, Batch
 from workbench.live.outputs import LiveOutputs
 from workbench.logformat.tables import empty_table
+from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
 from workbench.pipelines.incremental import StreamSolver
 from workbench.pipelines.output import StageTimer
@@ -63,6 +64,10 @@ def live_config(method: str, config: str | Path | None) -> tuple[Any, Any]:
     seen them), said in one warning line."""
     m, cfg = resolve(method, config)
     streamable(m, cfg)
+    if cfg.clock_model is ClockModel.RTS:
+        raise MethodError(f"{m.name} cannot run live: the smoothing clock waits for the SYNCs "
+                          "after each frame; use a causal clock (tdoa-kf) live, and tdoa-rts "
+                          "on the recording")
     if cfg.clock_model is ClockModel.KF and cfg.clock.noise is NoiseSource.AUTO:
         log.warning("%s live: the oscillators cannot be identified before the SYNCs are seen;"
                     " the Kalman clock uses the TCXO preset ([clock] noise sets another)",

@@ -13,8 +13,9 @@ fix for the error statistics.
 With ``[clock] noise = "auto"`` the Kalman clock needs each column's oscillator before
 its first SYNC, so the log is read twice: a first pass assembles only the SYNC side and
 identifies the oscillators of each time base, exactly as the whole-log replay does.
-Only the causal forward-TDoA methods stream (tdoa, tdoa-kf, tdoa-lps, tdoa-chan and their
-variants); the smoothing clock needs every later SYNC.
+The forward-TDoA methods without a track stream (tdoa, tdoa-kf, tdoa-lps, tdoa-chan, and
+tdoa-rts as a fixed-lag smoother: ``[clock] smooth_lag_s``, 10 s, within 1e-6 m of the
+whole-log smoother on the bundled samples); the track smoothers need the whole track.
 """
 
 from __future__ import annotations
@@ -108,11 +109,11 @@ class _ParquetOut:
 
 
 def streamable(method: Method, config: MethodConfig) -> None:
-    if (method.layer is not Layer.RADIO or config.clock_model is ClockModel.RTS
-            or config.track.mode is not TrackMode.OFF):
+    if method.layer is not Layer.RADIO or config.track.mode is not TrackMode.OFF:
         raise MethodError(
-            f"{method.name} cannot stream: a streamed replay runs the causal forward-TDoA "
-            "methods (tdoa, tdoa-kf, tdoa-lps, tdoa-chan and their variants); replay it whole")
+            f"{method.name} cannot stream: a streamed replay runs the forward-TDoA methods "
+            "without a track (tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-rts and their "
+            "variants); replay it whole")
 
 
 def identify_columns(path: Path, survey: Survey, config: MethodConfig,
@@ -163,7 +164,7 @@ def replay_stream(
     out = None if estimates is None else _ParquetOut(Path(estimates))
     timer = StageTimer()
     cols = None
-    if cfg.clock_model is ClockModel.KF and cfg.clock.noise is NoiseSource.AUTO:
+    if cfg.clock_model in (ClockModel.KF, ClockModel.RTS) and cfg.clock.noise is NoiseSource.AUTO:
         with timer.stage("identify"):
             cols = identify_columns(path, site, cfg, window_ns)
     label = method_label(m, cfg)
@@ -198,7 +199,7 @@ def replay_stream(
                 progress((w.end_ns - start) * 1e-9)
         with timer.stage("epochs"):
             parts = stream.close()
-        emit(solver.take(parts, timer))
+        emit(solver.take(parts, timer) + solver.flush(timer))
     finally:
         if out is not None:
             out.close()

@@ -58,7 +58,8 @@ def read_survey_of(path: Path):  # type: ignore[no-untyped-def]
 
 @pytest.mark.parametrize(("args", "message"), [
     (["--method", "tdoa", "--speed", "-1"], "--speed must be >= 0"),
-    (["--method", "tdoa-rts"], "cannot stream"),
+    (["--method", "tdoa-rts"], "cannot run live"),
+    (["--method", "tdoa-smooth"], "cannot stream"),
     (["--method", "tdoa", "--mqtt", "mqtt://"], "mqtt"),
 ])
 def test_bad_options_are_one_line_errors(args: list[str], message: str,

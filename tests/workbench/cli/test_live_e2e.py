@@ -126,7 +126,7 @@ def test_a_killed_broker_loses_no_recorded_line_and_counts_the_dropped_fixes(
 @pytest.mark.parametrize(("args", "message"), [
     (["--live", "tdoa-kf"], "--live needs --survey"),
     (["--mqtt", "mqtt://127.0.0.1/uwb"], "add --live METHOD"),
-    (["--live", "tdoa-rts", "--survey", "{survey}"], "cannot stream"),
+    (["--live", "tdoa-rts", "--survey", "{survey}"], "cannot run live"),
     (["--live", "tdoa-kf", "--survey", "{survey}", "--mqtt", "http://x/y"], "mqtt"),
 ])
 def test_bad_live_options_are_one_line_errors(tmp_path: Path, args: list[str],

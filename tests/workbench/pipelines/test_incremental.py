@@ -149,10 +149,24 @@ def test_auto_noise_without_given_parameters_is_refused(faulty: Log) -> None:
                      boot=faulty.boot)
 
 
-def test_the_smoothing_clock_is_refused(faulty: Log) -> None:
-    assert faulty.survey is not None
-    with pytest.raises(MethodError, match="rts clock"):
-        run_windowed(faulty.rx, faulty.tx, faulty.survey, _config("tdoa-rts"), 1.0)
+@pytest.mark.parametrize(("name", "window_s"), [("drone-flight", 5.0), ("faulty", 1.0)])
+def test_the_smoothing_clock_in_windows_is_the_whole_log_one_within_10_micrometres(
+    samples: dict[str, Log], faulty: Log, name: str, window_s: float
+) -> None:
+    # a fixed-lag smoother with the default 10 s lag misses only the SYNCs more than 10 s
+    # after a reception; with the TCXO preset their weight is below 1e-5 m here (measured:
+    # 5.7e-6 m on the drone flight; with its identified oscillators 1.6e-7 m at 10 s,
+    # 4e-5 m at 5 s, 9e-3 m at 2 s: docs/methods.md, "Incremental replay")
+    log = faulty if name == "faulty" else samples[name]
+    assert log.survey is not None
+    cfg = _config("tdoa-rts")
+    whole = run_radio(log.rx, log.tx, log.survey, cfg, boot=log.boot)
+    windowed = run_windowed(log.rx, log.tx, log.survey, cfg, window_s, boot=log.boot)
+    np.testing.assert_array_equal(whole.t_ns, windowed.t_ns)
+    np.testing.assert_array_equal(whole.fixes.status, windowed.fixes.status)
+    d = np.nan_to_num(whole.fixes.xyz_m - windowed.fixes.xyz_m)
+    assert np.abs(d).max() < 1e-5, np.abs(d).max()
+    assert whole.counts == windowed.counts
 
 
 def test_a_window_must_be_positive(faulty: Log) -> None:

@@ -52,7 +52,7 @@ def test_a_streamed_csv_matches_the_parquet(tmp_path: Path) -> None:
     assert (a["status"].astype(str).to_numpy() == b["status"].to_numpy()).all()
 
 
-@pytest.mark.parametrize("method", ["tdoa-rts", "tdoa-smooth", "tdoa-meas", "twr-ekf"])
+@pytest.mark.parametrize("method", ["tdoa-smooth", "tdoa-meas", "twr-ekf"])
 def test_methods_that_need_the_whole_log_are_refused(method: str) -> None:
     with pytest.raises(MethodError, match="cannot stream"):
         replay_stream(SAMPLES / "paper-tdoa-300ms.mcap", method)
@@ -70,3 +70,13 @@ def test_the_command_streams_and_refuses_a_rerun_output(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not a Rerun recording" in err
     assert not (tmp_path / "x.rrd").exists()
+
+
+def test_the_smoothing_clock_streams_as_a_fixed_lag_smoother(tmp_path: Path) -> None:
+    path = SAMPLES / "drone-flight.mcap"  # noise = "auto": identified in the first pass
+    replay_stream(path, "tdoa-rts", estimates=tmp_path / "r.parquet", window_s=10.0)
+    got, want = pd.read_parquet(tmp_path / "r.parquet"), replay(read_log(path), "tdoa-rts")
+    np.testing.assert_array_equal(got["status"].astype(str), want.estimates["status"].astype(str))
+    d = np.nan_to_num(got[["x_m", "y_m", "z_m"]].to_numpy() -
+                      want.estimates[["x_m", "y_m", "z_m"]].to_numpy())
+    assert np.abs(d).max() < 1e-6
