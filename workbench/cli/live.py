@@ -1,6 +1,6 @@
 """``uwb-live``: play a recorded log through the live pipeline, at real time or faster.
 
-    uwb-live LOG --method METHOD[,METHOD] [--speed X] [--mqtt mqtt://HOST[:PORT]/TOPIC]
+    uwb-live LOG [--method METHOD[,METHOD]] [--speed X] [--mqtt mqtt://HOST[:PORT]/TOPIC]
              [--spawn] [--connect [URL]] [--rrd OUT.rrd] [--config VARIANT.toml]
              [--survey site.toml]
 
@@ -30,8 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uwb-live",
                                 description="Play a recorded log through the live pipeline.")
     p.add_argument("log", type=Path, metavar="LOG", help="a uwb-workbench log (.mcap)")
-    p.add_argument("--method", required=True, metavar="METHOD[,METHOD]",
-                   help="causal TDoA methods to run (tdoa, tdoa-kf, tdoa-lps, tdoa-chan)")
+    p.add_argument("--method", default="tdoa-kf", metavar="METHOD[,METHOD]",
+                   help="causal TDoA methods to run (tdoa, tdoa-kf, tdoa-lps, tdoa-chan; "
+                        "default tdoa-kf)")
     p.add_argument("--speed", type=float, default=1.0, metavar="X",
                    help="session seconds per wall second (default 1: real time; 0: no wait)")
     p.add_argument("--config", type=Path, metavar="VARIANT.toml", help="parameter overrides")

@@ -30,17 +30,16 @@ from workbench.clocks.base import (
     SyncTable,
     process_noise_ticks,
 )
-from workbench.clocks.history import SyncBuffer, sync_rows
+from workbench.clocks.history import sync_rows
 from workbench.clocks.kf import (
-    KfFilter,
     KfHistory,
+    KfStream,
     causal_map,
     kf_trace,
     last_started_before,
     local_times_ticks,
     run_filter,
 )
-from workbench.clocks.noise import fixed_params
 
 
 def smooth(syncs: SyncTable, hist: KfHistory, params: ClockParams) -> tuple[np.ndarray, np.ndarray]:
@@ -140,37 +139,18 @@ def smoothed_map(
     return t_out, v_out, s_out
 
 
-class FixedLagRtsStream:
+class FixedLagRtsStream(KfStream):
     """The smoothing clock fed in windows (:class:`workbench.clocks.history.ClockStream`):
     a fixed-lag smoother.
 
-    The forward filter is carried (:class:`workbench.clocks.kf.KfFilter`); :meth:`estimate`
+    The forward filter is carried as the Kalman clock's stream carries it (the SYNC rows so
+    far and :class:`workbench.clocks.kf.KfFilter`, widened alike); :meth:`estimate`
     runs the backward pass from the last SYNC so far down to the rows its receptions need
     (a margin of ``_BACK_ROWS`` before the earliest), which is exactly the whole-table
     smoother of the SYNCs so far on those rows. A caller that maps a reception only once
     the SYNCs of ``lag`` after it are in (:class:`workbench.pipelines.incremental.
     StreamSolver`) gets the whole-log result but for the SYNCs later than that.
     """
-
-    def __init__(self, params: ClockParams, cols: tuple[ClockParams, ...],
-                 anchors: tuple[str, ...], zeta_ticks: np.ndarray) -> None:
-        self.params = params
-        self.buffer = SyncBuffer(anchors, zeta_ticks)
-        self.filter = KfFilter(cols)
-
-    def advance(self, chunk: SyncTable) -> None:
-        """Take the next rows of the SYNC table."""
-        self.buffer.append(chunk)
-        self.filter.advance(chunk)
-
-    def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
-              cols: tuple[ClockParams, ...] | None) -> None:
-        """Take the columns appended to the table (``cols``: every column's parameters)."""
-        old = len(self.buffer.anchors)
-        new = cols[old : len(anchors)] if cols is not None else (fixed_params(self.params),) * (
-            len(anchors) - old)
-        self.filter.widen(new, self.buffer.table.t_tx_ticks)
-        self.buffer.widen(anchors, zeta_ticks)
 
     def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return (t_sync, var, status) (n, K) of receptions, smoothed over the SYNCs so far."""
