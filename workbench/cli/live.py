@@ -4,10 +4,11 @@
              [--spawn] [--connect [URL]] [--rrd OUT.rrd] [--config VARIANT.toml]
              [--survey site.toml]
 
-The log is read window by window (50 ms of host time each) and each window is handed to
-the same :class:`workbench.replay.live.LivePipeline` that ``uwb-record --live`` runs,
-when its end is due at ``--speed`` (session seconds per wall second; 0: as fast as it
-goes). For demos, and for testing a subscriber without hardware.
+The log is read window by window (50 ms of host time each at real time, 50 ms x X at
+``--speed X``, 2 s with ``--speed 0``) and each window is handed to the same
+:class:`workbench.replay.live.LivePipeline` that ``uwb-record --live`` runs, when its end
+is due at ``--speed`` (session seconds per wall second; 0: as fast as it goes). For
+demos, and for testing a subscriber without hardware.
 """
 
 from __future__ import annotations
@@ -66,7 +67,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         pipeline = LivePipeline(survey, methods, outputs, args.config)
         start_wall, start_log = time.monotonic(), None
-        for w in iter_windows(args.log, WINDOW_NS, tables={"rx", "tx", "boot"}):
+        # 50 ms of log per window at real time; as many per wall second when faster (the
+        # stages' cost per window stays the same), 2 s windows with no wait at all
+        window_ns = int(WINDOW_NS * args.speed) if args.speed >= 1 else (
+            WINDOW_NS if args.speed > 0 else 40 * WINDOW_NS)
+        for w in iter_windows(args.log, window_ns, tables={"rx", "tx", "boot"}):
             start_log = w.start_ns if start_log is None else start_log
             if args.speed > 0:
                 due = start_wall + (w.end_ns - start_log) * 1e-9 / args.speed
