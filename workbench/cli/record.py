@@ -313,7 +313,10 @@ def open_live(ns: argparse.Namespace, survey: Survey | None) -> LiveSession:
     sinks: list[Any] = []
     if ns.mqtt:
         sinks.append(open_mqtt_sink(ns.mqtt))
-    sinks += open_live_rerun(ns, survey, methods)
+    try:
+        sinks += open_live_rerun(ns, survey, methods)
+    except WorkbenchError as err:  # an absent viewer never keeps the recorder from recording
+        logging.getLogger("workbench").warning("live Rerun output off: %s", err)
     outputs = LiveOutputs(sinks)
     pipeline = LivePipeline(survey, methods, outputs, ns.config)
     feed = LiveFeed()

@@ -23,7 +23,14 @@ from workbench.model.sinks import SinkCounts
 from workbench.model.survey import Survey
 from workbench.viewer import blueprint as bp
 from workbench.viewer.entities import method_items, survey_items
-from workbench.viewer.sink import APP_ID, _layout, _open_sinks
+from workbench.viewer.sink import (
+    APP_ID,
+    RerunSinkError,
+    _check_listening,
+    _has_display,
+    _layout,
+    _open_sinks,
+)
 from workbench.viewer.trace import MethodTrace
 from workbench.viewer.tracks import track_items
 
@@ -40,6 +47,15 @@ class LiveRerunSink:
                  connect_url: str | None = None, rrd_path: Path | None = None) -> None:
         self.survey, self.methods = survey, methods
         self._spawn, self._url, self._rrd = spawn, connect_url, rrd_path
+        # what would fail when the first batch opens the sinks fails now, in one line
+        if spawn and not _has_display():
+            raise RerunSinkError(
+                "--spawn needs a display, but neither DISPLAY nor WAYLAND_DISPLAY is set; "
+                "write a file with --rrd, or --connect to a running viewer")
+        if connect_url is not None:
+            _check_listening(connect_url)
+        if rrd_path is not None and not rrd_path.parent.is_dir():
+            raise RerunSinkError(f"cannot write {rrd_path}: {rrd_path.parent} is not a directory")
         self._rec = rr.RecordingStream(APP_ID, send_properties=False)
         self._rec.set_log_time_enabled(False)
         self._rec.set_log_tick_enabled(False)
