@@ -95,7 +95,7 @@ def test_rows_of_a_window_gathered_from_many_overlapping_chunks(tmp_path: Path) 
     lg = read_log(small)
     span = lg.rx.groupby("gateway", observed=True)["t_ns"].agg(lambda t: t.max() - t.min())
     assert span.min() > 10 * S
-    for window_ns in (S, 37_000_000):  # windows shorter than a batch, not a divisor of it
+    for window_ns in (S, 137_000_000):  # windows shorter than a batch, not a divisor of it
         _assert_windows_make(_windows(small, window_ns), {t: lg.table(t) for t in TABLES})
 
 
