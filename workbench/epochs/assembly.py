@@ -43,7 +43,7 @@ from workbench.epochs.corrections import power_bias_ticks
 from workbench.epochs.params import EpochParams
 from workbench.epochs.tables import codes_of, column_rows
 from workbench.epochs.tdoa import Epochs, FrameTable, first_per_cell, frames_of, nlos_mask
-from workbench.epochs.unwrap import group_starts, group_time_order, segment_starts, unwrap_groups
+from workbench.epochs.unwrap import CarriedClocks, group_starts
 from workbench.model.constants import C_AIR_M_S, TICK_S
 from workbench.model.errors import MethodError
 from workbench.model.events import Frame
@@ -55,74 +55,6 @@ _NO_TIME = np.iinfo(np.int64).max
 def default_lag_ns(params: EpochParams) -> int:
     """Return the default lag of a stream's frames behind its window end: three frame gaps."""
     return int(3 * params.frame_gap_ms * 1e6)
-
-
-class _Clocks:
-    """Unwrap and restart state of a set of clocks (one group each), carried across windows."""
-
-    def __init__(self, n: int) -> None:
-        self.has = np.zeros(n, dtype=bool)
-        self.last_ts = np.zeros(n, dtype=np.int64)
-        self.last_t = np.zeros(n, dtype=np.int64)
-        self.last_unw = np.zeros(n, dtype=np.int64)
-        self.column = np.full(n, -1, dtype=np.int64)
-        self.boots: list[tuple[int, int]] = []  # (t_ns, group) awaiting their next row
-
-    def run(
-        self, ts: np.ndarray, t_ns: np.ndarray, group: np.ndarray, params: EpochParams,
-        boots: list[tuple[int, int]],
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Return (order, unwrapped, stretch, continues) of the window's rows.
-
-        ``order`` sorts the rows by (group, host time); per sorted row its unwrapped value
-        and its stretch (0, 1, ... within the window); ``continues`` (stretches,) whether
-        a stretch continues the group's column from the previous window.
-        """
-        carried = np.flatnonzero(self.has)
-        if len(carried):
-            all_ts = np.concatenate([self.last_ts[carried], ts])
-            all_t = np.concatenate([self.last_t[carried], t_ns])
-            all_g = np.concatenate([carried, group])
-        else:  # the first window (a whole log): nothing to prepend
-            all_ts, all_t, all_g = ts, t_ns, group
-        order = group_time_order(all_t, all_g)
-        s_ts, s_t, s_g = all_ts[order], all_t[order], all_g[order]
-        unw = unwrap_groups(s_ts, s_t, s_g)
-        if len(carried):
-            # a carried row starts its group: shift the group onto its carried unwrapped value
-            shift = np.zeros(len(self.has), dtype=np.int64)
-            shift[carried] = self.last_unw[carried] - self.last_ts[carried]
-            unw += shift[s_g]
-        pending = self.boots + boots
-        b_t = np.array([b[0] for b in pending], dtype=np.int64)
-        b_g = np.array([b[1] for b in pending], dtype=np.int64)
-        restart = segment_starts(unw, s_t, s_g, params.clock_jump_ms * 1e-3, b_t, b_g)
-        starts = group_starts(s_g) | restart
-        stretch = np.cumsum(starts) - 1
-        is_carry = order < len(carried)
-        continues = is_carry[starts]
-        self._keep_boots(pending, s_t, s_g)
-        # the last row of each group is the next window's carried row
-        last = np.flatnonzero(np.append(s_g[1:] != s_g[:-1], True)) if len(s_g) else np.empty(
-            0, dtype=np.int64)
-        g_last = s_g[last]
-        self.has[g_last] = True
-        self.last_ts[g_last], self.last_t[g_last] = s_ts[last], s_t[last]
-        self.last_unw[g_last] = unw[last]
-        if not len(carried):
-            return order, unw, stretch, continues
-        keep = ~is_carry
-        return order[keep] - len(carried), unw[keep], stretch[keep], continues
-
-    def _keep_boots(self, pending: list[tuple[int, int]], s_t: np.ndarray, s_g: np.ndarray) -> None:
-        """Keep the BOOT lines of groups seen before them and with no row after them yet."""
-        keep = []
-        for b_t, b_g in pending:
-            rows = s_t[s_g == b_g]
-            seen_before = bool(self.has[b_g]) or bool(len(rows) and rows[0] < b_t)
-            if seen_before and not (rows >= b_t).any():
-                keep.append((b_t, b_g))
-        self.boots = keep
 
 
 @dataclass
@@ -200,8 +132,8 @@ class EpochStream:
             raise MethodError(f"epochs.sync_node {self.sync!r} is not a sync node of the survey")
         if self.sync is None and len(survey.sync_nodes) == 1:
             self.sync = survey.sync_nodes[0]
-        self._anchor_clocks = _Clocks(len(self.anchors))
-        self._sync_clock = _Clocks(1)
+        self._anchor_clocks = CarriedClocks(len(self.anchors))
+        self._sync_clock = CarriedClocks(1)
         self._column_anchor = list(range(len(self.anchors)))
         self._origin = np.zeros(len(self.anchors), dtype=np.int64)
         self._segment = -1
