@@ -42,7 +42,14 @@ from workbench.clocks.base import SyncTable
 from workbench.epochs.corrections import power_bias_ticks
 from workbench.epochs.params import EpochParams
 from workbench.epochs.tables import codes_of, column_rows
-from workbench.epochs.tdoa import Epochs, FrameTable, first_per_cell, frames_of, nlos_mask
+from workbench.epochs.tdoa import (
+    Epochs,
+    FrameTable,
+    first_per_cell,
+    frames_of,
+    nlos_mask,
+    widen_columns,
+)
 from workbench.epochs.unwrap import CarriedClocks, group_starts
 from workbench.model.constants import C_AIR_M_S, TICK_S
 from workbench.model.errors import MethodError
@@ -584,10 +591,7 @@ def assemble_epochs(
     stream = EpochStream(survey, params, tag, nlos_gap_db)
     ends = [int(t["t_ns"].iloc[-1]) for t in (rx, tx, boot) if t is not None and len(t)]
     parts = stream.push(rx, tx, boot, max(ends, default=0) + 1) + stream.close()
-    segments: dict[int, list[Epochs]] = {}
-    for part in parts:
-        segments.setdefault(part.segment, []).append(part.epochs)
-    return [join_parts(eps) for _, eps in sorted(segments.items())], stream.counts
+    return time_bases(parts), stream.counts
 
 
 def time_ordered(table: pd.DataFrame) -> pd.DataFrame:
@@ -598,32 +602,27 @@ def time_ordered(table: pd.DataFrame) -> pd.DataFrame:
     return table.iloc[np.argsort(t, kind="stable")].reset_index(drop=True)
 
 
+def time_bases(parts: list[StreamPart]) -> list[Epochs]:
+    """Return a stream's parts joined per sync-node time base, in time-base order."""
+    segments: dict[int, list[Epochs]] = {}
+    for part in parts:
+        segments.setdefault(part.segment, []).append(part.epochs)
+    return [join_parts(eps) for _, eps in sorted(segments.items())]
+
+
 def join_parts(parts: list[Epochs]) -> Epochs:
     """Return one time base's consecutive parts as one Epochs (the last one's columns)."""
     last = parts[-1]
     c_count = len(last.column_anchor)
-
-    def wide(a: np.ndarray) -> np.ndarray:
-        out = np.full((len(a), c_count), np.nan)
-        out[:, : a.shape[1]] = a
-        return out
-
     syncs = SyncTable(
         last.syncs.anchors,
         np.concatenate([p.syncs.t_tx_ticks for p in parts]),
-        np.concatenate([wide(p.syncs.rx_ticks) for p in parts]),
+        widen_columns([p.syncs.rx_ticks for p in parts], c_count),
         last.syncs.zeta_ticks,
         np.concatenate([p.syncs.t_ns for p in parts]),
     )
-    frames = FrameTable(
-        np.concatenate([p.frames.t_ns for p in parts]),
-        np.concatenate([p.frames.tag for p in parts]),
-        np.concatenate([p.frames.seq for p in parts]),
-        np.concatenate([wide(p.frames.rx_ticks) for p in parts]),
-        np.concatenate([wide(p.frames.rxp_dbm) for p in parts]),
-    )
     return Epochs(last.anchors, last.column_anchor, last.anchors_m, last.dims, last.sync_node,
-                  syncs, frames)
+                  syncs, FrameTable.concat([p.frames for p in parts], c_count))
 
 
 def stream_windows(

@@ -41,6 +41,32 @@ class FrameTable:
             self.t_ns[idx], self.tag[idx], self.seq[idx], self.rx_ticks[idx], self.rxp_dbm[idx]
         )
 
+    @classmethod
+    def concat(cls, parts: list[FrameTable], c_count: int) -> FrameTable:
+        """Return consecutive frame tables as one, ``c_count`` clock columns wide (a part
+        with fewer columns was cut before the later ones appeared: NaN there)."""
+        if not parts:
+            none = np.empty(0, dtype=np.int64)
+            return cls(none, np.empty(0, dtype=object), none, np.empty((0, c_count)),
+                       np.empty((0, c_count)))
+        return cls(
+            np.concatenate([p.t_ns for p in parts]).astype(np.int64),
+            np.concatenate([p.tag for p in parts]),
+            np.concatenate([p.seq for p in parts]).astype(np.int64),
+            widen_columns([p.rx_ticks for p in parts], c_count),
+            widen_columns([p.rxp_dbm for p in parts], c_count),
+        )
+
+
+def widen_columns(parts: list[np.ndarray], c_count: int) -> np.ndarray:
+    """Return the (n_i, c_i) arrays stacked as one (sum n_i, c_count), NaN where c_i ended."""
+    out = np.full((sum(len(a) for a in parts), c_count), np.nan)
+    at = 0
+    for a in parts:
+        out[at : at + len(a), : a.shape[1]] = a
+        at += len(a)
+    return out
+
 
 @dataclass(frozen=True)
 class Epochs:

@@ -92,7 +92,7 @@ class StreamSolver:
             return frames
         if len(syncs.t_ns):
             self._last_sync_ns[segment] = int(syncs.t_ns.max())
-        every = join_frames([*self._held.get(segment, []), frames],
+        every = FrameTable.concat([*self._held.get(segment, []), frames],
                             len(self.solvers[segment].base.column_names))
         threshold = self._last_sync_ns.get(segment, -(2**62)) - self.lag_ns
         cut = int(np.searchsorted(every.t_ns, threshold, side="right"))  # frames are in time order
@@ -108,7 +108,7 @@ class StreamSolver:
             if before is not None and segment >= before:
                 continue
             solver = self.solvers[segment]
-            frames = join_frames(held, len(solver.base.column_names))
+            frames = FrameTable.concat(held, len(solver.base.column_names))
             self._held[segment] = []
             if not len(frames):
                 continue
@@ -154,26 +154,6 @@ def run_windowed(
     with timer.stage("clock"):
         trace = solver.traces()
     return finish(pieces, trace, stream.counts, solver.gated, survey.dimensions, timer)
-
-
-def join_frames(parts: list[FrameTable], c_count: int) -> FrameTable:
-    """Return consecutive frame tables as one, ``c_count`` clock columns wide."""
-    def wide(a: np.ndarray) -> np.ndarray:
-        out = np.full((len(a), c_count), np.nan)
-        out[:, : a.shape[1]] = a
-        return out
-
-    if not parts:
-        return FrameTable(np.empty(0, dtype=np.int64), np.empty(0, dtype=object),
-                          np.empty(0, dtype=np.int64), np.empty((0, c_count)),
-                          np.empty((0, c_count)))
-    return FrameTable(
-        np.concatenate([p.t_ns for p in parts]).astype(np.int64),
-        np.concatenate([p.tag for p in parts]),
-        np.concatenate([p.seq for p in parts]).astype(np.int64),
-        np.concatenate([wide(p.rx_ticks) for p in parts]),
-        np.concatenate([wide(p.rxp_dbm) for p in parts]),
-    )
 
 
 def finish(pieces: list[PipelineOutput], trace: pd.DataFrame, counts: dict[str, int],

@@ -33,7 +33,7 @@ import pandas as pd
 
 from workbench.clocks.base import NoiseSource
 from workbench.clocks.registry import ClockModel
-from workbench.epochs.assembly import EpochStream
+from workbench.epochs.assembly import EpochStream, time_ordered
 from workbench.gateway.ingest import TABLE_OF_KIND, Batch
 from workbench.live.outputs import LiveOutputs
 from workbench.logformat.tables import empty_table
@@ -142,11 +142,8 @@ def batch_tables(batches: Sequence[Batch]) -> dict[str, pd.DataFrame]:
         if not parts:
             out[table] = empty_table(table)
             continue
-        frame = pd.DataFrame({k: np.concatenate([p[k] for p in parts]) for k in parts[0]})
-        t = frame["t_ns"].to_numpy()
-        if not bool(np.all(t[1:] >= t[:-1])):
-            frame = frame.iloc[np.argsort(t, kind="stable")].reset_index(drop=True)
-        out[table] = frame
+        out[table] = time_ordered(
+            pd.DataFrame({k: np.concatenate([p[k] for p in parts]) for k in parts[0]}))
     return out
 
 
@@ -210,10 +207,8 @@ class LiveFeed:
             rows = tables[name]
             held = self._held.get(name)
             if held is not None and len(held):
-                rows = pd.concat([held, rows], ignore_index=True) if len(rows) else held
-                t = rows["t_ns"].to_numpy()
-                if not bool(np.all(t[1:] >= t[:-1])):
-                    rows = rows.iloc[np.argsort(t, kind="stable")].reset_index(drop=True)
+                rows = time_ordered(pd.concat([held, rows], ignore_index=True)) if len(rows) \
+                    else held
             t = rows["t_ns"].to_numpy() if len(rows) else np.empty(0, dtype=np.int64)
             late = t < self._end
             if late.any():

@@ -34,7 +34,7 @@ import pandas as pd
 from workbench.clocks.base import ClockParams, NoiseSource
 from workbench.clocks.noise import column_params
 from workbench.clocks.registry import ClockModel
-from workbench.epochs.assembly import EpochStream, join_parts
+from workbench.epochs.assembly import EpochStream, time_bases
 from workbench.logformat.reader import read_survey, tables_present
 from workbench.logformat.stream import iter_windows
 from workbench.model.errors import MethodError
@@ -126,11 +126,7 @@ def identify_columns(path: Path, survey: Survey, config: MethodConfig,
     for w in iter_windows(path, window_ns, tables=_TABLES):
         parts += stream.push(w.table("rx"), w.table("tx"), w.table("boot"), w.end_ns)
     parts += stream.close()
-    segments: dict[int, list[Any]] = {}
-    for p in parts:
-        segments.setdefault(p.segment, []).append(p.epochs)
-    return [column_params(join_parts(eps).syncs, config.clock)
-            for _, eps in sorted(segments.items())]
+    return [column_params(ep.syncs, config.clock) for ep in time_bases(parts)]
 
 
 def replay_stream(

@@ -87,7 +87,7 @@ def test_live_fixes_over_mqtt_are_the_offline_replays(tmp_path: Path) -> None:
         got = list(sub.messages)
         sub.close()
     assert done.returncode == 0, done.stderr
-    assert "live tdoa-kf" in done.stdout and "0 dropped" in done.stdout
+    assert "live tdoa-kf" in done.stdout and ", 0 dropped" in done.stdout
     offline = _offline(out)
     live = {(m["tag"], m["t_ns"]): np.array(m["position_m"][:2], dtype=float)
             for topic, m in got if m["status"] == "ok" and topic == f"uwb/tdoa-kf/{m['tag']}"}

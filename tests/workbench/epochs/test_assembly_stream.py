@@ -12,8 +12,8 @@ from tests.support.tdoa_synth import SynthLog, make_log
 from workbench.epochs.assembly import (
     EpochStream,
     assemble_epochs,
-    join_parts,
     stream_windows,
+    time_bases,
 )
 from workbench.epochs.params import EpochParams
 from workbench.epochs.tdoa import Epochs
@@ -29,10 +29,7 @@ def _streamed(lg: SynthLog, window_s: float, lag_ns: int | None = None) -> tuple
         parts += got
         columns += [len(p.epochs.column_anchor) for p in got]
     parts += stream.close()
-    segments: dict[int, list[Epochs]] = {}
-    for p in parts:
-        segments.setdefault(p.segment, []).append(p.epochs)
-    return [join_parts(e) for _, e in sorted(segments.items())], stream.counts, columns
+    return time_bases(parts), stream.counts, columns
 
 
 def _same(a: Epochs, b: Epochs) -> None:
