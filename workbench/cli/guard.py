@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sys
 import textwrap
 import warnings
@@ -49,6 +50,24 @@ def _logged_warnings() -> Iterator[None]:
         root.removeHandler(handler)
 
 
+#: The environment variables that set the BLAS libraries' thread counts.
+_BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def single_blas_thread() -> None:
+    """Run BLAS on one thread in this process and its workers, unless the user set otherwise.
+
+    Every matrix the pipelines hand to BLAS or LAPACK is small (a clock fit's 648 x 36, the
+    solvers' 3 x 3), where OpenBLAS's threads only add their hand-off. On a busy machine
+    they also spin while waiting for each other: under two CPU-bound neighbours the clock
+    identification of the 10-minute benchmark log took 0.55-0.96 s with OpenBLAS's
+    default threads and 0.27-0.47 s with one. It has effect only before numpy is first
+    imported, which no command does before its arguments are parsed.
+    """
+    for name in _BLAS_THREADS:
+        os.environ.setdefault(name, "1")
+
+
 def guarded(run: Callable[[], int], *, error_status: int = 1) -> int:
     """Return ``run()``'s exit status; a known error prints ``error: ...`` and returns
     ``error_status`` instead of a traceback, Ctrl-C prints ``error: interrupted`` (130).
@@ -57,6 +76,7 @@ def guarded(run: Callable[[], int], *, error_status: int = 1) -> int:
     few SYNCs) print as one line ``warning: ...``, each text once, instead of Python's
     two-line form with a source location.
     """
+    single_blas_thread()
     with warnings.catch_warnings(), _logged_warnings():
         warnings.showwarning = _warning_line
         return _run(run, error_status)
