@@ -279,7 +279,7 @@ def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
     """Replay each method over the log in windows (``--stream``) and print its summary."""
     from analyses.metrics.accuracy import summarize
     from workbench.model.survey import load_survey
-    from workbench.replay.run import estimates_format
+    from workbench.replay.run import estimates_format, resolve
     from workbench.replay.stream import replay_stream
 
     if args.rrd is not None or args.connect is not None or args.spawn:
@@ -292,15 +292,21 @@ def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
         if len(names) > 1:
             raise WorkbenchError("--stream with --estimates takes one method at a time")
     survey = None if args.survey is None else load_survey(args.survey)
+    # a small log is read and solved before worker processes would have started
+    workers = args.workers if args.workers is not None or \
+        args.log.stat().st_size >= WARM_LOG_BYTES else 1
+    resolved = [_with_workers(resolve(name, args.config), workers) for name in names]
     blocks = []
-    for name in names:
-        r = replay_stream(args.log, name, config=args.config, survey=survey, tag=args.tag,
+    for method, config in resolved:
+        r = replay_stream(args.log, method, config=config, survey=survey, tag=args.tag,
                           estimates=args.estimates, window_s=args.stream)
         lines = [f"method        {r.method}",
                  f"fixes         {r.ok} ok of {r.fixes}",
                  f"streamed      {r.events} radio events in {r.wall_s:.1f} s "
                  f"({r.events / max(r.wall_s, 1e-9) / 1e3:.0f}k events/s), "
-                 f"peak RSS {r.peak_rss_mb:.0f} MB"]
+                 f"peak RSS {r.peak_rss_mb:.0f} MB"
+                 + (f" (workers: {r.worker_peak_rss_mb:.0f} MB each at most)"
+                    if r.worker_peak_rss_mb else "")]
         if len(r.errors_m):
             e = summarize(r.errors_m)
             lines += [f"RMSE          {e.rmse_m:.3f} m", f"CEP50         {e.cep50_m:.3f} m",

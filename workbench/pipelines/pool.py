@@ -18,7 +18,7 @@ import multiprocessing
 import os
 import threading
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
@@ -41,7 +41,7 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-def _processes(requested: int) -> int:
+def processes(requested: int) -> int:
     """Return the processes ``[solver] workers = requested`` asks for (0: one per core)."""
     return available_cores() if requested == 0 else requested
 
@@ -51,7 +51,7 @@ def workers_for(requested: int, n_chunks: int) -> int:
 
     ``requested`` is ``[solver] workers``: 0 picks one per core, 1 keeps the solve serial.
     """
-    want = _processes(requested)
+    want = processes(requested)
     if want <= 1 or n_chunks < MIN_CHUNKS:
         return 1
     return min(want, n_chunks)
@@ -80,7 +80,7 @@ def warm(requested: int) -> threading.Thread | None:
     Call it before a long one-core step (epoch assembly, clocks) so the solve does not
     wait for them; returns the thread (or None when the solve will be serial).
     """
-    workers = _processes(requested)
+    workers = processes(requested)
     if workers <= 1:
         return None
 
@@ -97,6 +97,23 @@ def warm(requested: int) -> threading.Thread | None:
     return thread
 
 
+def worker_peak_rss_mb() -> float:
+    """Return the largest peak resident memory of the running worker processes, MB (0 when
+    none run; NaN where /proc cannot tell)."""
+    with _lock:
+        pids = list(getattr(_pool, "_processes", None) or {}) if _pool is not None else []
+    peak = 0.0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/status") as status:
+                for line in status:
+                    if line.startswith("VmHWM:"):
+                        peak = max(peak, int(line.split()[1]) / 1024)
+        except (OSError, ValueError, IndexError):
+            return float("nan")
+    return peak
+
+
 def shutdown() -> None:
     """Stop the worker processes, if any."""
     with _lock:
@@ -111,6 +128,17 @@ def _shutdown_locked() -> None:
 
 
 atexit.register(shutdown)
+
+
+def submit(fn: Callable[..., Any], *args: Any, requested: int) -> Future[Any]:
+    """Return the future of ``fn(*args)`` run on one of the worker processes of ``[solver]
+    workers = requested`` (which must ask for more than one): work that can overlap this
+    process's own, such as a streamed replay's first pass."""
+    workers = processes(requested)
+    if workers <= 1:
+        raise ValueError(f"submit needs worker processes; [solver] workers = {requested} "
+                         "asks for none")
+    return _executor(workers).submit(fn, *args)
 
 
 def map_ordered(fn: Callable[..., Any], tasks: Iterable[tuple[Any, ...]], workers: int

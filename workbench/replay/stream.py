@@ -24,7 +24,8 @@ import logging
 import resource
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from concurrent.futures import Future
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +35,7 @@ import pandas as pd
 from workbench.clocks.base import ClockParams, NoiseSource
 from workbench.clocks.noise import column_params
 from workbench.clocks.registry import ClockModel
-from workbench.epochs.assembly import EpochStream, time_bases
+from workbench.epochs.assembly import EpochStream, StreamPart, time_bases
 from workbench.logformat.reader import read_survey, tables_present
 from workbench.logformat.stream import iter_windows
 from workbench.model.errors import MethodError
@@ -42,6 +43,7 @@ from workbench.model.survey import Survey, load_survey
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import StreamSolver
 from workbench.pipelines.output import TRUTH_COLUMNS, PipelineOutput, StageTimer
+from workbench.pipelines.pool import processes, submit, warm, worker_peak_rss_mb
 from workbench.pipelines.registry import Layer, Method, method_label
 from workbench.pipelines.track_params import TrackMode
 from workbench.replay.run import estimates_format, estimates_frame, resolve
@@ -52,6 +54,12 @@ logger = logging.getLogger(__name__)
 #: stream's lag), to interpolate its fix between the truth samples around it, ns.
 _TRUTH_KEEP_NS = 10_000_000_000
 _TABLES = frozenset({"rx", "tx", "boot"})
+#: A streamed solve on worker processes goes in chunks of at most this many frames, so that
+#: each wave of a window's tracked start (workbench/pipelines/solve.py) is split among them.
+_STREAM_CHUNK = 2048
+#: While the identification pass runs on a worker, at most this many radio events' worth
+#: of assembled parts are held (about 40 MB of epochs) before the stream waits for it.
+_HOLD_EVENTS = 1_000_000
 
 
 @dataclass
@@ -68,6 +76,8 @@ class StreamedReplay:
     events: int = 0
     wall_s: float = 0.0
     peak_rss_mb: float = 0.0
+    #: The largest peak resident memory of a worker process (0: none ran), MB.
+    worker_peak_rss_mb: float = 0.0
 
     @property
     def errors_m(self) -> np.ndarray:
@@ -129,6 +139,57 @@ def identify_columns(path: Path, survey: Survey, config: MethodConfig,
     return [column_params(ep.syncs, config.clock) for ep in time_bases(parts)]
 
 
+def _identify_logged(path: Path, survey: Survey, config: MethodConfig, window_ns: int
+                     ) -> tuple[list[tuple[ClockParams, ...]], list[tuple[str, int, str]]]:
+    """Return :func:`identify_columns` and the warnings it logged, for a worker process
+    (whose log records would not reach the command's own lines)."""
+    records: list[tuple[str, int, str]] = []
+
+    class _Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append((record.name, record.levelno, record.getMessage()))
+
+    keep = _Keep(logging.WARNING)
+    root = logging.getLogger()
+    root.addHandler(keep)
+    try:
+        return identify_columns(path, survey, config, window_ns), records
+    finally:
+        root.removeHandler(keep)
+
+
+class _Identification:
+    """The first pass of a ``noise = "auto"`` stream: on a worker process when the solve
+    has them (it then overlaps the second pass's reading and epoch assembly, whose parts
+    are held until it is done, at most ``_HOLD_EVENTS`` radio events of them), else here."""
+
+    def __init__(self, path: Path, survey: Survey, config: MethodConfig, window_ns: int,
+                 timer: StageTimer) -> None:
+        self.timer = timer
+        self._future: Future[Any] | None = None
+        self._cols: list[tuple[ClockParams, ...]] | None = None
+        if processes(config.solver.workers) > 1:
+            self._future = submit(_identify_logged, path, survey, config, window_ns,
+                                  requested=config.solver.workers)
+        else:
+            with timer.stage("identify"):
+                self._cols = identify_columns(path, survey, config, window_ns)
+
+    def ready(self, held_events: int) -> bool:
+        """Return whether the columns are known, or the parts held are enough to wait."""
+        return self._future is None or self._future.done() or held_events >= _HOLD_EVENTS
+
+    def columns(self) -> list[tuple[ClockParams, ...]]:
+        """Return the identified columns (waiting for the worker: the ``identify`` stage)."""
+        if self._cols is None:
+            assert self._future is not None
+            with self.timer.stage("identify"):
+                self._cols, records = self._future.result()
+            for name, level, message in records:
+                logging.getLogger(name).log(level, "%s", message)
+        return self._cols
+
+
 def replay_stream(
     path: str | Path,
     method: str | Method,
@@ -143,6 +204,9 @@ def replay_stream(
     """Return the figures of ``method`` replayed over the log at ``path`` in windows of
     ``window_s``, its estimates written to ``estimates`` (.parquet by row group, or .csv).
 
+    ``[solver] workers`` other than 1 solves each window on worker processes (in chunks of
+    at most ``_STREAM_CHUNK`` frames, so that a window's waves are split among them) and
+    runs the identification pass of ``noise = "auto"`` on one of them, beside this one.
     ``progress(seconds of log done)`` after each window. MethodError for a method that
     cannot stream or a log without what it needs.
     """
@@ -157,22 +221,27 @@ def replay_stream(
     window_ns = int(window_s * 1e9)
     if window_ns <= 0:
         raise MethodError(f"window of {window_s} s: it must be positive")
+    if processes(cfg.solver.workers) > 1:
+        cfg = replace(cfg, solver=replace(cfg.solver, chunk=min(cfg.solver.chunk,
+                                                                _STREAM_CHUNK)))
+        warm(cfg.solver.workers)
     out = None if estimates is None else _ParquetOut(Path(estimates))
     timer = StageTimer()
-    cols = None
+    identification = None
     if cfg.clock_model in (ClockModel.KF, ClockModel.RTS) and cfg.clock.noise is NoiseSource.AUTO:
-        with timer.stage("identify"):
-            cols = identify_columns(path, site, cfg, window_ns)
+        identification = _Identification(path, site, cfg, window_ns, timer)
     label = method_label(m, cfg)
     result = StreamedReplay(label)
     stream = EpochStream(site, cfg.epochs, tag, cfg.gating.nlos_gap_db)
-    solver = StreamSolver(site, cfg, cols)
+    solver = None
     present = tables_present(path)
     with_truth = present is None or "truth" in present
     truth = pd.DataFrame()
     start: int | None = None
+    held: list[tuple[list[StreamPart], pd.DataFrame]] = []
+    held_events = 0
 
-    def emit(pieces: list[PipelineOutput]) -> None:
+    def emit(pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
         for piece in pieces:
             with timer.stage("estimates"):
                 est = estimates_frame(piece, label, truth)
@@ -189,13 +258,26 @@ def replay_stream(
             truth = _keep_truth(truth, w.table("truth"), w.start_ns - stream.lag_ns)
             with timer.stage("epochs"):
                 parts = stream.push(rx, tx, w.table("boot"), w.end_ns)
-            emit(solver.take(parts, timer))
+            held.append((parts, truth))
+            held_events += len(rx) + len(tx)
+            if solver is None and (identification is None or identification.ready(held_events)):
+                solver = StreamSolver(site, cfg, None if identification is None
+                                      else identification.columns())
+            if solver is not None:
+                for waiting, at in held:
+                    emit(solver.take(waiting, timer), at)
+                held, held_events = [], 0
             start = w.start_ns if start is None else start
             if progress is not None:
                 progress((w.end_ns - start) * 1e-9)
         with timer.stage("epochs"):
-            parts = stream.close()
-        emit(solver.take(parts, timer) + solver.flush(timer))
+            held.append((stream.close(), truth))
+        if solver is None:
+            solver = StreamSolver(site, cfg, None if identification is None
+                                  else identification.columns())
+        for waiting, at in held:
+            emit(solver.take(waiting, timer), at)
+        emit(solver.flush(timer), truth)
     finally:
         if out is not None:
             out.close()
@@ -203,6 +285,8 @@ def replay_stream(
     result.timings_s = timer.seconds
     result.wall_s = time.perf_counter() - t0
     result.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if processes(cfg.solver.workers) > 1:
+        result.worker_peak_rss_mb = worker_peak_rss_mb()
     return result
 
 

@@ -80,3 +80,20 @@ def test_the_smoothing_clock_streams_as_a_fixed_lag_smoother(tmp_path: Path) -> 
     d = np.nan_to_num(got[["x_m", "y_m", "z_m"]].to_numpy() -
                       want.estimates[["x_m", "y_m", "z_m"]].to_numpy())
     assert np.abs(d).max() < 1e-6
+
+
+def test_a_stream_on_worker_processes_gives_the_same_estimates(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # the identification pass on a worker beside the second pass, each window's solve in
+    # chunks of 16 frames on two processes; the worker's fallback warning (A3 hears no
+    # SYNC) still reaches this process's log
+    path = SAMPLES / "drone-flight.mcap"
+    config = {"solver": {"chunk": 16, "workers": 2}}
+    with caplog.at_level("WARNING"):
+        replay_stream(path, "tdoa-kf", config=config, estimates=tmp_path / "f.parquet",
+                      window_s=4.0)
+    assert any("A3" in r.getMessage() for r in caplog.records)
+    got, want = pd.read_parquet(tmp_path / "f.parquet"), replay(read_log(path), "tdoa-kf")
+    pd.testing.assert_frame_equal(got.drop(columns=["tag", "method", "status"]),
+                                  want.estimates.drop(columns=["tag", "method", "status"]))
+    np.testing.assert_array_equal(got["status"].astype(str), want.estimates["status"].astype(str))
