@@ -141,6 +141,7 @@ class EpochStream:
             self.sync = survey.sync_nodes[0]
         self._anchor_clocks = CarriedClocks(len(self.anchors))
         self._sync_clock = CarriedClocks(1)
+        self._sync_tx_first: int | None = None  # host time of the sync node's first TX SYNC
         self._column_anchor = list(range(len(self.anchors)))
         self._origin = np.zeros(len(self.anchors), dtype=np.int64)
         self._segment = -1
@@ -341,8 +342,11 @@ class EpochStream:
         ts = np.concatenate([tx["ts"].to_numpy()[tx_rows], extra[with_extra]]).astype(np.int64)
         t_ns = np.concatenate([tx["t_ns"].to_numpy()[tx_rows],
                                rx["t_ns"].to_numpy()[with_extra]]).astype(np.int64)
+        if self._sync_tx_first is None and len(tx_rows):
+            self._sync_tx_first = int(tx["t_ns"].to_numpy()[tx_rows].min())
         order, unw, stretch, continues = self._sync_clock.run(
-            ts, t_ns, np.zeros(len(ts), dtype=np.int64), self.params, self._boots(boot, (sync,)))
+            ts, t_ns, np.zeros(len(ts), dtype=np.int64), self.params,
+            self._sync_reboots(self._boots(boot, (sync,))))
         segment = np.empty(len(order), dtype=np.int64)
         if len(order):
             segment[:] = self._segment + stretch + (0 if continues[0] else 1)
@@ -374,6 +378,14 @@ class EpochStream:
             self._deferred = waiting if self._deferred is None else pd.concat(
                 [self._deferred, waiting], ignore_index=True)
         self._match_deferred(closing=False)
+
+    def _sync_reboots(self, boots: list[tuple[int, int]]) -> list[tuple[int, int]]:
+        """Return the sync node's BOOT lines that restart its clock: those after its first
+        TX SYNC. The others are its power-up, which precedes every SYNC of its clock, even
+        the receptions that other gateways' host times place before the BOOT line (a port
+        read earlier than the sync node's own delivers those rows earlier)."""
+        first = self._sync_tx_first
+        return [b for b in boots if first is not None and b[0] > first]
 
     def _source(self, segment: int, tick: int, t_ns: int) -> None:
         """Open (or update the host time of) the epoch ``(segment, tick)``."""

@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from tests.support.paths import SAMPLES
 from tests.support.tdoa_synth import SynthLog, make_log
 from workbench.epochs.assembly import (
     EpochStream,
@@ -17,6 +18,7 @@ from workbench.epochs.assembly import (
 )
 from workbench.epochs.params import EpochParams
 from workbench.epochs.tdoa import Epochs
+from workbench.logformat.reader import read_log
 from workbench.model.errors import MethodError
 
 
@@ -104,3 +106,25 @@ def test_tables_out_of_time_order_are_sorted_for_the_one_window_stream() -> None
     a, _ = assemble_epochs(pd.DataFrame(shuffled), lg.tx, lg.survey, EpochParams())
     b, _ = assemble_epochs(lg.rx, lg.tx, lg.survey, EpochParams())
     _same(a[0], b[0])
+
+
+def test_the_sync_nodes_power_up_read_after_the_anchors_is_not_a_restart() -> None:
+    # A recorder opens its ports one after another: the lines the sync node's gateway had
+    # buffered (its BOOT, its first TX SYNCs) are stamped when its port is read, after
+    # anchors' receptions of those SYNCs. That is its power-up, not a second time base; a
+    # BOOT after its first TX SYNC still restarts its clock.
+    lg = read_log(SAMPLES / "paper-tdoa-100ms.mcap", tables={"rx", "tx", "boot"})
+    survey = lg.survey
+    assert survey is not None
+    sync = survey.sync_nodes[0]
+    tx, boot = lg.tx.copy(), lg.boot.copy()
+    opened = int(lg.rx["t_ns"].iloc[0]) + 250_000_000  # 2-3 SYNCs buffered
+    for table in (tx, boot):
+        own = (table["node"] == sync).to_numpy()
+        table.loc[own, "t_ns"] = np.maximum(table.loc[own, "t_ns"].to_numpy(), opened)
+    _, counts = assemble_epochs(lg.rx, tx, survey, EpochParams(), boot=boot)
+    assert counts["sync_clock_segments"] == 1
+    reboot = boot[boot["node"] == sync].assign(t_ns=int(tx["t_ns"].iloc[len(tx) // 2]))
+    _, counts = assemble_epochs(lg.rx, tx, survey, EpochParams(),
+                                boot=pd.concat([boot, reboot], ignore_index=True))
+    assert counts["sync_clock_segments"] == 2
