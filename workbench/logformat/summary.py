@@ -89,7 +89,33 @@ def _roles(log: Log) -> dict[str, str]:
             roles[node] = f"{Role.TAG.value} (heard only)"
         else:
             roles[node] = f"{_traffic_role(log, node)} (traffic)"
+    tags, anchors = _measured_nodes(log)
+    survey = log.survey
+    for node in sorted(anchors - roles.keys()):
+        roles[node] = (f"{survey.node(node).role.value} (survey)"
+                       if survey is not None and survey.has(node)
+                       else f"{Role.ANCHOR.value} (measurements)")
+    for node in sorted(tags - roles.keys()):
+        roles[node] = f"{Role.TAG.value} (measurements)"
     return dict(sorted(roles.items()))
+
+
+#: The measurement tables (a log entering at the measurement layer, such as an imported
+#: flight): their tag column and their anchor columns.
+_MEASURED = (("tdoa", "tag", ("anchor_a", "anchor_b")), ("ranges", "tag", ("anchor",)))
+
+
+def _measured_nodes(log: Log) -> tuple[set[str], set[str]]:
+    """Return (tags, anchors) of the measurement tables."""
+    tags: set[str] = set()
+    anchors: set[str] = set()
+    for name, tag, columns in _MEASURED:
+        table = log.table(name)
+        if len(table):
+            tags |= _distinct(table[tag])
+            for column in columns:
+                anchors |= _distinct(table[column])
+    return tags, anchors
 
 
 def _traffic_role(log: Log, node: str) -> str:

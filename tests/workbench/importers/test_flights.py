@@ -287,6 +287,13 @@ def test_the_imported_log_lists_its_sensors(files: dict[str, Path], tmp_path: Pa
     info = capsys.readouterr().out
     assert "truth      300 rows, tags cf7" in info
     assert "sensors    accel 3000 (" in info and "baro 150 (" in info
+    # the nodes come from the measurements: the anchors the TDoA samples name, the tag
+    count, *rows = info.split("nodes      ")[1].split("\nrows")[0].splitlines()
+    roles = dict(row.split(None, 1) for row in rows)
+    tdoa = read_log(out).tdoa
+    anchors = {*tdoa["anchor_a"].astype(str), *tdoa["anchor_b"].astype(str)}
+    assert int(count) == len(roles) == len(anchors) + 1
+    assert roles == {"cf7": "tag (measurements)", **dict.fromkeys(anchors, "anchor (survey)")}
 
 
 def test_tdoa_meas_replays_an_imported_flight_to_its_noise(tmp_path: Path) -> None:
