@@ -43,7 +43,9 @@ class PipelineOutput:
     fix per anchor pair (columns fix, anchor_a, anchor_b, ddiff_m, sigma_m, gated,
     residual_m); clock_traces: one row per anchor per SYNC (empty without clocks);
     counts: event and rejection counts; timings_s: seconds per stage; velocity_mps (n, 3)
-    the track's velocity (None for snapshot fixes; z NaN in 2-D).
+    the track's velocity (None for snapshot fixes; z NaN in 2-D); snapshots: a track's
+    accepted snapshot fixes, the ones it starts and reacquires from (:func:`snapshot_fixes`;
+    None for a snapshot method).
     """
 
     dims: int
@@ -57,6 +59,17 @@ class PipelineOutput:
     counts: dict[str, int]
     timings_s: dict[str, float] = field(default_factory=dict)
     velocity_mps: np.ndarray | None = None
+    snapshots: PipelineOutput | None = None
+
+
+def snapshot_fixes(out: PipelineOutput) -> PipelineOutput:
+    """Return the accepted fixes of a snapshot output, without their details or counts."""
+    ok = out.fixes.ok
+    f = out.fixes
+    fixes = FixBatch(f.xyz_m[ok], f.cov_m2[ok], f.residual_rms_m[ok], f.n_meas[ok], f.status[ok])
+    return PipelineOutput(out.dims, out.t_ns[ok], out.tag[ok], out.seq[ok], fixes,
+                          out.n_anchors[ok], pd.DataFrame({"fix": np.empty(0, np.int64)}),
+                          out.clock_traces.iloc[:0], {})
 
 
 class StageTimer:
@@ -201,4 +214,6 @@ def concat_outputs(outs: list[PipelineOutput], dims: int) -> PipelineOutput:
         pd.concat([o.clock_traces for o in outs], ignore_index=True),
         {},
         velocity_mps=None if any(o.velocity_mps is None for o in outs) else cat("velocity_mps"),
+        snapshots=None if any(o.snapshots is None for o in outs)
+        else concat_outputs([o.snapshots for o in outs if o.snapshots is not None], dims),
     )

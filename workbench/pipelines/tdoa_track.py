@@ -32,6 +32,7 @@ from workbench.pipelines.output import (
     StageTimer,
     concat_outputs,
     measurement_frame,
+    snapshot_fixes,
 )
 from workbench.pipelines.solve import Progress
 from workbench.pipelines.tdoa_meas import run_measurements, tdoa_samples
@@ -283,7 +284,7 @@ def run_meas_track(tdoa: pd.DataFrame, survey: Survey, config: MethodConfig,
         out = track_output(res, layout, src, layout.take(z, np.nan)[..., None], config.track,
                            dims, counts)
     _log_track(out, res)
-    return replace(out, timings_s=timer.seconds)
+    return replace(out, timings_s=timer.seconds, snapshots=snapshot_fixes(snap))
 
 
 def _frame_ddiff(res: TrackResult, layout: Lockstep, toa: np.ndarray) -> np.ndarray:
@@ -317,7 +318,7 @@ def _track_epochs(ep: Epochs, survey: Survey, config: MethodConfig, timer: Stage
         out = track_output(res, layout, src, _frame_ddiff(res, layout, toa), config.track,
                            ep.dims, snap.counts)
     _log_track(out, res)
-    return replace(out, clock_traces=snap.clock_traces)
+    return replace(out, clock_traces=snap.clock_traces, snapshots=snapshot_fixes(snap))
 
 
 def run_radio_track(rx: pd.DataFrame, tx: pd.DataFrame, survey: Survey, config: MethodConfig,

@@ -43,7 +43,8 @@ class ReplayResult:
     skew_ppm, offset_resid_ns, innovation_ns, sigma_offset_ns, sigma_skew_ppm (empty for
     measurement-layer methods); measurements: per fix (``fix`` = row of estimates) per
     anchor pair, ddiff_m, sigma_m, gated, residual_m; counts: events and rejections;
-    timings_s: seconds per stage.
+    timings_s: seconds per stage; snapshots: a track method's accepted snapshot fixes (the
+    ones it starts and reacquires from) in the estimates' columns, None for other methods.
     """
 
     method: str
@@ -54,6 +55,7 @@ class ReplayResult:
     measurements: pd.DataFrame
     counts: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
+    snapshots: pd.DataFrame | None = None
 
     @property
     def has_truth(self) -> bool:
@@ -184,7 +186,9 @@ def replay(
     site = _survey_of(log, survey)
     out = run_method(log, m, cfg, site, tag, progress)
     label = method_label(m, cfg)
-    estimates = estimates_frame(out, label, getattr(log, "truth", None))
+    truth = getattr(log, "truth", None)
+    estimates = estimates_frame(out, label, truth)
+    snapshots = None if out.snapshots is None else estimates_frame(out.snapshots, label, truth)
     meas = out.measurements
     if len(meas):
         meas = meas.assign(t_ns=out.t_ns[meas["fix"].to_numpy()])
@@ -192,7 +196,7 @@ def replay(
         "%s: %d fixes, %d ok", label, len(estimates), int((estimates["status"] == "ok").sum())
     )
     return ReplayResult(
-        label, cfg, site, estimates, out.clock_traces, meas, out.counts, out.timings_s
+        label, cfg, site, estimates, out.clock_traces, meas, out.counts, out.timings_s, snapshots
     )
 
 

@@ -232,6 +232,8 @@ TRUTH_RGB = (44, 160, 44)
 ERROR_RGB = (250, 128, 114)
 SURVEY_RGB = (230, 230, 230)
 SYNC_RGB = (255, 215, 0)
+#: A track's snapshot fixes and their ellipses, beside the track's own.
+SNAPSHOT_RGB = (128, 128, 128)
 
 
 def shade(rgb: tuple[int, int, int], k: int) -> tuple[int, int, int]:

@@ -128,32 +128,41 @@ def _track_item(g: _Group) -> Item | None:
 
 
 def _ellipse_item(g: _Group, est: pd.DataFrame) -> Item | None:
-    """Return the 95 % covariance ellipse of each fix (empty where there is none).
-
-    Ellipses2D has no rotation, so the entity carries a Transform3D per fix (translation
-    to the fix, rotation about z onto the major axis) and the ellipse sits at its origin.
-    """
+    """Return the 95 % covariance ellipse of each fix (empty where there is none)."""
     if not {"cov_xx_m2", "cov_xy_m2", "cov_yy_m2"} <= set(est.columns):
         return None
     c = est[["cov_xx_m2", "cov_xy_m2", "cov_yy_m2"]].to_numpy(float)[g.rows]
-    has = g.ok & np.isfinite(c).all(axis=1)
+    style = rr.Ellipses2D.from_fields(colors=bp.color(g.rgb, 220), line_radii=0.012,
+                                      draw_order=20.0)
+    return ellipse_item(bp.plan_path(g.method, g.tag, "ellipse"), g.times, g.xy_m, c, g.ok,
+                        style)
+
+
+def ellipse_item(path: str, times: bp.Times, xy_m: np.ndarray, cov_m2: np.ndarray,
+                 ok: np.ndarray, style: rr.Ellipses2D) -> Item | None:
+    """Return the 95 % covariance ellipses of rows ``ok`` (the others get empty rows).
+
+    ``xy_m`` (n, 2) the centres; ``cov_m2`` (n, 3) cov_xx, cov_xy, cov_yy; ``times`` the n
+    rows' timelines. Ellipses2D has no rotation, so the entity carries a Transform3D per
+    ellipse (translation to the centre, rotation about z onto the major axis) and the
+    ellipse sits at its origin. None where no row has one.
+    """
+    c = cov_m2
+    has = ok & np.isfinite(c).all(axis=1) & np.isfinite(xy_m).all(axis=1)
     if not has.any():
         return None
     cov = np.stack([c[has, 0], c[has, 1], c[has, 1], c[has, 2]], axis=-1).reshape(-1, 2, 2)
     half, angle = ellipse_axes(cov)
     n = len(angle)
     pose = rr.Transform3D.columns(
-        translation=np.column_stack([g.xy_m[has], np.zeros(n)]),
+        translation=np.column_stack([xy_m[has], np.zeros(n)]),
         quaternion=np.column_stack([np.zeros((n, 2)), np.sin(angle / 2), np.cos(angle / 2)]))
     shape = rr.Ellipses2D.columns(half_sizes=half).partition(has.astype(np.int32))
-    path = bp.plan_path(g.method, g.tag, "ellipse")
-    style = rr.Ellipses2D.from_fields(colors=bp.color(g.rgb, 220), line_radii=0.012,
-                                      draw_order=20.0)
 
     def run(rec: rr.RecordingStream) -> None:
         rec.log(path, style, static=True)
-        rec.send_columns(path, indexes=g.times.take(has).columns(), columns=pose)
-        rec.send_columns(path, indexes=g.times.columns(), columns=shape)
+        rec.send_columns(path, indexes=times.take(has).columns(), columns=pose)
+        rec.send_columns(path, indexes=times.columns(), columns=shape)
 
     return Item(path, None, run)
 

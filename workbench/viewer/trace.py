@@ -25,7 +25,8 @@ class MethodTrace:
     skew_ppm, sigma_skew_ppm, offset_resid_ns, sigma_offset_ns, innovation_ns.
     ``tdoa``: fix (row position in ``estimates``), anchor_a, anchor_b, ddiff_m
     (= |p - b| - |p - a|), optionally gated. ``ranges``: fix, anchor, range_m (TWR).
-    ``survey``: the survey the replay used (None: the log's).
+    ``survey``: the survey the replay used (None: the log's). ``snapshots``: a track's
+    accepted snapshot fixes, in the estimates' columns (None: not a track, or not kept).
     """
 
     method: str
@@ -34,13 +35,15 @@ class MethodTrace:
     tdoa: pd.DataFrame | None = None
     ranges: pd.DataFrame | None = None
     survey: Survey | None = None
+    snapshots: pd.DataFrame | None = None
 
 
 def trace_of(result: Any) -> MethodTrace:
     """Return the MethodTrace of a :class:`workbench.replay.run.ReplayResult` (or a MethodTrace).
 
     The one place that knows the ReplayResult's attributes: ``method``, ``estimates``,
-    ``clock_traces`` and ``measurements`` (TDoA rows carry ddiff_m, TWR rows range_m).
+    ``clock_traces``, ``measurements`` (TDoA rows carry ddiff_m, TWR rows range_m) and
+    ``snapshots``.
     """
     if isinstance(result, MethodTrace):
         return result
@@ -53,6 +56,7 @@ def trace_of(result: Any) -> MethodTrace:
         tdoa=meas if meas is not None and has_rows and "ddiff_m" in meas else None,
         ranges=meas if meas is not None and has_rows and "range_m" in meas else None,
         survey=getattr(result, "survey", None),
+        snapshots=getattr(result, "snapshots", None),
     )
 
 

@@ -4,14 +4,16 @@ A track's estimates carry its velocity (``vx_mps``, ``vy_mps``); its measurement
 per epoch per anchor pair, the innovation against the prediction (``residual_m``), its
 predicted sigma and whether a gate rejected it. Per tag this adds:
 
-* ``/plan/METHOD/TAG/velocity``: an arrow from each state along the velocity, as far as the
+* ``/METHOD/plan/TAG/velocity``: an arrow from each state along the velocity, as far as the
   tag moves in ``VELOCITY_ARROW_S``;
+* ``/METHOD/plan/TAG/snapshot`` and ``.../snapshot_ellipse``: the accepted snapshot fixes the
+  track starts and reacquires from, grey, with their 95 % ellipses, on the row of the track
+  output they belong to (the first at or after them) and empty rows elsewhere, so they sit
+  beside the track's own ellipse (the estimates', workbench/viewer/entities.py) at the
+  same cursor;
 * ``/METHOD/series/TAG/innovation/A-B`` (panel "track innovation (m)") and ``.../gate/A-B``
   (panel "track gate (sigma)": |innovation| / sigma), each with the rejected measurements
   as red points beside the line.
-
-The covariance ellipse of the track is the estimates' own (workbench/viewer/entities.py),
-so replaying a snapshot method and a track method together shows both ellipses.
 """
 
 from __future__ import annotations
@@ -21,8 +23,8 @@ import pandas as pd
 import rerun as rr
 
 from workbench.viewer import blueprint as bp
-from workbench.viewer.columns import Item
-from workbench.viewer.entities import unwrap_seq
+from workbench.viewer.columns import Item, sender
+from workbench.viewer.entities import ellipse_item, unwrap_seq
 from workbench.viewer.trace import MethodTrace, sync_map
 
 #: A velocity arrow is as long as the tag moves in this time, seconds.
@@ -57,6 +59,49 @@ def _velocity_item(tr: MethodTrace, tag: str, rows: np.ndarray, rgb: tuple[int, 
                          columns=cols.partition(has.astype(np.int32)))
 
     return Item(path, None, run)
+
+
+def snapshot_rows(est_t_ns: np.ndarray, snap_t_ns: np.ndarray) -> np.ndarray:
+    """Return per track row (sorted ``est_t_ns`` (n,)) the snapshot fix it shows, -1 for none.
+
+    A snapshot fix (times ``snap_t_ns`` (m,), sorted) belongs to the first track row at or
+    after it (its own frame or sample when the track reports per frame); of several, the
+    newest.
+    """
+    out = np.full(len(est_t_ns), -1, np.int64)
+    at = np.searchsorted(est_t_ns, snap_t_ns, side="left")
+    keep = at < len(est_t_ns)
+    out[at[keep]] = np.flatnonzero(keep)  # later snapshots overwrite earlier ones
+    return out
+
+
+def _snapshot_items(tr: MethodTrace, tag: str, rows: np.ndarray) -> list[Item]:
+    """Return the tag's snapshot fixes and their ellipses, one row per track row."""
+    snap = tr.snapshots
+    if snap is None or not len(snap):
+        return []
+    mine = snap[snap["tag"].astype(str).to_numpy() == tag].sort_values("t_ns", kind="stable")
+    if not len(mine):
+        return []
+    est_t = tr.estimates["t_ns"].to_numpy(np.int64)[rows]
+    which = snapshot_rows(est_t, mine["t_ns"].to_numpy(np.int64))
+    has = which >= 0
+    xy = np.full((len(rows), 2), np.nan)
+    cov = np.full((len(rows), 3), np.nan)
+    xy[has] = mine[["x_m", "y_m"]].to_numpy(float)[which[has]]
+    cov[has] = mine[["cov_xx_m2", "cov_xy_m2", "cov_yy_m2"]].to_numpy(float)[which[has]]
+    has &= np.isfinite(xy).all(axis=1)
+    times = _times(tr.estimates, rows, tr)
+    path = bp.plan_path(tr.method, tag, "snapshot")
+    cols = [*rr.Points2D.columns(positions=xy[has]).partition(has.astype(np.int32))]
+    style = rr.Points2D.from_fields(colors=bp.color(bp.SNAPSHOT_RGB, 200), radii=0.04,
+                                    labels=[f"{tag} snapshot"], show_labels=False,
+                                    draw_order=26.0)
+    e_style = rr.Ellipses2D.from_fields(colors=bp.color(bp.SNAPSHOT_RGB, 180), line_radii=0.008,
+                                        draw_order=19.0)
+    ellipse = ellipse_item(bp.plan_path(tr.method, tag, "snapshot_ellipse"), times, xy, cov,
+                           has, e_style)
+    return [Item(path, None, sender(path, times, cols, style))] + ([ellipse] if ellipse else [])
 
 
 def _series(path: str, panel: str, times: bp.Times, values: np.ndarray, rejected: np.ndarray,
@@ -126,4 +171,5 @@ def track_items(tr: MethodTrace, k: int) -> list[Item]:
         rgb = bp.shade(rgb_method, j)
         arrow = _velocity_item(tr, tag, rows, rgb)
         items += ([arrow] if arrow is not None else []) + _innovation_items(tr, tag, rows, rgb)
+        items += _snapshot_items(tr, tag, rows)
     return items

@@ -296,16 +296,14 @@ def test_fix_timelines_carry_log_time_unwrapped_frame_and_sync_time(written: Any
     np.testing.assert_array_equal(sync, expected.astype(np.int64))
 
 
-def test_ellipse_outline_is_the_95_percent_contour_of_the_tables_covariance(written: Any) -> None:
-    result, _, rec = written
-    est = result.estimates
-    rows = est[(est["tag"] == "T1") & (est["status"] == "ok")]
-    path = bp.plan_path(M, "T1", "ellipse")
+def check_ellipses(rec: Recording, path: str, xy_m: np.ndarray, cov_m2: np.ndarray) -> None:
+    """Assert that entity ``path`` holds the 95 % contours of ``cov_m2`` (n, 3: xx, xy, yy)
+    centred at ``xy_m`` (n, 2), in time order."""
     _, trans = _temporal(rec, path, "Transform3D:translation")
     _, quat = _temporal(rec, path, "Transform3D:quaternion")
     _, half = _temporal(rec, path, "Ellipses2D:half_sizes")
     half_ok = np.array([h[0] for h in half if h])
-    assert len(trans) == len(half_ok) == len(rows)
+    assert len(trans) == len(half_ok) == len(xy_m)
     q = np.array(quat)[:, 0]
     angle = 2 * np.arctan2(q[:, 2], q[:, 3])  # rotation about z
     t = np.linspace(0, 2 * np.pi, 16)
@@ -313,12 +311,20 @@ def test_ellipse_outline_is_the_95_percent_contour_of_the_tables_covariance(writ
     c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
     offset = np.stack([c * local[..., 0] - s * local[..., 1],
                        s * local[..., 0] + c * local[..., 1]], -1)
-    cov = rows[["cov_xx_m2", "cov_xy_m2", "cov_xy_m2", "cov_yy_m2"]].to_numpy().reshape(-1, 2, 2)
+    cov = np.asarray(cov_m2)[:, [0, 1, 1, 2]].reshape(-1, 2, 2)
     maha = np.einsum("nki,nij,nkj->nk", offset, np.linalg.inv(cov), offset)
     # float32 half sizes (6e-8 relative) and angle (6e-8 rad): an angle error d moves the
     # Mahalanobis distance by at most d (a/b - b/a) relative, under 1e-6 for a/b <= 10
     np.testing.assert_allclose(maha, CHI2_95_2DOF, rtol=1e-5)
-    np.testing.assert_allclose(np.array(trans)[:, 0, :2], rows[["x_m", "y_m"]], atol=F32_ATOL_M)
+    np.testing.assert_allclose(np.array(trans)[:, 0, :2], xy_m, atol=F32_ATOL_M)
+
+
+def test_ellipse_outline_is_the_95_percent_contour_of_the_tables_covariance(written: Any) -> None:
+    result, _, rec = written
+    est = result.estimates
+    rows = est[(est["tag"] == "T1") & (est["status"] == "ok")]
+    check_ellipses(rec, bp.plan_path(M, "T1", "ellipse"), rows[["x_m", "y_m"]].to_numpy(),
+                   rows[["cov_xx_m2", "cov_xy_m2", "cov_yy_m2"]].to_numpy())
 
 
 def _check_strips_solve(meas: pd.DataFrame, est: pd.DataFrame, rec: Recording, method: str,
