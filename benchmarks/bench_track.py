@@ -51,7 +51,8 @@ ANCHORS = np.array([[0, 0, 0.3], [12, 0, 3.5], [12, 10, 0.3], [0, 10, 3.5], [6, 
                     [6, 10, 2.0]])
 PAIRS = (("tdoa-kf", "tdoa-track", 0.8), ("tdoa-rts", "tdoa-smooth", 0.6))
 VARIANTS = {"defaults": None,
-            "level-flight": ROOT / "benchmarks" / "variants" / "level-flight.toml"}
+            "level-flight": ROOT / "benchmarks" / "variants" / "level-flight.toml",
+            "rts-smoother": ROOT / "benchmarks" / "variants" / "rts-smoother.toml"}
 #: [track] settings of the sensitivity table (label, keys); the defaults are psd 10,
 #: adapt_tau_s 0.5, adapt_min 0.2, adapt_max 5.
 SENSITIVITY: tuple[tuple[str, dict[str, float]], ...] = (
@@ -237,7 +238,8 @@ def sensitivity(tmp: Path) -> None:
 def static_log05(tmp: Path) -> None:
     log = _log05(tmp)
     for method, variant in (("tdoa-meas", "defaults"), ("tdoa-meas-track", "defaults"),
-                            ("tdoa-meas-smooth", "defaults"), ("tdoa-meas-track", "level-flight")):
+                            ("tdoa-meas-smooth", "defaults"), ("tdoa-meas-smooth", "rts-smoother"),
+                            ("tdoa-meas-track", "level-flight")):
         e = replay(log, method, config=VARIANTS[variant]).estimates
         e = e[e["status"] == "ok"]
         xyz = e[["x_m", "y_m", "z_m"]].to_numpy()

@@ -26,11 +26,11 @@ CATALOG: tuple[tuple[str, str], ...] = (
     ("tdoa-track",
      "Kalman clock + EKF over single TDoA pairs (whitened per frame), Huber, gated"),
     ("tdoa-smooth",
-     "RTS-smoothed clock + EKF over single TDoA pairs + RTS track smoother (offline)"),
+     "RTS-smoothed clock + EKF over single TDoA pairs, forward and backward, fused (offline)"),
     ("tdoa-meas-track",
      "logged TDoA differences: EKF over single samples, Huber, gated"),
     ("tdoa-meas-smooth",
-     "logged TDoA differences: EKF over single samples + RTS track smoother (offline)"),
+     "logged TDoA differences: EKF over single samples, forward and backward, fused (offline)"),
     ("twr-closed",
      "DS-TWR ranges, closed-form trilateration (3 anchors 2-D; linear least squares with "
      "more)"),

@@ -6,7 +6,9 @@ their variances (clock model + timestamp noise) become one epoch of the EKF
 (workbench/tracks/tdoa_ekf.py), which whitens the frame's reference pairs; the snapshot
 fixes start and reacquire the track. ``tdoa-meas-track`` / ``tdoa-meas-smooth`` (the
 tdoa table): each logged sample is one epoch; the windowed ``tdoa-meas`` fixes start the
-track. ``[track] mode = "smooth"`` runs RTS over the whole track afterwards.
+track. ``[track] mode = "smooth"`` smooths the whole track afterwards: by default the same EKF
+also runs backward in time and the two are fused per epoch (workbench/tracks/two_filter.py);
+``[track] smoother = "rts"`` runs RTS over the forward track instead.
 
 Output: one row per frame (per sample), or per tag at ``[track] rate_hz`` from its first to
 its last tracked epoch, with the state's position covariance and its velocity. The
@@ -37,7 +39,7 @@ from workbench.pipelines.output import (
 from workbench.pipelines.solve import Progress
 from workbench.pipelines.tdoa_meas import run_measurements, tdoa_samples
 from workbench.pipelines.tdoa_raw import arrivals_m, solve_epochs
-from workbench.pipelines.track_params import TrackMode, TrackParams
+from workbench.pipelines.track_params import Smoother, TrackMode, TrackParams
 from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 from workbench.solvers.tdoa import gate_physical
 from workbench.tracks.rts import rts_smooth, smooth_at
@@ -48,6 +50,12 @@ from workbench.tracks.tdoa_ekf import (
     TrackConfig,
     TrackResult,
     run_track,
+)
+from workbench.tracks.two_filter import (
+    Backward,
+    backward_in_forward_order,
+    reversed_epochs,
+    two_filter,
 )
 
 log = logging.getLogger(__name__)
@@ -127,6 +135,20 @@ def smoothed(res: TrackResult, dims: int, cfg: TrackConfig) -> tuple[np.ndarray,
     return rts_smooth(res.x, res.p, res.x_pred, res.p_pred, f, q, _boundary(res, cfg))
 
 
+def backward_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Snapshots,
+                   dims: int, params: TrackParams,
+                   bounds_m: tuple[np.ndarray, np.ndarray]) -> Backward | None:
+    """Return the time-reversed track of the two-filter smoother (None unless it is asked for)."""
+    if params.mode is not TrackMode.SMOOTH or params.smoother is not Smoother.TWO_FILTER:
+        return None
+    cfg = params.filter_config()
+    t_end = float(np.nanmax(np.concatenate([epochs.t_s.ravel(), snaps.t_s.ravel(), [0.0]])))
+    res = run_track(anchors_m, reversed_epochs(epochs, t_end), reversed_epochs(snaps, t_end),
+                    dims=dims, cfg=cfg, bounds_m=bounds_m)
+    return backward_in_forward_order(res.x, res.p, res.x_pred, res.p_pred, res.live,
+                                     _boundary(res, cfg), epochs.t_s, dims)
+
+
 def _at_rate(res: TrackResult, x: np.ndarray, p: np.ndarray, t_s: np.ndarray, rate_hz: float,
              smooth: bool, dims: int, cfg: TrackConfig
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -183,14 +205,21 @@ class _Source:
 
 
 def track_output(res: TrackResult, layout: Lockstep, src: _Source, ddiff_m: np.ndarray,
-                 params: TrackParams, dims: int, counts: dict[str, int]) -> PipelineOutput:
+                 params: TrackParams, dims: int, counts: dict[str, int],
+                 backward: Backward | None = None) -> PipelineOutput:
     """Return the PipelineOutput of a track: per source row, or at ``params.rate_hz``.
 
-    ``ddiff_m`` (T, E, M): the measured difference of each pair slot (for the details).
+    ``ddiff_m`` (T, E, M): the measured difference of each pair slot (for the details);
+    ``backward``: the time-reversed track, for the two-filter smoother.
     """
     cfg = params.filter_config()
     smooth = params.mode is TrackMode.SMOOTH
-    x, p = smoothed(res, dims, cfg) if smooth else (res.x, res.p)
+    x, p = res.x, res.p
+    if smooth and backward is not None:
+        x, p = two_filter(res.x, res.p, res.x_pred, res.p_pred, res.live, _boundary(res, cfg),
+                          backward)
+    elif smooth:
+        x, p = smoothed(res, dims, cfg)
     used = (res.pair_a >= 0) & ~res.rejected
     n_used = used.sum(-1)
     sq = np.where(used, res.innovation_m, 0.0) ** 2
@@ -276,13 +305,15 @@ def run_meas_track(tdoa: pd.DataFrame, survey: Survey, config: MethodConfig,
     with timer.stage("track"):
         res = run_track(anchors_m, epochs, snaps, dims=dims, cfg=config.track.filter_config(),
                         bounds_m=survey.bounds_m(LOST_MARGIN_M))
+        back = backward_track(anchors_m, epochs, snaps, dims, config.track,
+                              survey.bounds_m(LOST_MARGIN_M))
     counts = {"tdoa_samples": len(df), "tdoa_samples_unsurveyed": unsurveyed,
               "samples_gated_physical": int(gated.sum())}
     with timer.stage("output"):
         src = _Source(t_ns, df["tag"].to_numpy(dtype=object), np.full(len(df), -1, np.int64),
                       anchors, t0)
         out = track_output(res, layout, src, layout.take(z, np.nan)[..., None], config.track,
-                           dims, counts)
+                           dims, counts, back)
     _log_track(out, res)
     return replace(out, timings_s=timer.seconds, snapshots=snapshot_fixes(snap))
 
@@ -314,9 +345,11 @@ def _track_epochs(ep: Epochs, survey: Survey, config: MethodConfig, timer: Stage
         res = run_track(ep.anchors_m, epochs, snaps, dims=ep.dims,
                         cfg=config.track.filter_config(),
                         bounds_m=survey.bounds_m(LOST_MARGIN_M))
+        back = backward_track(ep.anchors_m, epochs, snaps, ep.dims, config.track,
+                              survey.bounds_m(LOST_MARGIN_M))
         src = _Source(f.t_ns, f.tag, f.seq, ep.syncs.anchors, t0)
         out = track_output(res, layout, src, _frame_ddiff(res, layout, toa), config.track,
-                           ep.dims, snap.counts)
+                           ep.dims, snap.counts, back)
     _log_track(out, res)
     return replace(out, clock_traces=snap.clock_traces, snapshots=snapshot_fixes(snap))
 

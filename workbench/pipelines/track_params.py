@@ -9,7 +9,8 @@ A variant TOML changes any of them by name, for example::
     rate_hz = 50.0        # output at a fixed rate instead of per frame / sample
 
 ``mode`` is what the registry sets per method: "off" (a snapshot fix per frame),
-"filter" (the causal EKF) or "smooth" (the EKF, then RTS over the whole track).
+"filter" (the causal EKF) or "smooth" (offline: the EKF forward and backward in time, fused
+per epoch, or with ``smoother = "rts"`` RTS over the forward track).
 """
 
 from __future__ import annotations
@@ -28,7 +29,15 @@ class TrackMode(enum.StrEnum):
 
     OFF = "off"
     FILTER = "filter"  # causal EKF
-    SMOOTH = "smooth"  # EKF, then RTS over the whole track (offline)
+    SMOOTH = "smooth"  # EKF, then a smoother over the whole track (offline; ``Smoother``)
+
+
+class Smoother(enum.StrEnum):
+    """How a smoothing method smooths its track (offline)."""
+
+    RTS = "rts"  # Rauch-Tung-Striebel over the forward filter (workbench/tracks/rts.py)
+    #: the forward and a time-reversed filter, fused per epoch (workbench/tracks/two_filter.py)
+    TWO_FILTER = "two-filter"
 
 
 #: The EKF's own defaults: the [track] keys that tune it default to them (one source).
@@ -67,6 +76,8 @@ class TrackParams:
     adapt_max: float = _EKF.adapt_max
     #: Output at this fixed rate per tag, Hz; 0: one row per frame (or logged sample).
     rate_hz: float = 0.0
+    #: The smoother of mode "smooth".
+    smoother: Smoother = Smoother.TWO_FILTER
     #: Logged samples: 1-sigma of a sample, m; 0 takes each sample's var_m2 (else window.sigma_m).
     sigma_m: float = 0.0
 

@@ -99,6 +99,7 @@ def test_twr_smooth_beats_twr_ekf_on_the_labyrinth(tmp_path: Path) -> None:
     ("colour", 1, "track.colour"),
     ("adapt_min", 2.0, "adapt_min"),
     ("adapt_tau_s", -0.5, "adapt_tau_s"),
+    ("smoother", "forward-backward", "track.smoother.*rts, two-filter"),
 ])
 def test_bad_track_values_are_refused(key: str, value: object, match: str) -> None:
     lg, _ = make_tdoa_log(1, n=50)
