@@ -9,6 +9,7 @@ and the RMSE of tdoa-kf and tdoa-rts for a static tag and one at 1.5 m/s against
 causal and offline bounds (analyses/table2/bounds.py, the simulator's true noise).
 
     python benchmarks/bench_clock_id.py [--sites tcxo,crystal,mixed] [--syncs 100,250,500]
+    python benchmarks/bench_clock_id.py --expected 40   # the identification's spread, costed
 """
 
 from __future__ import annotations
@@ -18,15 +19,25 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 from analyses.table2.bounds import arrival_sigmas_m
+from analyses.table2.expected import FixGeometry, expected_ratios, site_clocks
 from workbench.clocks.identify import identify_clocks
 from workbench.epochs.assembly import assemble_epochs
-from workbench.logformat.reader import read_log
+from workbench.logformat.reader import Log, read_log
 from workbench.pipelines.config import MethodConfig
 from workbench.replay.run import replay
 from workbench.sim.session import run
-from workbench.sim.sites import Oscillator, anchor_ids, anchor_positions_m, site_scenario
+from workbench.sim.sites import (
+    CIRCLE_CENTRE_XY,
+    CIRCLE_RADIUS_M,
+    STATIC_TAG_XY,
+    Oscillator,
+    anchor_ids,
+    anchor_positions_m,
+    site_scenario,
+)
 from workbench.solvers.crb import crb_tdoa_weighted
 
 TCXO = Oscillator(2e-19, 7e-21, 2e-20)
@@ -34,6 +45,7 @@ CRYSTAL = Oscillator(5e-18, 1.75e-19, 5e-19)
 RATE_HZ = 10.0
 RANGE_DELAY_MS = 3.0
 SLOT_MS = 2.0  # the simulator's default slot offset per tag
+N_ANCHORS = 5
 
 
 def site(name: str, n_anchors: int = 5) -> dict[str, Oscillator]:
@@ -94,26 +106,68 @@ def identification(path: Path, name: str) -> list[str]:
     return out
 
 
-def bounds_m(name: str, sync_ms: float, xy: np.ndarray, slot: int) -> tuple[float, float]:
-    """Return (causal, offline) RMSE bounds, m, over the fixes at ``xy`` (n, 2) of a tag."""
-    truth = site(name)
-    ids = anchor_ids(5)
+def leads_s(sync_ms: float, slot: int) -> np.ndarray:
+    """Return the lead times, s, after a SYNC of the RANGEs of the tag in ``slot``."""
     per_sync = max(1, int(round(RATE_HZ * sync_ms / 1000.0)))
-    leads = (RANGE_DELAY_MS + slot * SLOT_MS + np.arange(per_sync) * 1000.0 / RATE_HZ) / 1000.0
+    return (RANGE_DELAY_MS + slot * SLOT_MS + np.arange(per_sync) * 1000.0 / RATE_HZ) / 1000.0
+
+
+def bounds_m(
+    name: str, sync_ms: float, xy: np.ndarray, slot: int, heard: np.ndarray | None = None,
+    lead_idx: np.ndarray | None = None,
+) -> tuple[float, float]:
+    """Return (causal, offline) RMSE bounds, m, over the fixes at ``xy`` (n, 2) of a tag.
+
+    Without ``heard`` every fix has every anchor and the leads are averaged; with ``heard``
+    (n, K) bool and ``lead_idx`` (n,) each fix's bound is of its own anchors and lead.
+    """
+    truth = site(name)
+    ids = anchor_ids(N_ANCHORS)
+    leads = leads_s(sync_ms, slot)
     h0 = np.array([truth[a].h0 for a in ids])
     hm2 = np.array([truth[a].h_2 for a in ids])
     causal, offline = arrival_sigmas_m(sync_ms / 1000.0, leads, h0, hm2, 150.0)
-    anchors = np.array(anchor_positions_m(5))
+    anchors = np.array(anchor_positions_m(N_ANCHORS))
     p = np.column_stack([xy, np.zeros(len(xy))])
     out = []
     for sig in (causal, offline):
-        crb2 = [np.mean(np.asarray(crb_tdoa_weighted(anchors, p, s, 2)) ** 2) for s in sig]
-        out.append(float(np.sqrt(np.mean(crb2))))
+        if heard is None or lead_idx is None:
+            crb2 = [np.mean(np.asarray(crb_tdoa_weighted(anchors, p, s, 2)) ** 2) for s in sig]
+            out.append(float(np.sqrt(np.mean(crb2))))
+            continue
+        each = np.empty(len(p))
+        for i, (mask, j) in enumerate(zip(heard, lead_idx)):
+            each[i] = float(np.asarray(crb_tdoa_weighted(anchors[mask], p[i], sig[j][mask], 2)))
+        out.append(float(np.sqrt(np.mean(each**2))))
     return out[0], out[1]
 
 
+def heard_and_leads(
+    lg: Log, fixes: pd.DataFrame, tag: str, sync_ms: float, slot: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (heard (n, K) bool, lead index (n,)): each fix's anchors and its lead after a SYNC."""
+    ids = anchor_ids(N_ANCHORS)
+    rx = lg.rx[(lg.rx["frame"] == "RANGE") & (lg.rx["src"] == tag)]
+    got = rx.groupby("t_ns", observed=True)["node"].agg(lambda n: set(map(str, n)))
+    sets = got.reindex(fixes["t_ns"].to_numpy())
+    heard = np.array([[a in (s if isinstance(s, set) else ()) for a in ids] for s in sets])
+    syncs = np.unique(lg.rx.loc[lg.rx["frame"] == "SYNC", "t_ns"].to_numpy())
+    t = fixes["t_ns"].to_numpy()
+    last = syncs[np.clip(np.searchsorted(syncs, t, side="right") - 1, 0, None)]
+    lead = (t - last) * 1e-9
+    leads = leads_s(sync_ms, slot)
+    return heard, np.argmin(np.abs(lead[:, None] - leads[None, :]), axis=1)
+
+
 def accuracy(path: Path, name: str, sync_ms: float) -> list[str]:
-    """Return lines: RMSE of tdoa-kf and tdoa-rts per tag against the bounds."""
+    """Return lines: RMSE of tdoa-kf and tdoa-rts per tag against the bounds.
+
+    A fix that lost RANGE receptions has fewer anchors (with 3 in 2-D it is exactly
+    determined, and a few such fixes metres off dominate a 60 s RMSE), and the bound of a
+    fix with every anchor is no bound for it. The first ratio is over the fixes with every
+    anchor against that bound; the second over every fix against the bound of each fix's own
+    anchors (those that heard its RANGE) and lead; then the number of short fixes.
+    """
     lg = read_log(path)
     out = []
     for method in ("tdoa-kf", "tdoa-rts"):
@@ -122,12 +176,45 @@ def accuracy(path: Path, name: str, sync_ms: float) -> list[str]:
         for slot, tag in enumerate(("T1", "T2")):
             e = est[(est["tag"] == tag) & (est["status"] == "ok")]
             e = e[np.isfinite(e["err_m"])]
-            rmse = float(np.sqrt(np.mean(e["err_m"] ** 2)))
-            xy = e[["truth_x_m", "truth_y_m"]].to_numpy()
+            full = e[e["n_anchors"] == N_ANCHORS]
+            rmse = float(np.sqrt(np.mean(full["err_m"] ** 2)))
+            rmse_all = float(np.sqrt(np.mean(e["err_m"] ** 2)))
+            xy = full[["truth_x_m", "truth_y_m"]].to_numpy()
             causal, offline = bounds_m(name, sync_ms, xy, slot)
             bound = causal if method == "tdoa-kf" else offline
-            cells.append(f"{tag} {rmse:.3f} m = {rmse / bound:.2f}x bound {bound:.3f}")
+            heard, lead_idx = heard_and_leads(lg, e, tag, sync_ms, slot)
+            xy_all = e[["truth_x_m", "truth_y_m"]].to_numpy()
+            c_all, o_all = bounds_m(name, sync_ms, xy_all, slot, heard, lead_idx)
+            b_all = c_all if method == "tdoa-kf" else o_all
+            cells.append(
+                f"{tag} {rmse:.3f} m = {rmse / bound:.2f}x bound {bound:.3f}; "
+                f"all {rmse_all:.3f} m = {rmse_all / b_all:.2f}x {b_all:.3f} "
+                f"({len(e) - len(full)} short)"
+            )
         out.append(f"  {method:<9} " + "   ".join(cells))
+    return out
+
+
+def tag_points_m(tag: str) -> np.ndarray:
+    """Return the (n, 2) positions, m, of a tag's fixes: the static point or 24 on the circle."""
+    if tag == "T1":
+        return np.array([STATIC_TAG_XY])
+    a = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
+    return np.column_stack([np.cos(a), np.sin(a)]) * CIRCLE_RADIUS_M + CIRCLE_CENTRE_XY
+
+
+def expected(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
+    """Return lines: the RMSE / bound the identification's spread costs, 60 s and 300 s, per tag."""
+    truth = site(name)
+    clocks = site_clocks({n: (o.h0, o.h_1, o.h_2) for n, o in truth.items()}, "S0")
+    anchors = np.array(anchor_positions_m(N_ANCHORS))[:, :2]
+    out = []
+    tags = ("T1", "T2")
+    geos = [FixGeometry(anchors, tag_points_m(t), leads_s(sync_ms, s)) for s, t in enumerate(tags)]
+    seeds = range(1000 * seed, 1000 * seed + draws)
+    for duration in (60.0, 300.0):
+        exp = expected_ratios(clocks, sync_ms / 1000.0, duration, geos, seeds)
+        out += [f"  expected {duration:3.0f} s {t}: {e.text()}" for t, e in zip(tags, exp)]
     return out
 
 
@@ -137,7 +224,21 @@ def main() -> None:
     ap.add_argument("--sites", default="tcxo,crystal,mixed")
     ap.add_argument("--syncs", default="100,250,500")
     ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument(
+        "--expected",
+        type=int,
+        default=0,
+        metavar="DRAWS",
+        help="instead of the replays, the RMSE / bound the identification's spread costs "
+        "over DRAWS seeded SYNC series per cell (analyses/table2/expected.py)",
+    )
     args = ap.parse_args()
+    if args.expected:
+        for name in args.sites.split(","):
+            for sync_ms in (float(s) for s in args.syncs.split(",")):
+                print(f"site {name}, SYNC {sync_ms:g} ms")
+                print("\n".join(expected(name, sync_ms, args.expected, args.seed)))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         for name in args.sites.split(","):
