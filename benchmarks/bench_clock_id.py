@@ -16,13 +16,21 @@ from __future__ import annotations
 
 import argparse
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from analyses.table2.bounds import arrival_sigmas_m
-from analyses.table2.expected import FixGeometry, expected_ratios, site_clocks
+from analyses.table2.expected import (
+    FixGeometry,
+    expected_ratios,
+    identified_models,
+    session_ratios,
+    site_clocks,
+    true_models,
+)
 from workbench.clocks.identify import identify_clocks
 from workbench.epochs.assembly import assemble_epochs
 from workbench.logformat.reader import Log, read_log
@@ -46,6 +54,7 @@ RATE_HZ = 10.0
 RANGE_DELAY_MS = 3.0
 SLOT_MS = 2.0  # the simulator's default slot offset per tag
 N_ANCHORS = 5
+SPEED_M_S = 1.5
 
 
 def site(name: str, n_anchors: int = 5) -> dict[str, Oscillator]:
@@ -73,7 +82,7 @@ def simulate(folder: Path, name: str, sync_ms: float, duration_s: float, seed: i
         oscillators=site(name),
         rate_hz=RATE_HZ,
         range_delay_ms=RANGE_DELAY_MS,
-        speed_m_s=1.5,
+        speed_m_s=SPEED_M_S,
     )
     scen = folder / f"{name}-{sync_ms:g}-{duration_s:g}.toml"
     scen.write_text(text)
@@ -218,6 +227,35 @@ def expected(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
     return out
 
 
+def track_m(tag: str) -> Callable[[np.ndarray], np.ndarray]:
+    """Return the tag's position (n, 2) m at times (n,) s: static, or circling at 1.5 m/s."""
+    if tag == "T1":
+        return lambda t: np.broadcast_to(np.array(STATIC_TAG_XY), (len(t), 2))
+    omega = SPEED_M_S / CIRCLE_RADIUS_M
+    return lambda t: (
+        np.column_stack([np.cos(omega * t), np.sin(omega * t)]) * CIRCLE_RADIUS_M
+        + CIRCLE_CENTRE_XY
+    )
+
+
+def sessions(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
+    """Return lines: RMSE / bound of seeded 60 s clock sessions (identified noise), per tag."""
+    truth = site(name)
+    clocks = site_clocks({n: (o.h0, o.h_1, o.h_2) for n, o in truth.items()}, "S0")
+    anchors = np.array(anchor_positions_m(N_ANCHORS))[:, :2]
+    tags = ("T1", "T2")
+    geos = [FixGeometry(anchors, tag_points_m(t), leads_s(sync_ms, s)) for s, t in enumerate(tags)]
+    seeds = range(1000 * seed, 1000 * seed + draws)
+    out = []
+    for label, models in (("identified", identified_models), ("true noise", None)):
+        fn = models if models is not None else (lambda _: true_models(clocks))
+        got = session_ratios(
+            clocks, sync_ms / 1000.0, 60.0, geos, [track_m(t) for t in tags], seeds, fn
+        )
+        out += [f"  sessions 60 s {t} {label}: {e.text()}" for t, e in zip(tags, got)]
+    return out
+
+
 def main() -> None:
     """Print identification ratios and RMSE / bound per site and SYNC interval."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -232,7 +270,21 @@ def main() -> None:
         help="instead of the replays, the RMSE / bound the identification's spread costs "
         "over DRAWS seeded SYNC series per cell (analyses/table2/expected.py)",
     )
+    ap.add_argument(
+        "--sessions",
+        type=int,
+        default=0,
+        metavar="DRAWS",
+        help="instead of the replays, RMSE / bound of DRAWS seeded 60 s clock sessions per "
+        "cell (clock layer and linearised fixes, every anchor; analyses/table2/expected.py)",
+    )
     args = ap.parse_args()
+    if args.sessions:
+        for name in args.sites.split(","):
+            for sync_ms in (float(s) for s in args.syncs.split(",")):
+                print(f"site {name}, SYNC {sync_ms:g} ms")
+                print("\n".join(sessions(name, sync_ms, args.sessions, args.seed)))
+        return
     if args.expected:
         for name in args.sites.split(","):
             for sync_ms in (float(s) for s in args.syncs.split(",")):

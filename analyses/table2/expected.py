@@ -187,17 +187,16 @@ def _session_clocks(
     return table, queries, truths, t[q_at]
 
 
-def session_draw(
+def session_draws(
     site: SiteClocks,
     sync_s: float,
     duration_s: float,
     leads_s: np.ndarray,
     seed: int,
     models: Callable[[SyncTable], tuple[ClockParams, ...]],
-    offline: bool,
     sigma_ps: float = 150.0,
-) -> SessionDraw:
-    """Return the clock errors of one seeded session mapped by the Kalman (or RTS) clock.
+) -> tuple[SessionDraw, SessionDraw]:
+    """Return the clock errors of one seeded session, mapped by the Kalman and the RTS clock.
 
     ``models`` gives each column's parameters from the session's SYNC table (the identified
     ones, or the truth). Every anchor hears every SYNC; each RANGE reception gets one RX
@@ -209,19 +208,24 @@ def session_draw(
     cols = models(table)
     params = ClockParams()
     hist = run_filter(table, params, cols)
-    x, p = smooth(table, hist, params) if offline else (hist.x_post, hist.p_post)
-    err = np.empty(queries.shape)
-    var = np.empty(queries.shape)
-    for i, q in enumerate(queries):
-        if offline:
-            t_s, v, st = smoothed_map(table, hist, x, p, q, params)
-        else:
-            t_s, v, st = causal_map(table, x, p, hist.n_meas, hist.shift_ticks, q, params, cols)
-        ok = st == ClockStatus.OK
-        err[i] = np.where(ok, t_s - truths[i][:, None], np.nan)
-        var[i] = np.where(ok, v, np.nan)
+    x_s, p_s = smooth(table, hist, params)
     rx = (sigma_ps * 1e-12 / TICK_S) ** 2
-    return SessionDraw(err * TICK_M, (var + rx) * TICK_M**2, times)
+    out = []
+    for offline in (False, True):
+        err, var = np.empty(queries.shape), np.empty(queries.shape)
+        for i, q in enumerate(queries):
+            if offline:
+                t_s, v, st = smoothed_map(table, hist, x_s, p_s, q, params)
+            else:
+                t_s, v, st = causal_map(
+                    table, hist.x_post, hist.p_post, hist.n_meas, hist.shift_ticks, q, params,
+                    cols,
+                )
+            ok = st == ClockStatus.OK
+            err[i] = np.where(ok, t_s - truths[i][:, None], np.nan)
+            var[i] = np.where(ok, v, np.nan)
+        out.append(SessionDraw(err * TICK_M, (var + rx) * TICK_M**2, times))
+    return out[0], out[1]
 
 
 def session_rmse_m(
@@ -240,3 +244,38 @@ def session_rmse_m(
     rhs = np.einsum("nki,nk->ni", a, e / v)
     dx = np.linalg.solve(info, rhs[..., None])[..., 0][:, : anchors_m.shape[1]]
     return float(np.sqrt(np.mean(np.sum(dx**2, axis=1))))
+
+
+def session_ratios(
+    site: SiteClocks,
+    sync_s: float,
+    duration_s: float,
+    geometries: Sequence[FixGeometry],
+    tracks: Sequence[Callable[[np.ndarray], np.ndarray]],
+    seeds: range,
+    models: Callable[[SyncTable], tuple[ClockParams, ...]] = identified_models,
+) -> list[Expected]:
+    """Return, per tag (geometry and track), each seeded session's RMSE / steady-state bound.
+
+    The sessions' own transient (the first SYNCs), their finite length and the
+    identification's error are all in it: the spread a single run of that length has.
+    """
+    best = true_models(site)
+    bounds = [
+        [fix_rmse_on(site, best, sync_s, g, offline) for offline in (False, True)]
+        for g in geometries
+    ]
+    leads = np.concatenate([g.leads_s for g in geometries])
+    split = np.cumsum([len(g.leads_s) for g in geometries])[:-1]
+    ratios = np.empty((len(geometries), 2, len(seeds)))
+    for i, seed in enumerate(seeds):
+        draws = session_draws(site, sync_s, duration_s, leads, seed, models)
+        for o, d in enumerate(draws):
+            parts = zip(
+                np.split(d.error_m, split), np.split(d.claimed_m2, split), np.split(d.t_s, split)
+            )
+            for j, (e, v, t) in enumerate(parts):
+                g = geometries[j]
+                rmse = session_rmse_m(SessionDraw(e, v, t), g.anchors_m, tracks[j])
+                ratios[j, o, i] = rmse / bounds[j][o]
+    return [Expected(r[0], r[1]) for r in ratios]

@@ -17,7 +17,7 @@ from analyses.table2.expected import (
     FixGeometry,
     SiteClocks,
     expected_ratios,
-    session_draw,
+    session_draws,
     true_models,
 )
 from analyses.table2.mismatch import (
@@ -75,7 +75,7 @@ def _monte_carlo(
     leads = np.array([0.105])
     means = []
     for seed in range(seeds):
-        d = session_draw(site, 0.25, 60.0, leads, seed, lambda _: (wrong,) * 3, offline)
+        d = session_draws(site, 0.25, 60.0, leads, seed, lambda _: (wrong,) * 3)[int(offline)]
         means.append(np.mean(d.error_m[0, 60:-60] ** 2, axis=0))
     m = np.concatenate(means)
     true = own_clock(*CRYSTAL, 150.0)
