@@ -26,6 +26,7 @@ from analyses.table2.bounds import arrival_sigmas_m
 from analyses.table2.expected import (
     FixGeometry,
     expected_ratios,
+    identification_spread,
     identified_models,
     session_ratios,
     site_clocks,
@@ -256,6 +257,19 @@ def sessions(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
     return out
 
 
+def spread(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
+    """Return lines: how often the identified h0 and h-2 meet their targets, over seeded series."""
+    truth = site(name)
+    clocks = site_clocks({n: (o.h0, o.h_1, o.h_2) for n, o in truth.items()}, "S0")
+    seeds = range(1000 * seed, 1000 * seed + draws)
+    out = []
+    for duration, within in ((60.0, 2.0), (300.0, 1.5)):
+        h0, hm2 = identification_spread(clocks, sync_ms / 1000.0, duration, seeds)
+        out.append(f"  {duration:3.0f} s h0  {h0.text(within)}")
+        out.append(f"  {duration:3.0f} s h-2 {hm2.text(within)}")
+    return out
+
+
 def main() -> None:
     """Print identification ratios and RMSE / bound per site and SYNC interval."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -278,7 +292,21 @@ def main() -> None:
         help="instead of the replays, RMSE / bound of DRAWS seeded 60 s clock sessions per "
         "cell (clock layer and linearised fixes, every anchor; analyses/table2/expected.py)",
     )
+    ap.add_argument(
+        "--spread",
+        type=int,
+        default=0,
+        metavar="DRAWS",
+        help="instead of the replays, the identified / true h0 and h-2 of every anchor over "
+        "DRAWS seeded SYNC series per cell: how often each is resolved and within its target",
+    )
     args = ap.parse_args()
+    if args.spread:
+        for name in args.sites.split(","):
+            for sync_ms in (float(s) for s in args.syncs.split(",")):
+                print(f"site {name}, SYNC {sync_ms:g} ms")
+                print("\n".join(spread(name, sync_ms, args.spread, args.seed)))
+        return
     if args.sessions:
         for name in args.sites.split(","):
             for sync_ms in (float(s) for s in args.syncs.split(",")):

@@ -20,6 +20,7 @@ import numpy as np
 
 from analyses.table2.mismatch import arrival_variances_m2, fix_rmse_m, own_clock
 from workbench.clocks.base import ClockParams, ClockStatus, SyncTable
+from workbench.clocks.identify import identify_clocks
 from workbench.clocks.kf import causal_map, run_filter
 from workbench.clocks.noise import column_params
 from workbench.clocks.rts import smooth, smoothed_map
@@ -279,3 +280,40 @@ def session_ratios(
                 rmse = session_rmse_m(SessionDraw(e, v, t), g.anchors_m, tracks[j])
                 ratios[j, o, i] = rmse / bounds[j][o]
     return [Expected(r[0], r[1]) for r in ratios]
+
+
+@dataclass(frozen=True, slots=True)
+class Spread:
+    """Identified / true of one term over draws and anchors: value, bounded flag, se / value."""
+
+    ratio: np.ndarray
+    bounded: np.ndarray
+    rel_se: np.ndarray
+
+    def text(self, within: float) -> str:
+        """Return the share resolved, the share of those within ``within``x, and their spread."""
+        res = ~self.bounded
+        r = self.ratio[res]
+        inside = np.abs(np.log(r)) <= np.log(within)
+        sd = np.std(np.log(r), ddof=1) if len(r) > 1 else float("nan")
+        return (
+            f"resolved {res.mean():4.0%}, within {within:g}x {inside.mean() if len(r) else 0:4.0%}"
+            f" (sd of log ratio {sd:.2f}, median se {np.median(self.rel_se[res]):.2f})"
+        )
+
+
+def identification_spread(
+    site: SiteClocks, sync_s: float, duration_s: float, seeds: range
+) -> tuple[Spread, Spread]:
+    """Return the (h0, h-2) identified / true of every anchor over seeded SYNC series."""
+    out: list[list[tuple[float, bool, float]]] = [[], []]
+    for seed in seeds:
+        ident = identify_clocks(sync_series(site, sync_s, duration_s, seed))
+        for noise, truth in zip(ident.columns, site.noise):
+            for i, (fig, true) in enumerate(((noise.h0, truth[0]), (noise.hm2, truth[2]))):
+                out[i].append((fig.value / true, fig.upper_bound, fig.se / fig.value))
+    h0, hm2 = (np.array(o) for o in out)
+    return (
+        Spread(h0[:, 0], h0[:, 1].astype(bool), h0[:, 2]),
+        Spread(hm2[:, 0], hm2[:, 1].astype(bool), hm2[:, 2]),
+    )

@@ -17,6 +17,7 @@ from analyses.table2.expected import (
     FixGeometry,
     SiteClocks,
     expected_ratios,
+    identification_spread,
     session_draws,
     true_models,
 )
@@ -118,3 +119,15 @@ def test_the_true_model_expects_exactly_the_bound() -> None:
     geo = FixGeometry(anchors, np.array([[3.0, 2.5]]), np.array([0.003]))
     (exp,) = expected_ratios(site, 0.25, 20.0, [geo], range(2), lambda _: true_models(site))
     assert np.allclose(exp.kf, 1.0) and np.allclose(exp.rts, 1.0)
+
+
+def test_identification_spread_reports_figures_consistent_with_their_errors() -> None:
+    # crystal anchors at 100 ms: h0 and h-2 are resolved after 60 s (docs/results.md)
+    crystal = (CRYSTAL[0], 0.0, CRYSTAL[1])
+    site = SiteClocks(("A1", "A2", "A3"), (crystal,) * 3, (TCXO[0], 0.0, TCXO[1]))
+    for term in identification_spread(site, 0.1, 60.0, range(3)):
+        res = ~term.bounded
+        assert res.mean() > 0.5
+        # a resolved figure within 4 of its own standard errors of the truth, in log ratio
+        assert np.all(np.abs(np.log(term.ratio[res])) <= 4.0 * term.rel_se[res])
+        assert np.all(term.ratio[term.bounded] >= 1.0)  # a bound holds the truth
