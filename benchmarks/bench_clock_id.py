@@ -25,6 +25,7 @@ import pandas as pd
 from analyses.table2.bounds import arrival_sigmas_m
 from analyses.table2.expected import (
     FixGeometry,
+    SiteClocks,
     expected_ratios,
     identification_spread,
     identified_models,
@@ -205,6 +206,11 @@ def accuracy(path: Path, name: str, sync_ms: float) -> list[str]:
     return out
 
 
+def site_clocks_of(name: str) -> SiteClocks:
+    """Return the named site's clocks as the analyses take them."""
+    return site_clocks({n: (o.h0, o.h_1, o.h_2) for n, o in site(name).items()}, "S0")
+
+
 def tag_points_m(tag: str) -> np.ndarray:
     """Return the (n, 2) positions, m, of a tag's fixes: the static point or 24 on the circle."""
     if tag == "T1":
@@ -215,8 +221,7 @@ def tag_points_m(tag: str) -> np.ndarray:
 
 def expected(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
     """Return lines: the RMSE / bound the identification's spread costs, 60 s and 300 s, per tag."""
-    truth = site(name)
-    clocks = site_clocks({n: (o.h0, o.h_1, o.h_2) for n, o in truth.items()}, "S0")
+    clocks = site_clocks_of(name)
     anchors = np.array(anchor_positions_m(N_ANCHORS))[:, :2]
     out = []
     tags = ("T1", "T2")
@@ -241,8 +246,7 @@ def track_m(tag: str) -> Callable[[np.ndarray], np.ndarray]:
 
 def sessions(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
     """Return lines: RMSE / bound of seeded 60 s clock sessions (identified noise), per tag."""
-    truth = site(name)
-    clocks = site_clocks({n: (o.h0, o.h_1, o.h_2) for n, o in truth.items()}, "S0")
+    clocks = site_clocks_of(name)
     anchors = np.array(anchor_positions_m(N_ANCHORS))[:, :2]
     tags = ("T1", "T2")
     geos = [FixGeometry(anchors, tag_points_m(t), leads_s(sync_ms, s)) for s, t in enumerate(tags)]
@@ -259,8 +263,7 @@ def sessions(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
 
 def spread(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
     """Return lines: how often the identified h0 and h-2 meet their targets, over seeded series."""
-    truth = site(name)
-    clocks = site_clocks({n: (o.h0, o.h_1, o.h_2) for n, o in truth.items()}, "S0")
+    clocks = site_clocks_of(name)
     seeds = range(1000 * seed, 1000 * seed + draws)
     out = []
     for duration, within in ((60.0, 2.0), (300.0, 1.5)):
@@ -301,23 +304,13 @@ def main() -> None:
         "DRAWS seeded SYNC series per cell: how often each is resolved and within its target",
     )
     args = ap.parse_args()
-    if args.spread:
+    studies = {"spread": spread, "sessions": sessions, "expected": expected}
+    study = next((k for k in studies if getattr(args, k)), None)
+    if study is not None:
         for name in args.sites.split(","):
             for sync_ms in (float(s) for s in args.syncs.split(",")):
                 print(f"site {name}, SYNC {sync_ms:g} ms")
-                print("\n".join(spread(name, sync_ms, args.spread, args.seed)))
-        return
-    if args.sessions:
-        for name in args.sites.split(","):
-            for sync_ms in (float(s) for s in args.syncs.split(",")):
-                print(f"site {name}, SYNC {sync_ms:g} ms")
-                print("\n".join(sessions(name, sync_ms, args.sessions, args.seed)))
-        return
-    if args.expected:
-        for name in args.sites.split(","):
-            for sync_ms in (float(s) for s in args.syncs.split(",")):
-                print(f"site {name}, SYNC {sync_ms:g} ms")
-                print("\n".join(expected(name, sync_ms, args.expected, args.seed)))
+                print("\n".join(studies[study](name, sync_ms, getattr(args, study), args.seed)))
         return
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)

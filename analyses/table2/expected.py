@@ -291,14 +291,17 @@ class Spread:
     rel_se: np.ndarray
 
     def text(self, within: float) -> str:
-        """Return the share resolved, the share of those within ``within``x, and their spread."""
+        """Return the share resolved, the share of those within ``within``x, their spread, and
+        the share of the bounds that hold the truth."""
         res = ~self.bounded
         r = self.ratio[res]
         inside = np.abs(np.log(r)) <= np.log(within)
         sd = np.std(np.log(r), ddof=1) if len(r) > 1 else float("nan")
+        held = np.mean(self.ratio[self.bounded] >= 1.0) if self.bounded.any() else 1.0
         return (
             f"resolved {res.mean():4.0%}, within {within:g}x {inside.mean() if len(r) else 0:4.0%}"
-            f" (sd of log ratio {sd:.2f}, median se {np.median(self.rel_se[res]):.2f})"
+            f" (sd of log ratio {sd:.2f}, median se {np.median(self.rel_se[res]):.2f});"
+            f" bounds holding the truth {held:4.0%}"
         )
 
 
