@@ -273,6 +273,26 @@ def spread(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
     return out
 
 
+#: The paper room of Table II (data_samples/paper-tdoa-*.toml): anchors, the static tag, and
+#: per SYNC interval (ms) the session length (s); every RANGE 1 ms before the next SYNC.
+PAPER_ANCHORS_M = np.array([[5.2, 4.3], [0.0, 0.0], [0.0, 4.3]])
+PAPER_TAG_M = np.array([[0.0, 2.0]])
+PAPER_DURATION_S = {100: 120.0, 300: 360.0, 500: 600.0}
+
+
+def table2(draws: int, seed: int) -> list[str]:
+    """Return lines: the RMSE / bound the identification's spread costs on Table II's sessions."""
+    tcxo = (TCXO.h0, TCXO.h_1, TCXO.h_2)
+    clocks = SiteClocks(("A1", "A2", "A3"), (tcxo,) * 3, tcxo)
+    seeds = range(1000 * seed, 1000 * seed + draws)
+    out = []
+    for sync_ms, duration in PAPER_DURATION_S.items():
+        geo = FixGeometry(PAPER_ANCHORS_M, PAPER_TAG_M, np.array([(sync_ms - 1) / 1000.0]))
+        (exp,) = expected_ratios(clocks, sync_ms / 1000.0, duration, [geo], seeds)
+        out.append(f"  Table II {sync_ms} ms, {duration:g} s: {exp.text()}")
+    return out
+
+
 def main() -> None:
     """Print identification ratios and RMSE / bound per site and SYNC interval."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -303,7 +323,18 @@ def main() -> None:
         help="instead of the replays, the identified / true h0 and h-2 of every anchor over "
         "DRAWS seeded SYNC series per cell: how often each is resolved and within its target",
     )
+    ap.add_argument(
+        "--table2",
+        type=int,
+        default=0,
+        metavar="DRAWS",
+        help="instead, the RMSE / bound the identification's spread costs on Table II's "
+        "paper-room sessions (3 anchors, RADIO.md's TCXOs), over DRAWS seeded SYNC series",
+    )
     args = ap.parse_args()
+    if args.table2:
+        print("\n".join(table2(args.table2, args.seed)))
+        return
     studies = {"spread": spread, "sessions": sessions, "expected": expected}
     study = next((k for k in studies if getattr(args, k)), None)
     if study is not None:
