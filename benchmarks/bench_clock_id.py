@@ -29,10 +29,10 @@ from analyses.table2.expected import (
     expected_ratios,
     identification_spread,
     identified_models,
-    session_ratios,
     site_clocks,
     true_models,
 )
+from analyses.table2.sessions import session_ratios
 from workbench.clocks.identify import identify_clocks
 from workbench.epochs.assembly import assemble_epochs
 from workbench.logformat.reader import Log, read_log

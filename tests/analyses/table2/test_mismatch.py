@@ -18,7 +18,6 @@ from analyses.table2.expected import (
     SiteClocks,
     expected_ratios,
     identification_spread,
-    session_draws,
     true_models,
 )
 from analyses.table2.mismatch import (
@@ -28,6 +27,7 @@ from analyses.table2.mismatch import (
     offline_mismatch_ticks2,
     own_clock,
 )
+from analyses.table2.sessions import session_draws
 from workbench.clocks.base import ClockParams
 from workbench.solvers.crb import crb_tdoa_weighted
 
