@@ -131,3 +131,17 @@ def test_identification_spread_reports_figures_consistent_with_their_errors() ->
         # a resolved figure within 4 of its own standard errors of the truth, in log ratio
         assert np.all(np.abs(np.log(term.ratio[res])) <= 4.0 * term.rel_se[res])
         assert np.all(term.ratio[term.bounded] >= 1.0)  # a bound holds the truth
+
+
+def test_no_model_beats_the_truth() -> None:
+    # the filter and the smoother on the true model are the best linear estimators: any other
+    # model's actual variance is at least the bound (random models, factors 1/30-30)
+    rng = np.random.default_rng(5)
+    t = own_clock(*TCXO, 150.0)
+    leads = np.array([0.003, 0.26])
+    best_c = causal_mismatch_ticks2(0.3, leads, t, t)[0]
+    best_o = offline_mismatch_ticks2(0.3, leads, t, t)[0]
+    for f0, f2, fs in np.exp(rng.uniform(-3.4, 3.4, (8, 3))):
+        m = own_clock(TCXO[0] * f0, TCXO[1] * f2, 150.0 * np.sqrt(fs))
+        assert np.all(causal_mismatch_ticks2(0.3, leads, t, m)[0] >= best_c * (1 - 1e-9))
+        assert np.all(offline_mismatch_ticks2(0.3, leads, t, m)[0] >= best_o * (1 - 1e-9))
