@@ -30,6 +30,10 @@ F_ADAPT_TAU, F_ADAPT_MIN, F_ADAPT_MAX, F_CHI2_CAP, F_ADAPT_START = range(10, 15)
 N_FPAR = 15
 #: Layout of the integer parameters array (``ipar``).
 I_ORDER, I_HUBER_ITERS, I_RESET_AFTER = range(3)
+#: Layout of a track's carried state (tdoa_ekf.TrackCarry): floats ``c_flt`` (T, 4) and
+#: integers ``c_int`` (T, 3), what a loop needs to resume a tag where it stopped.
+C_T_LAST, C_NIS_E, C_NIS_N, C_LAM = range(4)
+C_LIVE, C_GATED_RUN, C_APART_RUN = range(3)
 
 
 @njit(cache=True)
@@ -297,11 +301,29 @@ def _apart(x: np.ndarray, p: np.ndarray, at_xyz: np.ndarray, at_var: float, apar
 
 
 @njit(cache=True)
+def _resume_int(c_int: np.ndarray) -> tuple[bool, int, int]:
+    """Return (live, gated_run, apart_run) of a tag's carried integers."""
+    return c_int[C_LIVE] != 0, c_int[C_GATED_RUN], c_int[C_APART_RUN]
+
+
+@njit(cache=True)
+def _suspend(c_x: np.ndarray, c_p: np.ndarray, c_flt: np.ndarray, c_int: np.ndarray,
+             x: np.ndarray, p: np.ndarray, live: bool, gated_run: int, apart_run: int,
+             t_last: float, nis_e: float, nis_n: float, lam: float) -> None:
+    """Store a tag's state where the next call resumes it (the carry's layout above)."""
+    c_x[:] = x
+    c_p[:] = p
+    c_flt[C_T_LAST], c_flt[C_NIS_E], c_flt[C_NIS_N], c_flt[C_LAM] = t_last, nis_e, nis_n, lam
+    c_int[C_LIVE], c_int[C_GATED_RUN], c_int[C_APART_RUN] = int(live), gated_run, apart_run
+
+
+@njit(cache=True)
 def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarray,
                z: np.ndarray, var: np.ndarray, ok: np.ndarray, snap_t: np.ndarray,
                snap_xyz: np.ndarray, snap_var: np.ndarray, at_xyz: np.ndarray,
                at_var: np.ndarray, low: np.ndarray, high: np.ndarray, psd: np.ndarray,
-               damping: np.ndarray, fpar: np.ndarray, ipar: np.ndarray, out_x: np.ndarray,
+               damping: np.ndarray, fpar: np.ndarray, ipar: np.ndarray, c_x: np.ndarray,
+               c_p: np.ndarray, c_flt: np.ndarray, c_int: np.ndarray, out_x: np.ndarray,
                out_p: np.ndarray, out_xp: np.ndarray, out_pp: np.ndarray, out_dt: np.ndarray,
                segment: np.ndarray, live_all: np.ndarray, innov: np.ndarray,
                sig: np.ndarray, rej: np.ndarray, lost: np.ndarray, q_scale: np.ndarray) -> None:
@@ -310,7 +332,10 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
     Arrays as in tdoa_ekf.run_track: t_s, a, b, z, var, ok (T, E); snap_t (T, F),
     snap_xyz (T, F, dims), snap_var (T, F); at_xyz (T, E, dims), at_var (T, E) the snapshot
     fix made at each epoch (NaN: none); psd, damping (dims,) per axis; q_scale (T, E) the
-    adaptive factor on the process noise of each prediction.
+    adaptive factor on the process noise of each prediction. c_x (T, nx), c_p (T, nx, nx),
+    c_flt (T, 4), c_int (T, 3): each tag's state to resume from, updated in place (a fresh
+    track: tdoa_ekf.TrackCarry.start), so consecutive calls over consecutive epochs give
+    one call's result.
     """
     dims = anchors.shape[1]
     m = ipar[I_ORDER]
@@ -318,9 +343,9 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
     fa, qa = np.zeros((m, m)), np.zeros((dims, m, m))
     f, tmp, pht = np.zeros((nx, nx)), np.zeros((nx, nx)), np.zeros(nx)
     for i in range(t_s.shape[0]):
-        x, p = np.zeros(nx), np.eye(nx)
-        live, t_last, gated_run, apart_run = False, np.nan, 0, 0
-        nis_e, nis_n, lam = 0.0, 0.0, 1.0
+        x, p = c_x[i].copy(), c_p[i].copy()
+        live, gated_run, apart_run = _resume_int(c_int[i])
+        t_last, nis_e, nis_n, lam = c_flt[i, 0], c_flt[i, 1], c_flt[i, 2], c_flt[i, 3]
         n_snap = 0
         while n_snap < snap_t.shape[1] and np.isfinite(snap_t[i, n_snap]):
             n_snap += 1
@@ -356,6 +381,8 @@ def pair_track(anchors: np.ndarray, t_s: np.ndarray, a: np.ndarray, b: np.ndarra
             out_x[i, k] = x
             out_p[i, k] = p
             live_all[i, k] = True
+        _suspend(c_x[i], c_p[i], c_flt[i], c_int[i], x, p, live, gated_run, apart_run,
+                 t_last, nis_e, nis_n, lam)
 
 
 @njit(cache=True)
@@ -492,6 +519,7 @@ def frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.n
                 snap_t: np.ndarray, snap_xyz: np.ndarray, snap_var: np.ndarray,
                 at_xyz: np.ndarray, at_var: np.ndarray, low: np.ndarray, high: np.ndarray,
                 psd: np.ndarray, damping: np.ndarray, fpar: np.ndarray, ipar: np.ndarray,
+                c_x: np.ndarray, c_p: np.ndarray, c_flt: np.ndarray, c_int: np.ndarray,
                 out_x: np.ndarray, out_p: np.ndarray, out_xp: np.ndarray, out_pp: np.ndarray,
                 out_dt: np.ndarray, segment: np.ndarray, live_all: np.ndarray,
                 pa: np.ndarray, pb: np.ndarray, innov: np.ndarray, sig: np.ndarray,
@@ -509,9 +537,9 @@ def frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.n
     f, tmp, pht = np.zeros((nx, nx)), np.zeros((nx, nx)), np.zeros(nx)
     heard = np.empty(n_k, np.bool_)
     for i in range(t_s.shape[0]):
-        x, p = np.zeros(nx), np.eye(nx)
-        live, t_last, gated_run, apart_run = False, np.nan, 0, 0
-        nis_e, nis_n, lam = 0.0, 0.0, 1.0
+        x, p = c_x[i].copy(), c_p[i].copy()
+        live, gated_run, apart_run = _resume_int(c_int[i])
+        t_last, nis_e, nis_n, lam = c_flt[i, 0], c_flt[i, 1], c_flt[i, 2], c_flt[i, 3]
         n_snap = 0
         while n_snap < snap_t.shape[1] and np.isfinite(snap_t[i, n_snap]):
             n_snap += 1
@@ -547,6 +575,8 @@ def frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: np.n
             out_x[i, k] = x
             out_p[i, k] = p
             live_all[i, k] = True
+        _suspend(c_x[i], c_p[i], c_flt[i], c_int[i], x, p, live, gated_run, apart_run,
+                 t_last, nis_e, nis_n, lam)
 
 
 @njit(cache=True)
@@ -575,7 +605,9 @@ def imm_frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: 
                     snap_t: np.ndarray, snap_xyz: np.ndarray, snap_var: np.ndarray,
                     at_xyz: np.ndarray, at_var: np.ndarray, low: np.ndarray, high: np.ndarray,
                     psd: np.ndarray, damping: np.ndarray, fpar: np.ndarray, ipar: np.ndarray,
-                    imm_par: np.ndarray, out_x: np.ndarray, out_p: np.ndarray,
+                    imm_par: np.ndarray, c_x: np.ndarray, c_p: np.ndarray,
+                    c_flt: np.ndarray, c_int: np.ndarray, c_xm: np.ndarray, c_pm: np.ndarray,
+                    c_mu: np.ndarray, out_x: np.ndarray, out_p: np.ndarray,
                     out_xp: np.ndarray, out_pp: np.ndarray, out_dt: np.ndarray,
                     segment: np.ndarray, live_all: np.ndarray, pa: np.ndarray, pb: np.ndarray,
                     innov: np.ndarray, sig: np.ndarray, rej: np.ndarray, lost: np.ndarray,
@@ -583,7 +615,8 @@ def imm_frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: 
     """Run the IMM track (workbench/tracks/imm.py) of T tags over E frames: as
     :func:`frame_track`, with psd (2, dims) the two models' densities, imm_par (rates
     quiet -> manoeuvring and back, 1/s; the manoeuvring probability at a start) and prob
-    (T, E, 2) the model probabilities."""
+    (T, E, 2) the model probabilities; c_xm (T, 2, nx), c_pm (T, 2, nx, nx), c_mu (T, 2)
+    the carried per-model estimates."""
     dims = anchors.shape[1]
     m = ipar[I_ORDER]
     nx = m * dims
@@ -601,14 +634,12 @@ def imm_frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: 
     flags = np.zeros((2, 2), np.bool_)
     rate = imm_par[0] + imm_par[1]
     for i in range(t_s.shape[0]):
-        x, p = np.zeros(nx), np.eye(nx)
-        xm[:] = 0.0
-        pm[:] = 0.0
-        for j in range(2):
-            for a in range(nx):
-                pm[j, a, a] = 1.0
-        mu[0], mu[1] = 1.0 - imm_par[2], imm_par[2]
-        live, t_last, gated_run, apart_run = False, np.nan, 0, 0
+        x, p = c_x[i].copy(), c_p[i].copy()
+        xm[:] = c_xm[i]
+        pm[:] = c_pm[i]
+        mu[:] = c_mu[i]
+        live, gated_run, apart_run = _resume_int(c_int[i])
+        t_last = c_flt[i, C_T_LAST]
         n_snap = 0
         while n_snap < snap_t.shape[1] and np.isfinite(snap_t[i, n_snap]):
             n_snap += 1
@@ -675,3 +706,8 @@ def imm_frame_track(anchors: np.ndarray, t_s: np.ndarray, toa: np.ndarray, var: 
             out_p[i, k] = p
             prob[i, k] = mu
             live_all[i, k] = True
+        _suspend(c_x[i], c_p[i], c_flt[i], c_int[i], x, p, live, gated_run, apart_run,
+                 t_last, 0.0, 0.0, 1.0)
+        c_xm[i] = xm
+        c_pm[i] = pm
+        c_mu[i] = mu

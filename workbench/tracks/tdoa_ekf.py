@@ -226,6 +226,51 @@ class TrackResult:
 
 
 @dataclass
+class TrackCarry:
+    """What the compiled loops carry per tag from one call of :func:`run_track` to the next
+    (the T rows match the epochs' tags): state x (T, nx) and p (T, nx, nx); floats (T, 4):
+    time of the last epoch, the adaptive level's two sums and its scale; integers (T, 3):
+    live, rejected and disagreeing runs (kernel.py's ``C_*`` layout); the IMM's per-model
+    x (T, 2, nx), p (T, 2, nx, nx) and probabilities (T, 2). Updated in place."""
+
+    x: np.ndarray
+    p: np.ndarray
+    flt: np.ndarray
+    ints: np.ndarray
+    model_x: np.ndarray
+    model_p: np.ndarray
+    mu: np.ndarray
+
+    @classmethod
+    def start(cls, t_count: int, nx: int, cfg: TrackConfig) -> TrackCarry:
+        """Return the carry of T tags without a track yet."""
+        eye = np.tile(np.eye(nx), (t_count, 1, 1))
+        flt = np.zeros((t_count, 4))
+        flt[:, 0], flt[:, 3] = np.nan, 1.0
+        return cls(np.zeros((t_count, nx)), eye, flt, np.zeros((t_count, 3), np.int64),
+                   np.zeros((t_count, 2, nx)), np.tile(np.eye(nx), (t_count, 2, 1, 1)),
+                   np.tile([1.0 - cfg.imm_init_high, cfg.imm_init_high], (t_count, 1)))
+
+    def rows(self, idx: np.ndarray) -> TrackCarry:
+        """Return the carry of the tags ``idx`` (a copy; :meth:`put` stores it back)."""
+        return TrackCarry(*(np.ascontiguousarray(getattr(self, f)[idx]) for f in _CARRY))
+
+    def put(self, idx: np.ndarray, other: TrackCarry) -> None:
+        """Store ``other`` (the tags ``idx``) into this carry."""
+        for f in _CARRY:
+            getattr(self, f)[idx] = getattr(other, f)
+
+    def grow(self, t_count: int, cfg: TrackConfig) -> TrackCarry:
+        """Return this carry with fresh rows appended up to T tags."""
+        more = TrackCarry.start(t_count - len(self.x), self.x.shape[1], cfg)
+        return TrackCarry(*(np.concatenate([getattr(self, f), getattr(more, f)])
+                            for f in _CARRY))
+
+
+_CARRY = ("x", "p", "flt", "ints", "model_x", "model_p", "mu")
+
+
+@dataclass
 class _State:
     """The mutable lockstep state of T tracks."""
 
@@ -484,7 +529,8 @@ def _snapshot_args(epochs_t_s: np.ndarray, snaps: Snapshots, dims: int
 
 
 def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, dims: int,
-                    cfg: TrackConfig, bounds: tuple[np.ndarray, np.ndarray]) -> TrackResult:
+                    cfg: TrackConfig, bounds: tuple[np.ndarray, np.ndarray],
+                    carry: TrackCarry) -> TrackResult:
     """Return run_track's result over logged samples from the compiled loop (kernel.py)."""
     from workbench.tracks import kernel  # imports numba: only when a track runs
 
@@ -501,7 +547,7 @@ def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, di
         f64(np.where(ok, pairs.b, 0), np.int64), f64(np.where(ok, pairs.z_m, 0.0), float),
         f64(np.where(ok, pairs.var_m2, 1.0), float), f64(ok),
         *_snapshot_args(pairs.t_s, snaps, dims), *bounds, *_kernel_params(cfg, dims),
-        out_x, out_p, out_xp, out_pp, dt_all, segment, live, innov, sig, rej, lost, q_scale)
+        carry.x, carry.p, carry.flt, carry.ints, out_x, out_p, out_xp, out_pp, dt_all, segment, live, innov, sig, rej, lost, q_scale)
     valid = live & ok
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live,
                        np.where(valid, pairs.a, -1)[..., None],
@@ -512,7 +558,8 @@ def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, di
 
 
 def _compiled_frames(anchors: np.ndarray, frames: FrameEpochs, snaps: Snapshots, dims: int,
-                     cfg: TrackConfig, bounds: tuple[np.ndarray, np.ndarray]) -> TrackResult:
+                     cfg: TrackConfig, bounds: tuple[np.ndarray, np.ndarray],
+                     carry: TrackCarry) -> TrackResult:
     """Return run_track's result over frames from the compiled loop (kernel.py)."""
     from workbench.tracks import kernel  # imports numba: only when a track runs
 
@@ -529,14 +576,17 @@ def _compiled_frames(anchors: np.ndarray, frames: FrameEpochs, snaps: Snapshots,
             f64(frames.var_m2, float), *_snapshot_args(frames.t_s, snaps, dims), *bounds)
     psd, damping, fpar, ipar = _kernel_params(cfg, dims)
     if cfg.model is not MotionModel.IMM:
-        kernel.frame_track(*args, psd, damping, fpar, ipar, out_x, out_p, out_xp, out_pp,
+        kernel.frame_track(*args, psd, damping, fpar, ipar, carry.x, carry.p, carry.flt,
+                           carry.ints, out_x, out_p, out_xp, out_pp,
                            dt_all, segment, live, pa, pb, innov, sig, rej, lost, q_scale)
         return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live, pa, pb, innov,
                            sig, rej, lost, np.zeros((t_count, e_count, 0)), q_scale)
     psd2 = np.stack([psd, axis_psd(dims, cfg.imm_psd_high, cfg.vertical_psd_ratio)])
     imm_par = np.array([cfg.imm_to_high_per_s, cfg.imm_to_low_per_s, cfg.imm_init_high])
     prob = np.full((t_count, e_count, 2), np.nan)
-    kernel.imm_frame_track(*args, psd2, damping, fpar, ipar, imm_par, out_x, out_p, out_xp,
+    kernel.imm_frame_track(*args, psd2, damping, fpar, ipar, imm_par, carry.x, carry.p,
+                           carry.flt, carry.ints, carry.model_x, carry.model_p, carry.mu,
+                           out_x, out_p, out_xp,
                            out_pp, dt_all, segment, live, pa, pb, innov, sig, rej, lost, prob)
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live, pa, pb, innov,
                        sig, rej, lost, prob, np.where(live, 1.0, np.nan))
@@ -661,7 +711,7 @@ def _imm_epoch(st: _State, models: _Models, started: np.ndarray, live: np.ndarra
 def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Snapshots,
               *, dims: int = 3, cfg: TrackConfig | None = None,
               bounds_m: tuple[np.ndarray, np.ndarray] | None = None,
-              compiled: bool = True) -> TrackResult:
+              compiled: bool = True, carry: TrackCarry | None = None) -> TrackResult:
     """Return the causal track of T tags over their epochs (see the module docstring).
 
     anchors_m (K, 3) metres; ``epochs`` one sample or one frame per epoch; ``snaps`` the
@@ -669,20 +719,33 @@ def run_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Sn
     track that leaves them is lost. ``compiled``: run the compiled loop
     (workbench/tracks/kernel.py), logged samples or frames; False runs the numpy lockstep
     loop, its reference. The IMM (``model = "imm"``) over logged samples runs the numpy loop.
+    ``carry``: each tag's state from the call over the epochs before these (updated; the
+    compiled loops only), so a track runs on in consecutive calls as in one.
     """
     cfg = cfg or TrackConfig()
     anchors = _validate(anchors_m, epochs.t_s, snaps, dims)
     is_imm = cfg.model is MotionModel.IMM
+    nx = order(cfg.model) * dims
+    t_count = epochs.t_s.shape[0]
+    fresh = carry is None
+    carry = TrackCarry.start(t_count, nx, cfg) if carry is None else carry
+    if carry.x.shape != (t_count, nx):
+        raise TrackError(f"track: a carry of shape {carry.x.shape} for {t_count} tags of "
+                         f"{nx} states")
     if compiled and not is_imm and isinstance(epochs, PairEpochs):
-        return _compiled_pairs(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims))
+        return _compiled_pairs(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims),
+                               carry)
     if compiled and isinstance(epochs, FrameEpochs):
-        return _compiled_frames(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims))
-    t_count, e_count = epochs.t_s.shape
+        return _compiled_frames(anchors, epochs, snaps, dims, cfg, _bounds(bounds_m, dims),
+                                carry)
+    if not fresh:
+        raise TrackError("track: a carried state needs the compiled loop (compiled=True; "
+                         "not the IMM over logged samples)")
+    e_count = epochs.t_s.shape[1]
     k_count = len(anchors)
     frames = epochs if isinstance(epochs, FrameEpochs) else None
     pairs = epochs if isinstance(epochs, PairEpochs) else None
     m = max(k_count - 1, 1) if frames is not None else 1
-    nx = order(cfg.model) * dims
     st = _State(np.zeros((t_count, nx)), np.tile(np.eye(nx), (t_count, 1, 1)),
                 np.zeros(t_count, bool), np.full(t_count, np.nan), np.zeros(t_count, np.int64),
                 np.zeros(t_count, np.int64), np.zeros(t_count, np.int64), np.zeros(t_count),
