@@ -5,9 +5,10 @@ fed a window at a time, as a chunked reader or a live recorder feeds it.
 rows and RANGE frames, carrying open frames, open SYNC epochs and every clock's unwrap
 state; :class:`StreamSolver` keeps one :class:`~workbench.pipelines.tdoa_raw.TimeBaseSolver`
 per sync-node time base (the clock model's state and each tag's tracked start) and widens
-it when a clock column appears (an anchor restarted). The fixes are bit for bit those of
-the whole-log replay, which is the same stream fed one window
-(tests/workbench/pipelines/test_incremental.py).
+it when a clock column appears (an anchor restarted); a method with a track runs its
+snapshot fixes on through :class:`~workbench.pipelines.track_stream.TrackStream`. The fixes
+are bit for bit those of the whole-log replay, which is the same stream fed one window
+(tests/workbench/pipelines/test_incremental.py, test_track_stream.py).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.output import PipelineOutput, StageTimer, concat_outputs
 from workbench.pipelines.solve import Progress
 from workbench.pipelines.tdoa_raw import TimeBase, TimeBaseSolver
+from workbench.pipelines.track_stream import TrackStream, tracked
 
 #: Per time base (0, 1, ...), the Kalman clock's parameters of every clock column.
 ColumnParams = Sequence[tuple[ClockParams, ...]]
@@ -39,7 +41,8 @@ class StreamSolver:
     ``noise = "auto"``, which a stream cannot identify before it has seen the SYNCs; else
     from the fixed noise source). The smoothing clock (``rts``) runs as a fixed-lag
     smoother: a frame is mapped once the SYNCs of ``[clock] smooth_lag_s`` after it are
-    in, and :meth:`flush` maps the rest when the stream ends.
+    in, and :meth:`flush` maps the rest when the stream ends. The track methods (``[track]
+    mode``) hand out the track instead of the snapshot fixes (:mod:`track_stream`).
     """
 
     def __init__(self, survey: Survey, config: MethodConfig, cols: ColumnParams | None = None):
@@ -51,6 +54,13 @@ class StreamSolver:
         self.lag_ns = int(config.clock.smooth_lag_s * 1e9) if self.smoothing else 0
         self._held: dict[int, list[FrameTable]] = {}
         self._last_sync_ns: dict[int, int] = {}
+        self.track = TrackStream(survey, config) if tracked(config) else None
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Return the stages' counts so far (physical gate; the track's rejections, losses)."""
+        track = self.track.counts if self.track is not None else {}
+        return {"measurements_gated_physical": self.gated, **track}
 
     def _cols(self, segment: int, n: int) -> tuple[ClockParams, ...] | None:
         if self.cols is None:
@@ -80,10 +90,19 @@ class StreamSolver:
                 else:
                     solver.widen(base, cols)
             frames = self._release(part.segment, ep.syncs, ep.frames)
-            out = solver.step(ep.syncs, frames, timer, progress)[0]
-            self.gated += out.counts["measurements_gated_physical"]
-            outs.append(out)
+            outs += self._step(part.segment, solver, ep.syncs, frames, timer, progress)
         return outs
+
+    def _step(self, segment: int, solver: TimeBaseSolver, syncs: SyncTable, frames: FrameTable,
+              timer: StageTimer, progress: Progress | None) -> list[PipelineOutput]:
+        """Return the fixes of ``frames`` after ``syncs``, or what they add to the track."""
+        out, est, batch = solver.step(syncs, frames, timer, progress)
+        self.gated += out.counts["measurements_gated_physical"]
+        if self.track is None:
+            return [out]
+        with timer.stage("track"):
+            return self.track.take(segment, frames, out.fixes, est, batch,
+                                   solver.base.anchors_m, solver.base.column_names)
 
     def _release(self, segment: int, syncs: SyncTable, frames: FrameTable) -> FrameTable:
         """Return the frames to map now: all of them, or for the smoothing clock those with
@@ -115,9 +134,10 @@ class StreamSolver:
             empty = SyncTable(solver.base.column_names, np.empty(0),
                               np.empty((0, len(solver.base.column_names))),
                               solver.base.zeta_ticks, np.empty(0, dtype=np.int64))
-            out = solver.step(empty, frames, timer, progress)[0]
-            self.gated += out.counts["measurements_gated_physical"]
-            outs.append(out)
+            outs += self._step(segment, solver, empty, frames, timer, progress)
+        if before is None and self.track is not None:
+            with timer.stage("track"):
+                outs += self.track.close()
         return outs
 
     def traces(self) -> pd.DataFrame:
@@ -139,7 +159,8 @@ def run_windowed(
     progress: Progress | None = None,
 ) -> PipelineOutput:
     """Return the fixes of every RANGE frame, every stage run in windows of ``window_s``:
-    the same fixes as :func:`workbench.pipelines.tdoa_raw.run_radio`."""
+    the same fixes as :func:`workbench.pipelines.tdoa_raw.run_radio` (the track methods:
+    :func:`workbench.pipelines.tdoa_track.run_radio_track`)."""
     timer = StageTimer()
     stream = EpochStream(survey, config.epochs, tag, config.gating.nlos_gap_db, lag_ns)
     solver = StreamSolver(survey, config, cols)
@@ -153,13 +174,12 @@ def run_windowed(
     pieces += solver.take(parts, timer, progress) + solver.flush(timer, progress)
     with timer.stage("clock"):
         trace = solver.traces()
-    return finish(pieces, trace, stream.counts, solver.gated, survey.dimensions, timer)
+    return finish(pieces, trace, dict(stream.counts, **solver.counts), survey.dimensions, timer)
 
 
 def finish(pieces: list[PipelineOutput], trace: pd.DataFrame, counts: dict[str, int],
-           gated: int, dims: int, timer: StageTimer) -> PipelineOutput:
+           dims: int, timer: StageTimer) -> PipelineOutput:
     """Return the pieces of a stream as one output, with its counts and stage times."""
     out = concat_outputs(pieces, dims)
-    counts = dict(counts, measurements_gated_physical=gated)
     return PipelineOutput(out.dims, out.t_ns, out.tag, out.seq, out.fixes, out.n_anchors,
-                          out.measurements, trace, counts, timer.seconds)
+                          out.measurements, trace, counts, timer.seconds, out.velocity_mps)

@@ -22,9 +22,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
+from workbench.clocks.base import ClockEstimate
 from workbench.epochs.assembly import assemble_epochs
-from workbench.epochs.tdoa import Epochs
-from workbench.measurements.tdoa import anchor_variances_m2
+from workbench.epochs.tdoa import Epochs, FrameTable
+from workbench.measurements.tdoa import TdoaBatch, anchor_variances_m2
 from workbench.model.survey import Survey
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.output import (
@@ -126,24 +127,58 @@ def smoothed(res: TrackResult, dims: int, cfg: TrackConfig) -> tuple[np.ndarray,
     return rts_smooth(res.x, res.p, res.x_pred, res.p_pred, f, q, _boundary(res, cfg))
 
 
+def rate_grid(t_first_s: float, t_last_s: float, rate_hz: float) -> np.ndarray:
+    """Return the output times of a track live from ``t_first_s`` to ``t_last_s``, s."""
+    return np.arange(t_first_s, t_last_s + 0.5 / rate_hz, 1.0 / rate_hz)
+
+
+def grid_at(t_first_s: float, rate_hz: float, i: np.ndarray) -> np.ndarray:
+    """Return the points ``i`` of :func:`rate_grid` from ``t_first_s``, bit for bit as
+    ``np.arange`` computes them (point 1 is first + step, point i first + i (step'), step'
+    = (first + step) - first), without the points before them."""
+    step = 1.0 / rate_hz
+    out = t_first_s + np.asarray(i, np.int64) * ((t_first_s + step) - t_first_s)
+    return np.where(np.asarray(i) == 1, t_first_s + step, out)
+
+
+def epoch_before(res: TrackResult, t_s: np.ndarray, ti: np.ndarray, tau: np.ndarray
+                 ) -> np.ndarray:
+    """Return (m,) the newest live epoch of tag ti at or before each tau (the first one
+    before it: none comes earlier)."""
+    k = np.zeros(len(tau), np.int64)
+    for i in np.unique(ti).tolist():
+        live = np.flatnonzero(res.live[i])
+        mine = ti == i
+        k[mine] = live[np.maximum(np.searchsorted(t_s[i, live], tau[mine], side="right") - 1, 0)]
+    return k
+
+
 def _at_rate(res: TrackResult, x: np.ndarray, p: np.ndarray, t_s: np.ndarray, rate_hz: float,
              smooth: bool, dims: int, cfg: TrackConfig
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Return (tag index (m,), tau (m,) s, x (m, nx), p (m, nx, nx)) on a fixed-rate grid."""
     tags: list[np.ndarray] = []
     taus: list[np.ndarray] = []
-    ks: list[np.ndarray] = []
     for i in range(len(t_s)):
         live = np.flatnonzero(res.live[i])
         if not live.size:
             continue
-        grid = np.arange(t_s[i, live[0]], t_s[i, live[-1]] + 0.5 / rate_hz, 1.0 / rate_hz)
+        grid = rate_grid(t_s[i, live[0]], t_s[i, live[-1]], rate_hz)
         tags.append(np.full(len(grid), i))
         taus.append(grid)
-        ks.append(live[np.maximum(np.searchsorted(t_s[i, live], grid, side="right") - 1, 0)])
     ti = np.concatenate(tags) if tags else np.empty(0, np.int64)
     tau = np.concatenate(taus) if taus else np.empty(0)
-    k = np.concatenate(ks) if ks else np.empty(0, np.int64)
+    xs, ps = rate_states(res, x, p, t_s, ti, tau, smooth, dims, cfg)
+    return ti, tau, xs, ps
+
+
+def rate_states(res: TrackResult, x: np.ndarray, p: np.ndarray, t_s: np.ndarray,
+                ti: np.ndarray, tau: np.ndarray, smooth: bool, dims: int, cfg: TrackConfig
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Return (x (m, nx), p (m, nx, nx)) of tags ``ti`` at times ``tau`` (m,): predicted from
+    the epoch before, and smoothed with the one after (``smooth``; x, p the smoothed
+    states). The epoch after each tau must be in ``res`` where the track runs on past it."""
+    k = epoch_before(res, t_s, ti, tau)
     e_count = res.live.shape[1]
     nxt = np.minimum(k + 1, e_count - 1)
     follows = (k + 1 < e_count) & ~_boundary(res, cfg)[ti, nxt]
@@ -152,13 +187,12 @@ def _at_rate(res: TrackResult, x: np.ndarray, p: np.ndarray, t_s: np.ndarray, ra
     f_to, q_to = cfg.transition(np.minimum(tau - t_s[ti, k], cfg.max_dt_s), dims, scale)
     has_next = smooth & follows
     f_from, q_from = cfg.transition(np.where(has_next, t_s[ti, nxt] - tau, 0.0), dims, scale)
-    xs, ps = smooth_at(res.x[ti, k] if smooth else x[ti, k], res.p[ti, k] if smooth else p[ti, k],
-                       res.x_pred[ti, nxt], res.p_pred[ti, nxt], x[ti, nxt], p[ti, nxt],
-                       f_to, q_to, f_from, q_from, has_next)
-    return ti, tau, xs, ps
+    return smooth_at(res.x[ti, k] if smooth else x[ti, k], res.p[ti, k] if smooth else p[ti, k],
+                     res.x_pred[ti, nxt], res.p_pred[ti, nxt], x[ti, nxt], p[ti, nxt],
+                     f_to, q_to, f_from, q_from, has_next)
 
 
-def _fix_batch(x: np.ndarray, p: np.ndarray, live: np.ndarray, n_meas: np.ndarray,
+def fix_batch(x: np.ndarray, p: np.ndarray, live: np.ndarray, n_meas: np.ndarray,
                rms: np.ndarray, dims: int) -> tuple[FixBatch, np.ndarray]:
     """Return (FixBatch, velocity (n, 3)) of states x (n, nx), p (n, nx, nx)."""
     n = len(x)
@@ -190,15 +224,12 @@ def track_output(res: TrackResult, layout: Lockstep, src: _Source, ddiff_m: np.n
     cfg = params.filter_config()
     smooth = params.mode is TrackMode.SMOOTH
     x, p = smoothed(res, dims, cfg) if smooth else (res.x, res.p)
-    used = (res.pair_a >= 0) & ~res.rejected
-    n_used = used.sum(-1)
-    sq = np.where(used, res.innovation_m, 0.0) ** 2
-    rms = np.where(n_used > 0, np.sqrt(sq.sum(-1) / np.maximum(n_used, 1)), np.nan)
+    n_used, rms = pair_rms(res.pair_a, res.rejected, res.innovation_m)
     t_s = layout.take((src.t_ns - src.t0_ns) * 1e-9, np.nan)
     if params.rate_hz > 0:
         ti, tau, xr, pr = _at_rate(res, x, p, t_s, params.rate_hz, smooth, dims, cfg)
         n = len(tau)
-        fixes, vel = _fix_batch(xr, pr, np.ones(n, bool), np.zeros(n, np.int64),
+        fixes, vel = fix_batch(xr, pr, np.ones(n, bool), np.zeros(n, np.int64),
                                 np.full(n, np.nan), dims)
         t_ns = src.t0_ns + np.round(tau * 1e9).astype(np.int64)
         tag, seq = layout.tags[ti].astype(object), np.full(n, -1, np.int64)
@@ -217,27 +248,44 @@ def track_output(res: TrackResult, layout: Lockstep, src: _Source, ddiff_m: np.n
         xs[rows], ps[rows] = x[layout.present], p[layout.present]
         live[rows], n_meas[rows], rms_rows[rows] = (res.live[layout.present],
                                                     n_used[layout.present], rms[layout.present])
-        fixes, vel = _fix_batch(xs, ps, live, n_meas, rms_rows, dims)
+        fixes, vel = fix_batch(xs, ps, live, n_meas, rms_rows, dims)
         t_ns, tag, seq = src.t_ns, src.tag, src.seq
         row_of = layout.idx
-    details = _details(res, row_of, ddiff_m, src.anchor_names)
+    details = pair_details(res.pair_a, res.pair_b, ddiff_m, res.sigma_m, res.rejected,
+                           res.innovation_m, row_of, src.anchor_names)
     counts = {**counts, "measurements_rejected": int(res.rejected.sum()),
               "track_lost": int(res.lost.sum())}
     return PipelineOutput(dims, t_ns, tag, seq, fixes, fixes.n_meas.copy(), details,
                           pd.DataFrame(), counts, velocity_mps=vel)
 
 
-def _details(res: TrackResult, row_of: np.ndarray, ddiff_m: np.ndarray,
-             names: tuple[str, ...]) -> pd.DataFrame:
-    """Return a row per epoch per pair: fix (output row), pair, ddiff, sigma, gated, innovation."""
-    keep = (res.pair_a >= 0) & (row_of[..., None] >= 0)
+def pair_rms(pair_a: np.ndarray, rejected: np.ndarray, innovation_m: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Return (pairs used, RMS of their innovations (NaN: none)) per epoch of (..., M) pair
+    slots; summed slot after slot, so padding slots (a stream's narrower windows) leave the
+    sum's bits alone."""
+    used = (pair_a >= 0) & ~rejected
+    n_used = used.sum(-1)
+    sq = np.where(used, innovation_m, 0.0) ** 2
+    total = np.cumsum(sq, axis=-1)[..., -1] if sq.shape[-1] else np.zeros(sq.shape[:-1])
+    return n_used, np.where(n_used > 0, np.sqrt(total / np.maximum(n_used, 1)), np.nan)
+
+
+def pair_details(pair_a: np.ndarray, pair_b: np.ndarray, ddiff_m: np.ndarray,
+                 sigma_m: np.ndarray, rejected: np.ndarray, innovation_m: np.ndarray,
+                 row_of: np.ndarray, names: tuple[str, ...]) -> pd.DataFrame:
+    """Return a row per epoch per pair: fix (output row), pair, ddiff, sigma, gated, innovation.
+
+    The pair slots (..., M), each epoch's output row ``row_of`` (...) (-1: none)."""
+    keep = (pair_a >= 0) & (row_of[..., None] >= 0)
     fix = np.broadcast_to(row_of[..., None], keep.shape)[keep]
     order_ = np.argsort(fix, kind="stable")
-    a, b = res.pair_a[keep][order_], res.pair_b[keep][order_]
-    frame = measurement_frame(names, a[:, None], b[:, None], ddiff_m[keep][order_][:, None],
-                              res.sigma_m[keep][order_][:, None],
-                              res.rejected[keep][order_][:, None],
-                              res.innovation_m[keep][order_][:, None])
+
+    def col(values: np.ndarray) -> np.ndarray:
+        return values[keep][order_][:, None]
+
+    frame = measurement_frame(names, col(pair_a), col(pair_b), col(ddiff_m), col(sigma_m),
+                              col(rejected), col(innovation_m))
     return frame.assign(fix=fix[order_])
 
 
@@ -286,7 +334,7 @@ def run_meas_track(tdoa: pd.DataFrame, survey: Survey, config: MethodConfig,
     return replace(out, timings_s=timer.seconds)
 
 
-def _frame_ddiff(res: TrackResult, layout: Lockstep, toa: np.ndarray) -> np.ndarray:
+def frame_ddiff(res: TrackResult, layout: Lockstep, toa: np.ndarray) -> np.ndarray:
     """Return (T, E, M) toa[b] - toa[a] of each pair slot of the track (NaN where none)."""
     t = layout.take(toa, np.nan)
     ti = np.arange(t.shape[0])[:, None, None]
@@ -296,25 +344,34 @@ def _frame_ddiff(res: TrackResult, layout: Lockstep, toa: np.ndarray) -> np.ndar
     return np.where(res.pair_a >= 0, dd, np.nan)
 
 
+def frame_epochs(frames: FrameTable, est: ClockEstimate, batch: TdoaBatch,
+                 config: MethodConfig, t0: int
+                 ) -> tuple[Lockstep, np.ndarray, FrameEpochs, np.ndarray]:
+    """Return (per-tag layout, t_s (n,) seconds from ``t0`` ns, the frames as track epochs,
+    arrival times x c (n, K)) of mapped frames."""
+    toa = arrivals_m(est, batch)
+    var = anchor_variances_m2(est.var_ticks2, config.clock.rx_var_ticks2,
+                              config.measurements.clock_variance)
+    layout = lockstep(frames.tag, frames.t_ns)
+    t_s = (frames.t_ns - t0) * 1e-9
+    epochs = FrameEpochs(layout.take(t_s, np.nan), layout.take(toa, np.nan),
+                         layout.take(var, np.nan))
+    return layout, t_s, epochs, toa
+
+
 def _track_epochs(ep: Epochs, survey: Survey, config: MethodConfig, timer: StageTimer,
                   progress: Progress | None, t0: int) -> PipelineOutput:
     """Return the track of the frames of one sync-node time base."""
     snap, est, batch = solve_epochs(ep, survey, config, timer, progress)
     with timer.stage("track"):
-        toa = arrivals_m(est, batch)
-        var = anchor_variances_m2(est.var_ticks2, config.clock.rx_var_ticks2,
-                                  config.measurements.clock_variance)
         f = ep.frames
-        layout = lockstep(f.tag, f.t_ns)
-        t_s = (f.t_ns - t0) * 1e-9
-        epochs = FrameEpochs(layout.take(t_s, np.nan), layout.take(toa, np.nan),
-                             layout.take(var, np.nan))
+        layout, t_s, epochs, toa = frame_epochs(f, est, batch, config, t0)
         snaps = snapshots(layout, t_s, snap.fixes, f.tag, ep.dims)
         res = run_track(ep.anchors_m, epochs, snaps, dims=ep.dims,
                         cfg=config.track.filter_config(),
                         bounds_m=survey.bounds_m(LOST_MARGIN_M))
         src = _Source(f.t_ns, f.tag, f.seq, ep.syncs.anchors, t0)
-        out = track_output(res, layout, src, _frame_ddiff(res, layout, toa), config.track,
+        out = track_output(res, layout, src, frame_ddiff(res, layout, toa), config.track,
                            ep.dims, snap.counts)
     _log_track(out, res)
     return replace(out, clock_traces=snap.clock_traces)

@@ -69,6 +69,9 @@ class TrackParams:
     rate_hz: float = 0.0
     #: Logged samples: 1-sigma of a sample, m; 0 takes each sample's var_m2 (else window.sigma_m).
     sigma_m: float = 0.0
+    #: A streamed smoother (``--stream``) outputs an epoch once the track has run this far
+    #: past it, s: a fixed-lag RTS (docs/methods.md, "Incremental replay").
+    smooth_lag_s: float = 2.0
 
     def filter_config(self) -> TrackConfig:
         """Return the EKF configuration of these parameters."""
@@ -82,6 +85,8 @@ def validate_track(p: TrackParams, source: str) -> None:
         raise MethodError(f"{source}: track.rate_hz must be >= 0, got {p.rate_hz!r}")
     if not (math.isfinite(p.sigma_m) and p.sigma_m >= 0):
         raise MethodError(f"{source}: track.sigma_m must be >= 0, got {p.sigma_m!r}")
+    if not (math.isfinite(p.smooth_lag_s) and p.smooth_lag_s > 0):
+        raise MethodError(f"{source}: track.smooth_lag_s must be > 0, got {p.smooth_lag_s!r}")
     if p.model is MotionModel.IMM and p.mode is TrackMode.SMOOTH:
         raise MethodError(f"{source}: track.model = \"imm\" has no smoother; use a filter method "
                           "(tdoa-track, tdoa-meas-track) or model = \"cv\" / \"ca\"")

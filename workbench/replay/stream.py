@@ -199,7 +199,7 @@ def replay_stream(
     finally:
         if out is not None:
             out.close()
-    result.counts = dict(stream.counts, measurements_gated_physical=solver.gated)
+    result.counts = dict(stream.counts, **solver.counts)
     result.timings_s = timer.seconds
     result.wall_s = time.perf_counter() - t0
     result.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
