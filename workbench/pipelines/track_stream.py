@@ -247,14 +247,19 @@ class _TimeBaseTrack:
         rows.xs[at], rows.ps[at] = x[present][todo], p[present][todo]
 
     def _keep(self, rows: _Rows) -> np.ndarray:
-        """Return (n,) the rows a rate output still needs: those not out, and each tag's
-        newest epoch out (the output after it interpolates from it)."""
+        """Return (n,) the rows a rate output still needs: those not out, and per tag the
+        epochs out from the one before its next grid point on (the output interpolates
+        from them)."""
         keep = ~rows.done
-        out_live = np.flatnonzero(rows.done & rows.live)
-        if out_live.size:
-            tags = rows.tag[out_live]
-            last = {t: i for t, i in zip(tags.tolist(), out_live.tolist())}  # the newest wins
-            keep[list(last.values())] = True
+        out_live = rows.done & rows.live
+        tags = rows.tag.astype(str)
+        for name, (first, n_out) in self.grid.items():
+            mine = np.flatnonzero(out_live & (tags == name))
+            if not mine.size:
+                continue
+            tau = grid_at(first, self.rate_hz, np.array([int(n_out)]))[0]
+            before = np.flatnonzero(rows.t_s[mine] <= tau)
+            keep[mine[before[-1] if before.size else 0:]] = True
         return keep
 
     def _per_frame(self, rows: _Rows) -> PipelineOutput | None:
@@ -363,10 +368,11 @@ class TrackStream:
              batch: TdoaBatch, anchors_m: np.ndarray, names: tuple[str, ...]
              ) -> list[PipelineOutput]:
         """Return the track output made final by time base ``segment``'s next frames (its
-        earlier time bases end: they get no more frames)."""
-        outs = self.close(before=segment)
+        earlier time bases end: frames come in time order, so they get no more; a later
+        time base's SYNCs may come before an earlier one's last frames)."""
         if not len(frames.t_ns):
-            return outs
+            return []
+        outs = self.close(before=segment)
         if self.t0_ns is None:  # frames come in time order: the whole log's first frame
             self.t0_ns = int(frames.t_ns[0])
         run = self.runs.get(segment)
