@@ -71,7 +71,7 @@ class TrackParams:
     sigma_m: float = 0.0
     #: A streamed smoother (``--stream``) outputs an epoch once the track has run this far
     #: past it, s: a fixed-lag RTS (docs/methods.md, "Incremental replay").
-    smooth_lag_s: float = 2.0
+    smooth_lag_s: float = 5.0
 
     def filter_config(self) -> TrackConfig:
         """Return the EKF configuration of these parameters."""

@@ -42,6 +42,7 @@ from workbench.model.survey import Survey
 from workbench.pipelines.incremental import StreamSolver
 from workbench.pipelines.output import StageTimer
 from workbench.pipelines.registry import method_label
+from workbench.pipelines.track_params import TrackMode
 from workbench.replay.run import estimates_frame, resolve
 from workbench.replay.stream import streamable
 
@@ -64,6 +65,10 @@ def live_config(method: str, config: str | Path | None) -> tuple[Any, Any]:
     seen them), said in one warning line."""
     m, cfg = resolve(method, config)
     streamable(m, cfg)
+    if cfg.track.mode is TrackMode.SMOOTH:
+        raise MethodError(f"{m.name} cannot run live: the track smoother outputs an epoch only "
+                          "once the track has run [track] smooth_lag_s past it; use tdoa-track "
+                          "live, and tdoa-smooth on the recording")
     if cfg.clock_model is ClockModel.RTS:
         raise MethodError(f"{m.name} cannot run live: the smoothing clock waits for the SYNCs "
                           "after each frame; use a causal clock (tdoa-kf) live, and tdoa-rts "
@@ -108,11 +113,12 @@ class LivePipeline:
 
     def close(self) -> int:
         """Return the fixes published when the stream ends (every frame still held)."""
-        return sum(self._publish(run, run.stream.close()) for run in self.runs)
+        return sum(self._publish(run, run.stream.close(), last=True) for run in self.runs)
 
-    def _publish(self, run: _Run, parts: list[Any]) -> int:
+    def _publish(self, run: _Run, parts: list[Any], last: bool = False) -> int:
         n = 0
-        for out in run.solver.take(parts, run.timer):
+        outs = run.solver.take(parts, run.timer)
+        for out in outs + (run.solver.flush(run.timer) if last else []):
             est = estimates_frame(out, run.label, None)
             if not len(est):
                 continue

@@ -13,9 +13,12 @@ fix for the error statistics.
 With ``[clock] noise = "auto"`` the Kalman clock needs each column's oscillator before
 its first SYNC, so the log is read twice: a first pass assembles only the SYNC side and
 identifies the oscillators of each time base, exactly as the whole-log replay does.
-The forward-TDoA methods without a track stream (tdoa, tdoa-kf, tdoa-lps, tdoa-chan, and
-tdoa-rts as a fixed-lag smoother: ``[clock] smooth_lag_s``, 10 s, within 1e-6 m of the
-whole-log smoother on the bundled samples); the track smoothers need the whole track.
+The forward-TDoA methods stream: tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-track (the
+causal EKF carried across windows, :mod:`workbench.pipelines.track_stream`), and as
+fixed-lag smoothers tdoa-rts (``[clock] smooth_lag_s``, 10 s, within 1e-6 m of the
+whole-log smoother on the bundled samples) and tdoa-smooth (``[track] smooth_lag_s`` too,
+5 s; docs/methods.md, "Incremental replay"). The -meas- methods read the logged tdoa
+table, which the stream does not read.
 """
 
 from __future__ import annotations
@@ -43,7 +46,6 @@ from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import StreamSolver
 from workbench.pipelines.output import TRUTH_COLUMNS, PipelineOutput, StageTimer
 from workbench.pipelines.registry import Layer, Method, method_label
-from workbench.pipelines.track_params import TrackMode
 from workbench.replay.run import estimates_format, estimates_frame, resolve
 
 logger = logging.getLogger(__name__)
@@ -109,10 +111,15 @@ class _ParquetOut:
 
 
 def streamable(method: Method, config: MethodConfig) -> None:
-    if method.layer is not Layer.RADIO or config.track.mode is not TrackMode.OFF:
+    """Raise MethodError (one line, why) for a method a streamed replay cannot run."""
+    if method.layer is Layer.TDOA:
+        raise MethodError(
+            f"{method.name} cannot stream: the stream reads radio events, not the logged tdoa "
+            "table it starts from; replay it whole (or stream tdoa-track on radio events)")
+    if method.layer is not Layer.RADIO:
         raise MethodError(
             f"{method.name} cannot stream: a streamed replay runs the forward-TDoA methods "
-            "without a track (tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-rts and their "
+            "(tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-rts, tdoa-track, tdoa-smooth and their "
             "variants); replay it whole")
 
 

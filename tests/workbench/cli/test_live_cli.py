@@ -80,7 +80,8 @@ def read_survey_of(path: Path):  # type: ignore[no-untyped-def]
 @pytest.mark.parametrize(("args", "message"), [
     (["--method", "tdoa", "--speed", "-1"], "--speed must be >= 0"),
     (["--method", "tdoa-rts"], "cannot run live"),
-    (["--method", "tdoa-smooth"], "cannot stream"),
+    (["--method", "tdoa-smooth"], "cannot run live: the track smoother"),
+    (["--method", "tdoa-meas-track"], "cannot stream: the stream reads radio events"),
     (["--method", "tdoa", "--mqtt", "mqtt://"], "mqtt"),
 ])
 def test_bad_options_are_one_line_errors(args: list[str], message: str, log_path: Path,

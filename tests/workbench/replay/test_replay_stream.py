@@ -23,6 +23,8 @@ SAMPLES = Path(__file__).resolve().parents[3] / "data_samples"
     ("drone-flight", "tdoa-kf", 4.0),  # noise = "auto": identified in a first pass
     ("paper-tdoa-300ms", "tdoa-lps", 7.0),
     ("paper-tdoa-100ms", "tdoa-chan", 30.0),
+    ("drone-flight", "tdoa-track", 4.0),  # the track carried across windows
+    ("paper-tdoa-500ms", "tdoa-track", 30.0),
 ])
 def test_a_streamed_replay_writes_the_whole_log_estimates(
         tmp_path: Path, name: str, method: str, window_s: float) -> None:
@@ -52,7 +54,7 @@ def test_a_streamed_csv_matches_the_parquet(tmp_path: Path) -> None:
     assert (a["status"].astype(str).to_numpy() == b["status"].to_numpy()).all()
 
 
-@pytest.mark.parametrize("method", ["tdoa-smooth", "tdoa-meas", "twr-ekf"])
+@pytest.mark.parametrize("method", ["tdoa-meas-track", "tdoa-meas", "twr-ekf"])
 def test_methods_that_need_the_whole_log_are_refused(method: str) -> None:
     with pytest.raises(MethodError, match="cannot stream"):
         replay_stream(SAMPLES / "paper-tdoa-300ms.mcap", method)
