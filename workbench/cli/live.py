@@ -32,8 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 description="Play a recorded log through the live pipeline.")
     p.add_argument("log", type=Path, metavar="LOG", help="a uwb-workbench log (.mcap)")
     p.add_argument("--method", default="tdoa-kf", metavar="METHOD[,METHOD]",
-                   help="causal TDoA methods to run (tdoa, tdoa-kf, tdoa-lps, tdoa-chan; "
-                        "default tdoa-kf)")
+                   help="causal TDoA methods to run (tdoa, tdoa-kf, tdoa-lps, tdoa-chan, "
+                        "tdoa-track; default tdoa-kf)")
     p.add_argument("--speed", type=float, default=1.0, metavar="X",
                    help="session seconds per wall second (default 1: real time; 0: no wait)")
     p.add_argument("--config", type=Path, metavar="VARIANT.toml", help="parameter overrides")

@@ -90,8 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stream", nargs="?", type=float, const=30.0, default=None,
                    metavar="WINDOW_S",
                    help="replay in bounded memory: read and solve in windows of WINDOW_S "
-                        "(default 30 s), estimates written as they come; causal forward-TDoA "
-                        "methods, no Rerun recording")
+                        "(default 30 s), estimates written as they come; the forward-TDoA "
+                        "methods on radio events (tdoa, tdoa-kf, tdoa-lps, tdoa-chan, "
+                        "tdoa-track; tdoa-rts and tdoa-smooth as fixed-lag smoothers), no "
+                        "Rerun recording")
     for sink in SINKS:
         sink.add_arguments(p)
     add_rerun_arguments(p)

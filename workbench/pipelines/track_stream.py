@@ -300,9 +300,8 @@ class _TimeBaseTrack:
         d = self.details
         if d is None:  # nothing filtered yet
             return None
-        details = pair_details(*(d.cols[k][sel] for k in ("pa", "pb", "ddiff", "sig", "rej",
-                                                            "innov")),
-                               fix_row, self.names)
+        w = d.take(sel)
+        details = pair_details(w.pa, w.pb, w.ddiff, w.sig, w.rej, w.innov, fix_row, self.names)
         self.details = d.take(np.setdiff1d(np.arange(len(d)), sel))
         if not len(tau):
             return None

@@ -547,7 +547,8 @@ def _compiled_pairs(anchors: np.ndarray, pairs: PairEpochs, snaps: Snapshots, di
         f64(np.where(ok, pairs.b, 0), np.int64), f64(np.where(ok, pairs.z_m, 0.0), float),
         f64(np.where(ok, pairs.var_m2, 1.0), float), f64(ok),
         *_snapshot_args(pairs.t_s, snaps, dims), *bounds, *_kernel_params(cfg, dims),
-        carry.x, carry.p, carry.flt, carry.ints, out_x, out_p, out_xp, out_pp, dt_all, segment, live, innov, sig, rej, lost, q_scale)
+        carry.x, carry.p, carry.flt, carry.ints, out_x, out_p, out_xp, out_pp, dt_all, segment,
+        live, innov, sig, rej, lost, q_scale)
     valid = live & ok
     return TrackResult(out_x, out_p, out_xp, out_pp, dt_all, segment, live,
                        np.where(valid, pairs.a, -1)[..., None],

@@ -54,13 +54,14 @@ def test_a_log_played_live_to_a_rerun_file(tmp_path: Path, log_path: Path,
     assert not [r for r in caplog.records if "could not be sent" in r.getMessage()]
 
 
-def test_the_live_pipeline_publishes_the_streamed_replays_fixes(tmp_path: Path,
-                                                                log_path: Path) -> None:
+@pytest.mark.parametrize("method", ["tdoa-kf", "tdoa-track"])
+def test_the_live_pipeline_publishes_the_streamed_replays_fixes(tmp_path: Path, log_path: Path,
+                                                                method: str) -> None:
     variant = {"clock": {"noise": "tcxo"}}
-    replay_stream(log_path, "tdoa-kf", config=variant, estimates=tmp_path / "s.parquet")
+    replay_stream(log_path, method, config=variant, estimates=tmp_path / "s.parquet")
     want = pd.read_parquet(tmp_path / "s.parquet")
     assert (want["status"] == "ok").mean() > 0.8
-    pipe = LivePipeline(read_survey_of(log_path), ["tdoa-kf"], LiveOutputs([]))
+    pipe = LivePipeline(read_survey_of(log_path), [method], LiveOutputs([]))
     pipe.keep = True
     for w in iter_windows(log_path, 10 * WINDOW_NS, tables={"rx", "tx", "boot"}):
         pipe.push(w.table("rx"), w.table("tx"), w.table("boot"), w.end_ns)

@@ -16,10 +16,11 @@ import pytest
 from workbench.clocks.base import NoiseSource
 from workbench.epochs.assembly import EpochStream, stream_windows
 from workbench.logformat.reader import Log, read_log
+from workbench.model.errors import MethodError
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import StreamSolver, run_windowed
 from workbench.pipelines.output import PipelineOutput, StageTimer
-from workbench.pipelines.registry import get_method
+from workbench.pipelines.registry import configure, get_method
 from workbench.pipelines.tdoa_track import run_radio_track
 from workbench.sim.scenario import parse_scenario
 from workbench.sim.session import deliver_world, write_log
@@ -192,3 +193,9 @@ def test_the_smoother_holds_only_the_lags_worth_of_track(samples: dict[str, Log]
     # clock's own lag (frames come in up to [clock] smooth_lag_s late, in bursts)
     assert max(spans) <= lag_s + window_s + 0.5
     assert max(spans) >= lag_s - 0.5
+
+
+@pytest.mark.parametrize("lag", [0.0, -1.0, float("nan")])
+def test_a_smoothing_lag_that_is_not_positive_is_refused(lag: float) -> None:
+    with pytest.raises(MethodError, match="track.smooth_lag_s must be > 0"):
+        configure(get_method("tdoa-smooth"), {"track": {"smooth_lag_s": lag}})
