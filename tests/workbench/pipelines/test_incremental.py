@@ -9,39 +9,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.support.stream_logs import TDOA_SAMPLES, faulty_log, tdoa_samples
 from workbench.clocks.base import NoiseSource
 from workbench.clocks.noise import column_params
 from workbench.epochs.assembly import assemble_epochs
-from workbench.logformat.reader import Log, read_log
+from workbench.logformat.reader import Log
 from workbench.model.errors import MethodError
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import run_windowed
 from workbench.pipelines.output import PipelineOutput
 from workbench.pipelines.registry import get_method
 from workbench.pipelines.tdoa_raw import run_radio
-from workbench.sim.scenario import parse_scenario
-from workbench.sim.session import deliver_world, write_log
-from workbench.sim.world import simulate
 
 SAMPLES = Path(__file__).resolve().parents[3] / "data_samples"
-TDOA_SAMPLES = ("paper-tdoa-100ms", "paper-tdoa-300ms", "paper-tdoa-500ms", "drone-flight")
 METHODS = ("tdoa", "tdoa-kf", "tdoa-lps", "tdoa-chan")
-#: An anchor reboot, a sync-node reboot (a second time base) and lost lines; the 40-bit
-#: counters wrap every 17.2 s, so each node wraps at least once in 40 s.
-FAULTS = """
-[[reboot]]
-node = "A2"
-at_s = 12.0
-down_s = 0.5
-
-[[reboot]]
-node = "S0"
-at_s = 26.0
-down_s = 0.3
-
-[link]
-lose_line_prob = 0.02
-"""
 
 
 def _config(method: str) -> MethodConfig:
@@ -76,17 +57,12 @@ def _check(log: Log, method: str, window_s: float) -> PipelineOutput:
 
 @pytest.fixture(scope="module")
 def samples() -> dict[str, Log]:
-    return {name: read_log(SAMPLES / f"{name}.mcap") for name in TDOA_SAMPLES}
+    return tdoa_samples()
 
 
 @pytest.fixture(scope="module")
 def faulty(tmp_path_factory: pytest.TempPathFactory) -> Log:
-    text = (SAMPLES / "paper-tdoa-100ms.toml").read_text(encoding="utf-8")
-    text = text.replace("duration_s = 120.0", "duration_s = 40.0") + FAULTS
-    world = simulate(parse_scenario(text))
-    path = tmp_path_factory.mktemp("faulty") / "faulty.mcap"
-    write_log(path, world, deliver_world(world))
-    return read_log(path)
+    return faulty_log(tmp_path_factory.mktemp("faulty"), 40.0)
 
 
 @pytest.mark.parametrize("method", METHODS)

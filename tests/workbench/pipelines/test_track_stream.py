@@ -13,38 +13,19 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from tests.support.stream_logs import TDOA_SAMPLES, faulty_log, tdoa_samples
 from workbench.clocks.base import NoiseSource
 from workbench.epochs.assembly import EpochStream, stream_windows
-from workbench.logformat.reader import Log, read_log
+from workbench.logformat.reader import Log
 from workbench.model.errors import MethodError
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import StreamSolver, run_windowed
 from workbench.pipelines.output import PipelineOutput, StageTimer
 from workbench.pipelines.registry import configure, get_method
 from workbench.pipelines.tdoa_track import run_radio_track
-from workbench.sim.scenario import parse_scenario
-from workbench.sim.session import deliver_world, write_log
-from workbench.sim.world import simulate
 from workbench.tracks.motion import MotionModel
 
 SAMPLES = Path(__file__).resolve().parents[3] / "data_samples"
-TDOA_SAMPLES = ("paper-tdoa-100ms", "paper-tdoa-300ms", "paper-tdoa-500ms", "drone-flight")
-#: An anchor reboot (a clock column more mid-track), a sync-node reboot (a second time base,
-#: whose SYNCs come before the first one's last frames) and lost lines.
-FAULTS = """
-[[reboot]]
-node = "A2"
-at_s = 12.0
-down_s = 0.5
-
-[[reboot]]
-node = "S0"
-at_s = 26.0
-down_s = 0.3
-
-[link]
-lose_line_prob = 0.02
-"""
 #: The fixed-lag smoother's largest difference from the whole-log one. Measured with the
 #: default 5 s lag: 6.6e-7 m (drone flight), 2.2e-7 m (paper 500 ms), 3e-9 m (paper 300 ms),
 #: 3e-14 m (the faulty log), windows of 0.137 s to 7 s. The difference falls about 30x per
@@ -95,67 +76,60 @@ def _assert_same(whole: PipelineOutput, windowed: PipelineOutput, at_rate: bool)
     assert whole.counts == windowed.counts
 
 
+def _runs(log: Log, window_s: float, cfg: MethodConfig) -> tuple[PipelineOutput, PipelineOutput]:
+    """Return the whole-log track and the track in windows of ``window_s``."""
+    assert log.survey is not None
+    return (run_radio_track(log.rx, log.tx, log.survey, cfg, boot=log.boot),
+            run_windowed(log.rx, log.tx, log.survey, cfg, window_s, boot=log.boot))
+
+
 def _check(log: Log, window_s: float, method: str = "tdoa-track", **track: object
            ) -> PipelineOutput:
-    assert log.survey is not None
     cfg = _config(method, **track)
-    whole = run_radio_track(log.rx, log.tx, log.survey, cfg, boot=log.boot)
-    windowed = run_windowed(log.rx, log.tx, log.survey, cfg, window_s, boot=log.boot)
+    whole, windowed = _runs(log, window_s, cfg)
     _assert_same(whole, windowed, cfg.track.rate_hz > 0)
     return whole
 
 
 @pytest.fixture(scope="module")
-def samples() -> dict[str, Log]:
-    return {name: read_log(SAMPLES / f"{name}.mcap") for name in TDOA_SAMPLES}
-
-
-@pytest.fixture(scope="module")
-def faulty(tmp_path_factory: pytest.TempPathFactory) -> Log:
-    text = (SAMPLES / "paper-tdoa-100ms.toml").read_text(encoding="utf-8")
-    text = text.replace("duration_s = 120.0", "duration_s = 30.0") + FAULTS
-    world = simulate(parse_scenario(text))
-    path = tmp_path_factory.mktemp("faulty") / "faulty.mcap"
-    write_log(path, world, deliver_world(world))
-    return read_log(path)
+def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Log]:
+    """Every bundled TDoA sample, and 30 s of the faulty session as "faulty"."""
+    return {**tdoa_samples(), "faulty": faulty_log(tmp_path_factory.mktemp("faulty"), 30.0)}
 
 
 @pytest.mark.parametrize("name", TDOA_SAMPLES)
 def test_seven_second_windows_give_the_whole_log_track_on_every_sample(
-        samples: dict[str, Log], name: str) -> None:
-    out = _check(samples[name], 7.0)
+        logs: dict[str, Log], name: str) -> None:
+    out = _check(logs[name], 7.0)
     assert (out.fixes.status == "ok").mean() > 0.9
 
 
 @pytest.mark.parametrize("window_s", [0.137, 7.0])
 def test_windows_give_the_whole_log_track_across_reboots_and_lost_lines(
-        faulty: Log, window_s: float) -> None:
-    out = _check(faulty, window_s)
+        logs: dict[str, Log], window_s: float) -> None:
+    out = _check(logs["faulty"], window_s)
     assert out.counts["sync_clock_segments"] == 2  # two tracks: one per time base
     assert out.counts["clock_columns"] > 3  # A2's second power-up: a column more mid-track
     assert (out.fixes.status == "ok").mean() > 0.9
 
 
-def test_a_rate_grid_in_short_windows_is_the_whole_log_grid(faulty: Log) -> None:
-    out = _check(faulty, 0.137, rate_hz=10.0)
+def test_a_rate_grid_in_short_windows_is_the_whole_log_grid(logs: dict[str, Log]) -> None:
+    out = _check(logs["faulty"], 0.137, rate_hz=10.0)
     assert len(out.t_ns) > 250 and len(out.measurements) > 0
 
 
 def test_a_fast_rate_grid_is_the_whole_log_grid_on_the_drone_flight(
-        samples: dict[str, Log]) -> None:
-    out = _check(samples["drone-flight"], 7.0, rate_hz=50.0)
+        logs: dict[str, Log]) -> None:
+    out = _check(logs["drone-flight"], 7.0, rate_hz=50.0)
     assert (np.diff(out.t_ns[out.tag == out.tag[0]]) > 0).all()
 
 
-def test_the_imm_track_streams_as_the_whole_log_one(samples: dict[str, Log]) -> None:
-    _check(samples["paper-tdoa-300ms"], 3.0, model=MotionModel.IMM)
+def test_the_imm_track_streams_as_the_whole_log_one(logs: dict[str, Log]) -> None:
+    _check(logs["paper-tdoa-300ms"], 3.0, model=MotionModel.IMM)
 
 
 def _smooth_difference(log: Log, window_s: float) -> float:
-    assert log.survey is not None
-    cfg = _config("tdoa-smooth")
-    whole = run_radio_track(log.rx, log.tx, log.survey, cfg, boot=log.boot)
-    windowed = run_windowed(log.rx, log.tx, log.survey, cfg, window_s, boot=log.boot)
+    whole, windowed = _runs(log, window_s, _config("tdoa-smooth"))
     np.testing.assert_array_equal(whole.t_ns, windowed.t_ns)
     np.testing.assert_array_equal(whole.fixes.status, windowed.fixes.status)
     d = np.nan_to_num(whole.fixes.xyz_m - windowed.fixes.xyz_m)
@@ -165,17 +139,17 @@ def _smooth_difference(log: Log, window_s: float) -> float:
 @pytest.mark.parametrize(("name", "window_s"), [("drone-flight", 7.0),
                                                 ("paper-tdoa-500ms", 3.0)])
 def test_the_fixed_lag_smoother_stays_within_its_bound(
-        samples: dict[str, Log], name: str, window_s: float) -> None:
-    d = _smooth_difference(samples[name], window_s)
+        logs: dict[str, Log], name: str, window_s: float) -> None:
+    d = _smooth_difference(logs[name], window_s)
     assert 0 < d < SMOOTH_BOUND_M  # 0 would mean it smoothed the whole track
 
 
-def test_the_fixed_lag_smoother_in_short_windows_across_reboots(faulty: Log) -> None:
-    assert _smooth_difference(faulty, 0.137) < SMOOTH_BOUND_M
+def test_the_fixed_lag_smoother_in_short_windows_across_reboots(logs: dict[str, Log]) -> None:
+    assert _smooth_difference(logs["faulty"], 0.137) < SMOOTH_BOUND_M
 
 
-def test_the_smoother_holds_only_the_lags_worth_of_track(samples: dict[str, Log]) -> None:
-    log = samples["drone-flight"]
+def test_the_smoother_holds_only_the_lags_worth_of_track(logs: dict[str, Log]) -> None:
+    log = logs["drone-flight"]
     assert log.survey is not None
     cfg = _config("tdoa-smooth")
     window_s, lag_s = 2.0, cfg.track.smooth_lag_s
