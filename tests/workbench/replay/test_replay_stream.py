@@ -82,3 +82,14 @@ def test_the_smoothing_clock_streams_as_a_fixed_lag_smoother(tmp_path: Path) -> 
     d = np.nan_to_num(got[["x_m", "y_m", "z_m"]].to_numpy() -
                       want.estimates[["x_m", "y_m", "z_m"]].to_numpy())
     assert np.abs(d).max() < 1e-6
+
+
+def test_the_track_smoother_streams_as_a_fixed_lag_smoother(tmp_path: Path) -> None:
+    path = SAMPLES / "drone-flight.mcap"  # both lags: the clock's 10 s, the track's 5 s
+    replay_stream(path, "tdoa-smooth", estimates=tmp_path / "s.parquet", window_s=10.0)
+    got, want = pd.read_parquet(tmp_path / "s.parquet"), replay(read_log(path), "tdoa-smooth")
+    np.testing.assert_array_equal(got["t_ns"], want.estimates["t_ns"])
+    np.testing.assert_array_equal(got["status"].astype(str), want.estimates["status"].astype(str))
+    d = np.nan_to_num(got[["x_m", "y_m", "z_m"]].to_numpy() -
+                      want.estimates[["x_m", "y_m", "z_m"]].to_numpy())
+    assert np.abs(d).max() < 1e-5  # measured 3e-9 m; docs/methods.md, "Incremental replay"
