@@ -23,6 +23,8 @@ SAMPLES = Path(__file__).resolve().parents[3] / "data_samples"
     ("drone-flight", "tdoa-kf", 4.0),  # noise = "auto": identified in a first pass
     ("paper-tdoa-300ms", "tdoa-lps", 7.0),
     ("paper-tdoa-100ms", "tdoa-chan", 30.0),
+    ("drone-flight", "tdoa-track", 4.0),  # the track carried across windows
+    ("paper-tdoa-500ms", "tdoa-track", 30.0),
 ])
 def test_a_streamed_replay_writes_the_whole_log_estimates(
         tmp_path: Path, name: str, method: str, window_s: float) -> None:
@@ -52,7 +54,7 @@ def test_a_streamed_csv_matches_the_parquet(tmp_path: Path) -> None:
     assert (a["status"].astype(str).to_numpy() == b["status"].to_numpy()).all()
 
 
-@pytest.mark.parametrize("method", ["tdoa-smooth", "tdoa-meas", "twr-ekf"])
+@pytest.mark.parametrize("method", ["tdoa-meas-track", "tdoa-meas", "twr-ekf", "tdoa-smooth"])
 def test_methods_that_need_the_whole_log_are_refused(method: str) -> None:
     with pytest.raises(MethodError, match="cannot stream"):
         replay_stream(SAMPLES / "paper-tdoa-300ms.mcap", method)
@@ -97,3 +99,17 @@ def test_a_stream_on_worker_processes_gives_the_same_estimates(
     pd.testing.assert_frame_equal(got.drop(columns=["tag", "method", "status"]),
                                   want.estimates.drop(columns=["tag", "method", "status"]))
     np.testing.assert_array_equal(got["status"].astype(str), want.estimates["status"].astype(str))
+
+
+def test_the_track_smoother_streams_as_a_fixed_lag_smoother(tmp_path: Path) -> None:
+    path = SAMPLES / "drone-flight.mcap"  # both lags: the clock's 10 s, the track's 5 s
+    rts = {"track": {"smoother": "rts"}}  # the two-filter smoother does not stream
+    replay_stream(path, "tdoa-smooth", config=rts, estimates=tmp_path / "s.parquet",
+                  window_s=10.0)
+    got = pd.read_parquet(tmp_path / "s.parquet")
+    want = replay(read_log(path), "tdoa-smooth", config=rts)
+    np.testing.assert_array_equal(got["t_ns"], want.estimates["t_ns"])
+    np.testing.assert_array_equal(got["status"].astype(str), want.estimates["status"].astype(str))
+    d = np.nan_to_num(got[["x_m", "y_m", "z_m"]].to_numpy() -
+                      want.estimates[["x_m", "y_m", "z_m"]].to_numpy())
+    assert np.abs(d).max() < 1e-5  # measured 3e-9 m; docs/methods.md, "Incremental replay"
