@@ -270,6 +270,15 @@ class Chunk:
 
 
 @dataclass(frozen=True, slots=True)
+class Idle:
+    """A read of a gateway that found nothing until ``t_ns``: every byte it sent before
+    then has been queued (a live pipeline's watermark for a quiet gateway)."""
+
+    gateway: str
+    t_ns: int
+
+
+@dataclass(frozen=True, slots=True)
 class LinkChange:
     """A gateway's port went away (``up`` False, with a reason) or came back."""
 
@@ -312,11 +321,12 @@ class PortReader(threading.Thread):
     def __init__(
         self,
         spec: PortSpec,
-        out: queue.Queue[Chunk | LinkChange],
+        out: queue.Queue[Chunk | LinkChange | Idle],
         stop: threading.Event,
         first: serial.SerialBase | None = None,
         backoff: Backoff | None = None,
         first_error: str = "",
+        idle_s: float | None = None,
     ) -> None:
         super().__init__(name=f"read-{spec.gateway}", daemon=True)
         self.spec, self.out, self.stop = spec, out, stop
@@ -327,6 +337,8 @@ class PortReader(threading.Thread):
         self.connections = 0 if first is None else 1
         self._ser = first
         self._warned = bool(first_error)
+        #: live: reads time out after this and put an :class:`Idle` (None: no Idle items)
+        self.idle_s = idle_s
 
     def run(self) -> None:
         try:
@@ -379,14 +391,18 @@ class PortReader(threading.Thread):
     def _pump(self, ser: serial.SerialBase) -> str | None:
         """Return why the port failed, or None when stopped; forwards every byte read."""
         by_socket = isinstance(ser, protocol_socket.Serial)
-        put, gateway = self.out.put, self.spec.gateway
+        put, gateway, idle = self.out.put, self.spec.gateway, self.idle_s is not None
         try:
+            if self.idle_s is not None:
+                ser.timeout = self.idle_s
             while not self.stop.is_set():
                 size = SOCKET_READ_BYTES if by_socket else max(1, ser.in_waiting)
                 data = ser.read(size)
                 if data:
                     put(Chunk(gateway, time.time_ns(), data))
                     self.last_data_s = time.monotonic()
+                elif idle:
+                    put(Idle(gateway, time.time_ns()))
             self._drain(ser, by_socket)
         except (OSError, serial.SerialException) as err:
             return describe(err)

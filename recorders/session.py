@@ -32,6 +32,7 @@ import serial
 from recorders.errors import PortError, RecorderError
 from recorders.ports import (
     Chunk,
+    Idle,
     LinkChange,
     OpenFailure,
     PortReader,
@@ -54,8 +55,11 @@ _END = object()
 #: At most this many queued items are taken at once, and merged into one chunk.
 _MAX_TAKE = 8192
 _MAX_RUN = 4096
-#: Host time after which a live recording parses a gateway's reads, ns.
-_LIVE_PARSE_NS = 20_000_000
+#: A live recording parses every read at once (ns of host time to defer parsing), takes the
+#: queue without waiting for reads to pile up, and has each reader report a quiet port
+#: after this many seconds (an :class:`~recorders.ports.Idle`: the pipeline's watermark).
+_LIVE_PARSE_NS = 0
+_LIVE_IDLE_S = 0.005
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,7 +145,7 @@ def coalesce(items: list[object], window_ns: int) -> list[object]:
                 close(item.gateway)
             runs.setdefault(item.gateway, []).append(item)
             continue
-        if isinstance(item, LinkChange):
+        if isinstance(item, LinkChange | Idle):
             close(item.gateway)
         else:
             for gateway in list(runs):
@@ -220,6 +224,10 @@ class _WriterThread(threading.Thread):
         if isinstance(item, Chunk):
             w.write_raw(item.gateway, item.t_ns, item.data)
             self._last_data = time.monotonic()
+        elif isinstance(item, Idle):
+            if self.tap is not None:  # the rows read before it first, then the watermark
+                w.parse_pending(item.gateway)
+                self._tapped(Batch(item.gateway, item.t_ns, {}))
         elif isinstance(item, LinkChange):
             if item.up:
                 w.mark_reconnect(item.gateway, item.t_ns)
@@ -267,7 +275,7 @@ class Recorder:
         _check_output(self.cfg.out, self.cfg.overwrite)
         first = _first_open(self.cfg.ports)
         try:
-            # a live pipeline gets the lines parsed every 20 ms, not every 0.5 s
+            # a live pipeline gets the lines parsed at once, not every 0.5 s
             writer = LogWriter(self.cfg.out, survey=self.cfg.survey, source="uwb-record",
                                parse_window_ns=PARSE_WINDOW_NS if self.cfg.tap is None
                                else _LIVE_PARSE_NS)
@@ -276,12 +284,15 @@ class Recorder:
             raise
         for spec, (ser, _) in zip(self.cfg.ports, first, strict=True):
             writer.add_gateway(spec.gateway, spec.url, connected=ser is not None)
+        live = self.cfg.tap is not None
         self._writer = _WriterThread(writer, self._inbox, self.stop, self.cfg.flush_interval_s,
-                                     self.cfg.coalesce_s, self.cfg.batch_s, self.cfg.tap)
+                                     self.cfg.coalesce_s, 0.0 if live else self.cfg.batch_s,
+                                     self.cfg.tap)
         self._writer.start()
-        inbox: queue.Queue[Chunk | LinkChange] = self._inbox  # type: ignore[assignment]
+        inbox: queue.Queue[Chunk | LinkChange | Idle] = self._inbox  # type: ignore[assignment]
         for spec, (ser, why) in zip(self.cfg.ports, first, strict=True):
-            self._readers.append(PortReader(spec, inbox, self.stop, ser, first_error=why))
+            self._readers.append(PortReader(spec, inbox, self.stop, ser, first_error=why,
+                                            idle_s=_LIVE_IDLE_S if live else None))
         self._t0 = time.monotonic()
         for r in self._readers:
             r.start()

@@ -28,6 +28,13 @@ With every source of an epoch or frame within ``lag`` of its first, the frames a
 rows are those of the whole-log assembly, with the column layout above. A source later
 than that is counted (``sync_receptions_late``) and left out. Defaults: ``lag`` = three
 frame gaps (1.5 s).
+
+A live stream (``complete=True``) hands a frame or SYNC epoch out as soon as it is
+complete (:mod:`workbench.epochs.delivery`: every gateway that carries one of its anchors
+has reported it from all of them or delivered a later row), after every SYNC epoch and
+frame before it; the waits above remain for a gateway that has gone quiet, and for SYNC
+epochs while RX SYNC lines wait for their TX SYNC. A report of a frame already handed out
+(a duplicate line) is dropped and counted (:attr:`EpochStream.reports_late`).
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ import pandas as pd
 
 from workbench.clocks.base import SyncTable
 from workbench.epochs.corrections import power_bias_ticks
+from workbench.epochs.delivery import Deliveries
 from workbench.epochs.params import EpochParams
 from workbench.epochs.tables import codes_of, column_rows
 from workbench.epochs.tdoa import (
@@ -70,6 +78,11 @@ class _OpenSync:
 
     t_ns: int
     rx: dict[int, float] = field(default_factory=dict)
+    #: the anchors that heard it (NLOS receptions too), the latest host time of its rows,
+    #: and whether the sync node's TX SYNC of it is in (a live stream's completion rule)
+    heard: set[int] = field(default_factory=set)
+    last_ns: int = np.iinfo(np.int64).min
+    tx: bool = False
 
 
 @dataclass
@@ -125,9 +138,12 @@ class EpochStream:
         nlos_gap_db: float = 0.0,
         lag_ns: int | None = None,
         ranges: bool = True,
+        complete: bool = False,
     ) -> None:
         self.survey, self.params, self.tag, self.nlos_gap_db = survey, params, tag, nlos_gap_db
         self.ranges = ranges
+        #: hand frames and SYNC epochs out once complete (live), not after the fixed waits
+        self.complete = complete
         self.gap_ns = int(params.frame_gap_ms * 1e6)
         self.lag_ns = default_lag_ns(params) if lag_ns is None else lag_ns
         if self.lag_ns < 2 * self.gap_ns:
@@ -163,6 +179,11 @@ class EpochStream:
              "range_reports_nlos", "sync_receptions_nlos", "frames", "syncs",
              "sync_receptions", "sync_receptions_unmatched", "sync_receptions_late"), 0)
         self._end = np.iinfo(np.int64).min
+        self._deliveries = Deliveries(self.anchors)
+        #: frames handed out lately, (tag code, seq, latest report host time) rows
+        self._handed = np.empty((0, 3), dtype=np.int64)
+        #: RANGE reports of frames already handed out (a live stream's), left out
+        self.reports_late = 0
 
     # -- the column layout -------------------------------------------------------------
 
@@ -198,6 +219,8 @@ class EpochStream:
             self.sync = self._pick_sync_node(rx, frames)
         of_row, local = self._anchor_rows(rx, tx, boot)
         nlos = nlos_mask(rx, self.nlos_gap_db)
+        if self.complete:
+            self._deliveries.note(rx, tx, boot, self.sync)
         self._heard |= set(self._values(rx["node"], frames >= 0))
         if self.sync is not None:
             is_sync_rx = (frames == 1) & (codes_of(rx["src"], [self.sync]) == 0) & (of_row >= 0)
@@ -358,6 +381,8 @@ class EpochStream:
             np.minimum.at(first_t, inverse, t_ns)
             for s, k, t in zip(keys[:, 0].tolist(), keys[:, 1].tolist(), first_t.tolist()):
                 self._source(s, k, t)
+            if self.complete:
+                self._note_sources(src_seg, src_tick, t_ns, len(tx_rows))
         n_tx = len(tx_rows)
         for i, row in enumerate(with_extra.tolist()):
             self._reception(src_seg[n_tx + i], src_tick[n_tx + i], row, of_row, local, nlos)
@@ -390,12 +415,22 @@ class EpochStream:
         if segment < len(self._seg_start) and t_ns < self._seg_start[segment]:
             self._seg_start[segment] = t_ns
 
+    def _note_sources(self, seg: np.ndarray, tick: np.ndarray, t_ns: np.ndarray,
+                      n_tx: int) -> None:
+        """Note each open epoch's latest source time and whether its TX SYNC is in."""
+        for i, (s, k, t) in enumerate(zip(seg.tolist(), tick.tolist(), t_ns.tolist())):
+            ep = self._sync_open.get((s, k))
+            if ep is not None:
+                ep.last_ns = max(ep.last_ns, t)
+                ep.tx |= i < n_tx
+
     def _reception(self, segment: int, tick: int, row: int, of_row: np.ndarray,
                    local: np.ndarray, nlos: np.ndarray) -> None:
         ep = self._sync_open.get((int(segment), int(tick)))
         if ep is None:
             self.counts["sync_receptions_late"] += 1
             return
+        ep.heard.add(self._column_anchor[int(of_row[row])])
         if not nlos[row]:
             ep.rx[int(of_row[row])] = float(local[row])
 
@@ -439,9 +474,11 @@ class EpochStream:
         horizon = self._end - (self.lag_ns - self.gap_ns)
         out: dict[int, list[tuple[int, _OpenSync]]] = {}
         blocked: set[int] = set()
+        done = self._complete_syncs() if self.complete and not closing else set()
         for seg, tick in sorted(self._sync_open):
             ep = self._sync_open[(seg, tick)]
-            if seg in blocked or (not closing and ep.t_ns >= horizon):
+            if seg in blocked or (not closing and ep.t_ns >= horizon
+                                  and (seg, tick) not in done):
                 blocked.add(seg)
                 continue
             out.setdefault(seg, []).append((tick, ep))
@@ -450,6 +487,20 @@ class EpochStream:
                 del self._sync_open[(seg, tick)]
             self._sync_done[seg] = eps[-1][0]
         return out
+
+    def _complete_syncs(self) -> set[tuple[int, int]]:
+        """Return the open epochs no gateway can add to (none while RX SYNCs wait for their
+        TX SYNC: those may join any of them)."""
+        if self._deferred is not None and len(self._deferred):
+            return set()
+        keys = list(self._sync_open)
+        heard = np.zeros((len(keys), len(self.anchors)), dtype=bool)
+        for i, key in enumerate(keys):
+            heard[i, list(self._sync_open[key].heard)] = True
+        eps = [self._sync_open[k] for k in keys]
+        ok = self._deliveries.complete(heard, np.array([e.last_ns for e in eps], dtype=np.int64),
+                                       np.array([e.tx for e in eps], dtype=bool))
+        return {k for k, done in zip(keys, ok.tolist()) if done}
 
     def _sync_table(self, segment: int, eps: list[tuple[int, _OpenSync]]) -> SyncTable:
         c_count = self.n_columns
@@ -476,11 +527,29 @@ class EpochStream:
         self.counts["range_reports_unsurveyed"] += int((is_range & ~node_known).sum())
         self.counts["range_reports_nlos"] += int((is_range & nlos & (of_row >= 0)).sum())
         rows = np.flatnonzero(is_range & ~nlos & (of_row >= 0))
-        self._reports = self._reports + _Reports(
+        new = _Reports(
             self._tag_codes(rx["src"], rows),
             rx["seq"].to_numpy()[rows].astype(np.int64),
             rx["t_ns"].to_numpy()[rows].astype(np.int64),
             of_row[rows], local[rows], rx["rxp_dbm"].to_numpy(dtype=float)[rows])
+        if self.complete:
+            new = self._without_handed(new)
+        self._reports = self._reports + new
+
+    def _without_handed(self, new: _Reports) -> _Reports:
+        """Return the reports that belong to no frame handed out (within a frame gap of its
+        latest report), counting the others in :attr:`reports_late`."""
+        h = self._handed[self._handed[:, 2] >= self._end - 2 * self.gap_ns]
+        self._handed = h
+        if not len(h) or not len(new.tag):
+            return new
+        key = new.tag << 32 | (new.seq & 0xFFFFFFFF)
+        hkey = h[:, 0] << 32 | (h[:, 1] & 0xFFFFFFFF)
+        order = np.argsort(hkey, kind="stable")
+        at = order[np.minimum(np.searchsorted(hkey[order], key), len(h) - 1)]
+        late = (hkey[at] == key) & (new.t_ns - h[at, 2] <= self.gap_ns)
+        self.reports_late += int(late.sum())
+        return new.rows(np.flatnonzero(~late)) if late.any() else new
 
     def _ready_frames(self, closing: bool) -> FrameTable:
         """Return the frames ready to hand out (time order) and carry the other reports."""
@@ -497,6 +566,8 @@ class EpochStream:
         first_t = rep.t_ns[firsts]
         if closing:
             ready = np.ones(n_frames, dtype=bool)
+        elif self.complete:
+            ready = self._complete_frames(rep, frame, first_t, last_t)
         else:
             is_open = self._end - last_t <= self.gap_ns
             oldest_open = first_t[is_open].min(initial=_NO_TIME)
@@ -522,9 +593,27 @@ class EpochStream:
         rx_ticks[cell], rxp[cell] = rep.local[idx], rep.rxp[idx]
         first = fr_first[by_time]
         self.counts["frames"] += n_out
+        if self.complete and n_out:
+            last_out = last_t[ready][by_time]
+            self._handed = np.concatenate([self._handed, np.column_stack(
+                [rep.tag[first], rep.seq[first], last_out])])
         return FrameTable(rep.t_ns[first], names.astype(object)[tag_code[first]],
                           rep.seq[first], rx_ticks.reshape(n_out, c_count),
                           rxp.reshape(n_out, c_count))
+
+    def _complete_frames(self, rep: _Reports, frame: np.ndarray, first_t: np.ndarray,
+                         last_t: np.ndarray) -> np.ndarray:
+        """Return (frames,) True for the frames a live stream hands out now: closed (the
+        fixed wait) or complete, after every SYNC epoch still open and every frame not
+        ready that came before them."""
+        heard = np.zeros((len(first_t), len(self.anchors)), dtype=bool)
+        heard[frame, np.array(self._column_anchor, dtype=np.int64)[rep.column]] = True
+        closed = (self._end - last_t > self.gap_ns) & (first_t < self._end - self.lag_ns)
+        ready = closed | self._deliveries.complete(heard, last_t)
+        hold = min([ep.t_ns for ep in self._sync_open.values()],
+                   default=_NO_TIME)
+        hold = min(hold, int(first_t[~ready].min(initial=_NO_TIME)))
+        return ready & (first_t < hold)
 
     # -- handing out -------------------------------------------------------------------
 

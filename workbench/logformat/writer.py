@@ -194,6 +194,13 @@ class LogWriter:
         self._tick(t_ns)
         return batch
 
+    def parse_pending(self, gateway: str) -> None:
+        """Parse the gateway's deferred raw chunks now (a live tap then has every row read
+        so far)."""
+        self._ingest_of(gateway)
+        if self._unparsed.get(gateway):
+            self._parse_unparsed(gateway)
+
     def _parse_unparsed(self, gateway: str) -> Batch:
         """Return the batch of the gateway's deferred raw chunks, queued for writing."""
         chunks = self._unparsed.pop(gateway, [])

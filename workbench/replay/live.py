@@ -10,11 +10,13 @@
 recorder's writer thread puts each parsed batch and goes on; when the pipeline is behind
 the oldest batches are dropped and counted (the recording keeps every line). Each
 :meth:`LiveFeed.window` ends where every gateway has delivered its rows (a watermark:
-the earliest of the gateways' latest read times).
+the earliest of the gateways' latest read times, a read that found nothing included).
 
-Latency: a frame is published once it is closed (no report of it for one frame gap) and
-the stream's lag has passed, so a fix comes about ``lag`` (two frame gaps, 1 s with the
-defaults) after its first report; docs/recording.md, "Live".
+Latency: the stream hands a frame out once complete (every gateway that carries one of its
+anchors has reported it or delivered a later row; :mod:`workbench.epochs.delivery`), and
+:class:`LiveThread` runs as soon as a batch arrives, so a fix comes one serial read and
+the pipeline's own time after its first report; after a frame gap and the stream's lag (two
+frame gaps) when a gateway has gone quiet. docs/recording.md, "Live".
 """
 
 from __future__ import annotations
@@ -94,7 +96,7 @@ class LivePipeline:
             lag = lag_ns if lag_ns is not None else int(2 * cfg.epochs.frame_gap_ms * 1e6)
             self.runs.append(_Run(method_label(m, cfg),
                                   EpochStream(survey, cfg.epochs, None,
-                                              cfg.gating.nlos_gap_db, lag),
+                                              cfg.gating.nlos_gap_db, lag, complete=True),
                                   StreamSolver(survey, cfg)))
         self.published = 0
         self.latency_ns: list[np.ndarray] = []
@@ -152,11 +154,13 @@ class LiveFeed:
     waits. ``capacity`` batches (about 50 ms of one gateway each) are held at most.
 
     A gateway's batches come in the order its bytes were read, each row stamped with its
-    read time, so once a gateway has delivered rows up to time t, none of its rows before t
-    is still to come. A window therefore ends at the earliest of the gateways' latest row
-    times, over the gateways heard within ``silent_s`` of the latest one (a gateway that
-    went quiet does not hold the others back). A row older than a window already handed
-    on (its gateway was quiet and came back with older rows) is left out and counted.
+    read time, so once a gateway has delivered rows up to time t (or an empty batch at t: a
+    read that found nothing), none of its rows up to t is still to come. A window
+    therefore ends just after the earliest of the gateways' latest times, over the gateways
+    heard within ``silent_s`` of the latest one (a gateway that went quiet does not hold the
+    others back). A row older than a window already handed on (its gateway was quiet and
+    came back with older rows) is left out and counted. :attr:`arrived` is set by every
+    :meth:`put`.
     """
 
     def __init__(self, capacity: int = 2000, silent_s: float = 1.0) -> None:
@@ -170,17 +174,18 @@ class LiveFeed:
         self._held: dict[str, pd.DataFrame] = {}
         self._latest: dict[str, int] = {}
         self._end = -(2**62)
+        self.arrived = threading.Event()
 
     def put(self, batch: Batch) -> None:
-        """Take a parsed batch (the recorder's writer thread); drop the oldest when full."""
-        if not batch.n_events:
-            return
+        """Take a parsed batch, or an empty one that only says its gateway was read up to
+        ``batch.t_ns`` (the recorder's writer thread); drop the oldest when full."""
         with self._lock:
             if len(self._items) >= self._capacity:
                 old = self._items.popleft()
                 self.dropped_batches += 1
                 self.dropped_lines += old.n_events
             self._items.append(batch)
+        self.arrived.set()
 
     def window(self, closing: bool = False) -> tuple[dict[str, pd.DataFrame], int]:
         """Return (tables, end) of the rows no later row can precede: the next window for
@@ -189,7 +194,7 @@ class LiveFeed:
             batches = list(self._items)
             self._items.clear()
         for b in batches:
-            last = max(int(c["t_ns"].max()) for c in b.events.values())
+            last = max((int(c["t_ns"].max()) for c in b.events.values()), default=b.t_ns)
             self._latest[b.gateway] = max(self._latest.get(b.gateway, last), last)
         tables = batch_tables(batches)
         if closing:
@@ -198,7 +203,7 @@ class LiveFeed:
             end = max([self._end, *last_rows]) + 1 if last_rows else self._end
         elif self._latest:
             newest = max(self._latest.values())
-            end = min(t for t in self._latest.values() if t >= newest - self.silent_ns)
+            end = min(t for t in self._latest.values() if t >= newest - self.silent_ns) + 1
         else:
             end = self._end
         end = max(end, self._end)
@@ -221,7 +226,8 @@ class LiveFeed:
 
 
 class LiveThread(threading.Thread):
-    """Runs the pipeline on the feed every ``period_s`` until stopped, then on the rest."""
+    """Runs the pipeline on the feed as soon as a batch arrives (at least every
+    ``period_s``) until stopped, then on the rest."""
 
     def __init__(self, feed: LiveFeed, pipeline: LivePipeline, period_s: float = 0.05) -> None:
         super().__init__(name="live-pipeline", daemon=True)
@@ -231,7 +237,9 @@ class LiveThread(threading.Thread):
 
     def run(self) -> None:
         try:
-            while not self.stop_event.wait(self.period_s):
+            while not self.stop_event.is_set():
+                self.feed.arrived.wait(self.period_s)
+                self.feed.arrived.clear()
                 tables, end = self.feed.window()
                 self.pipeline.push(tables["rx"], tables["tx"], tables["boot"], end)
             tables, end = self.feed.window(closing=True)
