@@ -195,6 +195,21 @@ def advance_starts(
         starts[tag] = TagStart(prev.count + len(mine), seeds)
 
 
+def merged_waves(waves: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple[np.ndarray,
+                                                                          np.ndarray]]:
+    """Return ``waves`` with each wave joined to the one before it when none of its seeds is
+    solved there: a small live window, whose seeds all come from earlier windows, is one
+    solver call instead of three (a fix's solution does not depend on its batch)."""
+    out = [waves[0]] if waves else []
+    for rows, seed in waves[1:]:
+        prev_rows, prev_seed = out[-1]
+        if np.isin(seed, prev_rows).any():
+            out.append((rows, seed))
+        else:
+            out[-1] = (np.concatenate([prev_rows, rows]), np.concatenate([prev_seed, seed]))
+    return out
+
+
 def solve_fixes(
     anchors_m: np.ndarray,
     dims: int,
@@ -222,7 +237,7 @@ def solve_fixes(
     if params.start is not StartPoint.TRACK or track is None or params.kind is SolverKind.CHAN:
         waves = [(todo, np.full(len(todo), -1, dtype=np.int64))]
     else:
-        waves = track_waves(track, todo, starts)
+        waves = merged_waves(track_waves(track, todo, starts))
         carried = carried_seeds(track, todo, starts)
     xyz = np.concatenate([np.full((n, 3), np.nan), carried])
     parts: list[FixBatch] = []
@@ -244,10 +259,11 @@ def solve_fixes(
                 progress("solve", done, len(todo))
     if starts is not None and track is not None:
         advance_starts(track, todo, xyz, starts)
-    if len(waves) == 1 or not parts:
+    order = np.concatenate(solved) if solved else todo
+    if not parts or np.array_equal(order, todo):
         return concat_fixes(parts)
     at = np.empty(n, dtype=np.int64)  # batch row -> its position in the concatenated parts
-    at[np.concatenate(solved)] = np.arange(len(todo))
+    at[order] = np.arange(len(todo))
     whole, take = concat_fixes(parts), at[todo]
     return FixBatch(whole.xyz_m[take], whole.cov_m2[take], whole.residual_rms_m[take],
                     whole.n_meas[take], whole.status[take])

@@ -21,6 +21,7 @@ frame gaps) when a gateway has gone quiet. docs/recording.md, "Live".
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -38,7 +39,7 @@ from workbench.clocks.registry import ClockModel
 from workbench.epochs.assembly import EpochStream, time_ordered
 from workbench.gateway.ingest import TABLE_OF_KIND, Batch
 from workbench.live.outputs import LiveOutputs
-from workbench.logformat.tables import empty_table
+from workbench.logformat.tables import compact, empty_table, table_frame
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
 from workbench.pipelines.incremental import StreamSolver
@@ -132,7 +133,9 @@ class LivePipeline:
 
 
 def batch_tables(batches: Sequence[Batch]) -> dict[str, pd.DataFrame]:
-    """Return the RX, TX and BOOT rows of parsed batches as tables sorted by host time."""
+    """Return the RX, TX and BOOT rows of parsed batches as tables sorted by host time, with
+    the decoded log's column types (strings as categoricals: the stream looks its names up
+    by their codes, and a string column would be converted at every look-up)."""
     cols: dict[str, list[dict[str, np.ndarray]]] = {t: [] for t in _TABLES}
     for b in batches:
         for kind, c in b.events.items():
@@ -142,11 +145,16 @@ def batch_tables(batches: Sequence[Batch]) -> dict[str, pd.DataFrame]:
     out = {}
     for table, parts in cols.items():
         if not parts:
-            out[table] = empty_table(table)
+            out[table] = _empty(table)
             continue
-        out[table] = time_ordered(
-            pd.DataFrame({k: np.concatenate([p[k] for p in parts]) for k in parts[0]}))
+        out[table] = time_ordered(table_frame(table, compact(table, parts)))
     return out
+
+
+@functools.cache
+def _empty(table: str) -> pd.DataFrame:
+    """Return the empty table (one per name: building one costs a millisecond; never changed)."""
+    return empty_table(table)
 
 
 class LiveFeed:
