@@ -255,6 +255,10 @@ def _install_signals(stop: threading.Event) -> dict[int, Any]:
     return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
 
 
+#: How often a thread holding the interpreter lock lets another run, s (live).
+_SWITCH_INTERVAL_S = 0.001
+
+
 class LiveSession:
     """What ``--live`` runs beside the recording: the feed the writer thread fills, the
     pipeline thread and the outputs; its status line and summary."""
@@ -265,6 +269,11 @@ class LiveSession:
         self.final: tuple[SinkCounts, ...] | None = None
 
     def start(self) -> None:
+        import sys
+
+        # The readers, the writer and the pipeline share one interpreter lock: hand it on
+        # every millisecond (not 5), so a read or a parsed batch does not wait behind a run.
+        sys.setswitchinterval(_SWITCH_INTERVAL_S)
         self.thread.start()
 
     def finish(self) -> None:
@@ -291,6 +300,11 @@ class LiveSession:
             text.append(f"live latency (first report -> published): p50 "
                         f"{np.percentile(lat, 50):.0f} ms, p99 {np.percentile(lat, 99):.0f} ms, "
                         f"max {lat.max():.0f} ms")
+            text.append(self.thread.cost_line())
+            if feed.input_lag_ns:
+                lag = np.array(feed.input_lag_ns) * 1e-6
+                text.append(f"live input (read -> pipeline feed): p50 {np.percentile(lag, 50):.1f}"
+                            f" ms, p99 {np.percentile(lag, 99):.1f} ms")
         if feed.dropped_lines or feed.late_rows:
             text.append(f"live input: {feed.dropped_lines} lines dropped (pipeline behind; "
                         f"recorded), {feed.late_rows} lines late")

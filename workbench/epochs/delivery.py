@@ -35,7 +35,10 @@ class Deliveries:
 
     def _index(self, column: pd.Series) -> np.ndarray:
         """Return each row's gateway index, adding the gateways not seen before."""
-        codes, names = pd.factorize(column.to_numpy())
+        if isinstance(column.dtype, pd.CategoricalDtype):  # the log's tables: no hashing
+            codes, names = column.cat.codes.to_numpy(), column.cat.categories
+        else:
+            codes, names = pd.factorize(column.to_numpy())
         idx = np.empty(len(names), dtype=np.int64)
         for i, name in enumerate(names.tolist()):
             name = str(name)

@@ -36,7 +36,7 @@ import pandas as pd
 
 from workbench.clocks.base import NoiseSource
 from workbench.clocks.registry import ClockModel
-from workbench.epochs.assembly import EpochStream, time_ordered
+from workbench.epochs.assembly import EpochStream
 from workbench.gateway.ingest import TABLE_OF_KIND, Batch
 from workbench.live.outputs import LiveOutputs
 from workbench.logformat.tables import compact, empty_table, table_frame
@@ -107,7 +107,12 @@ class LivePipeline:
     def push(self, rx: pd.DataFrame, tx: pd.DataFrame, boot: pd.DataFrame | None,
              end_ns: int) -> int:
         """Return the fixes published after the window ending at ``end_ns``."""
-        return sum(self._publish(run, run.stream.push(rx, tx, boot, end_ns)) for run in self.runs)
+        n = 0
+        for run in self.runs:
+            with run.timer.stage("epochs"):
+                parts = run.stream.push(rx, tx, boot, end_ns)
+            n += self._publish(run, parts)
+        return n
 
     def close(self) -> int:
         """Return the fixes published when the stream ends (every frame still held)."""
@@ -116,10 +121,12 @@ class LivePipeline:
     def _publish(self, run: _Run, parts: list[Any]) -> int:
         n = 0
         for out in run.solver.take(parts, run.timer):
-            est = estimates_frame(out, run.label, None)
+            with run.timer.stage("publish"):
+                est = estimates_frame(out, run.label, None)
+                if len(est):
+                    self.outputs.publish(est)
             if not len(est):
                 continue
-            self.outputs.publish(est)
             self.latency_ns.append(time.time_ns() - est["t_ns"].to_numpy())
             if self.keep:
                 self.estimates.append(est)
@@ -132,23 +139,32 @@ class LivePipeline:
         return np.concatenate(self.latency_ns) * 1e-6 if self.latency_ns else np.empty(0)
 
 
-def batch_tables(batches: Sequence[Batch]) -> dict[str, pd.DataFrame]:
-    """Return the RX, TX and BOOT rows of parsed batches as tables sorted by host time, with
-    the decoded log's column types (strings as categoricals: the stream looks its names up
-    by their codes, and a string column would be converted at every look-up)."""
+def _columns_by_table(batches: Sequence[Batch]) -> dict[str, list[dict[str, np.ndarray]]]:
+    """Return the RX, TX and BOOT column parts of parsed batches, in batch order."""
     cols: dict[str, list[dict[str, np.ndarray]]] = {t: [] for t in _TABLES}
     for b in batches:
         for kind, c in b.events.items():
             table = TABLE_OF_KIND[kind]
             if table in cols:
-                cols[table].append(c)
+                cols[table].append(dict(c))
+    return cols
+
+
+def _sorted_rows(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Return column parts as one set of columns sorted stably by host time."""
+    t = np.concatenate([p["t_ns"] for p in parts])
+    order = None if bool(np.all(t[1:] >= t[:-1])) else np.argsort(t, kind="stable")
     out = {}
-    for table, parts in cols.items():
-        if not parts:
-            out[table] = _empty(table)
-            continue
-        out[table] = time_ordered(table_frame(table, compact(table, parts)))
+    for k in parts[0]:
+        v = np.concatenate([p[k] for p in parts]) if len(parts) > 1 else parts[0][k]
+        out[k] = v if order is None else v[order]
     return out
+
+
+def _table(table: str, cols: dict[str, np.ndarray]) -> pd.DataFrame:
+    """Return columns as the decoded log's table (strings as categoricals: the stream looks
+    its names up by their codes, and a string column would be converted at every look-up)."""
+    return table_frame(table, compact(table, [cols])) if len(cols["t_ns"]) else _empty(table)
 
 
 @functools.cache
@@ -179,10 +195,12 @@ class LiveFeed:
         self.dropped_batches = 0
         self.dropped_lines = 0
         self.late_rows = 0
-        self._held: dict[str, pd.DataFrame] = {}
+        self._held: dict[str, list[dict[str, np.ndarray]]] = {}
         self._latest: dict[str, int] = {}
         self._end = -(2**62)
         self.arrived = threading.Event()
+        #: per batch with rows: ns from its first row's read to its arrival here
+        self.input_lag_ns: list[int] = []
 
     def put(self, batch: Batch) -> None:
         """Take a parsed batch, or an empty one that only says its gateway was read up to
@@ -193,6 +211,8 @@ class LiveFeed:
                 self.dropped_batches += 1
                 self.dropped_lines += old.n_events
             self._items.append(batch)
+            if batch.events:
+                self.input_lag_ns.append(time.time_ns() - batch.t_ns)
         self.arrived.set()
 
     def window(self, closing: bool = False) -> tuple[dict[str, pd.DataFrame], int]:
@@ -204,10 +224,10 @@ class LiveFeed:
         for b in batches:
             last = max((int(c["t_ns"].max()) for c in b.events.values()), default=b.t_ns)
             self._latest[b.gateway] = max(self._latest.get(b.gateway, last), last)
-        tables = batch_tables(batches)
+        new = _columns_by_table(batches)
         if closing:
-            last_rows = [int(t["t_ns"].iloc[-1]) for t in (*tables.values(), *self._held.values())
-                         if len(t)]
+            last_rows = [int(p["t_ns"].max()) for parts in (*new.values(), *self._held.values())
+                         for p in parts if len(p["t_ns"])]
             end = max([self._end, *last_rows]) + 1 if last_rows else self._end
         elif self._latest:
             newest = max(self._latest.values())
@@ -217,18 +237,17 @@ class LiveFeed:
         end = max(end, self._end)
         ready = {}
         for name in _TABLES:
-            rows = tables[name]
-            held = self._held.get(name)
-            if held is not None and len(held):
-                rows = time_ordered(pd.concat([held, rows], ignore_index=True)) if len(rows) \
-                    else held
-            t = rows["t_ns"].to_numpy() if len(rows) else np.empty(0, dtype=np.int64)
-            late = t < self._end
-            if late.any():
-                self.late_rows += int(late.sum())
-                rows, t = rows[~late].reset_index(drop=True), t[~late]
+            parts = [*self._held.get(name, []), *new[name]]
+            if not parts:
+                ready[name] = _empty(name)
+                continue
+            rows = _sorted_rows(parts)
+            t = rows["t_ns"]
+            first = int(np.searchsorted(t, self._end, side="left"))  # older: late
+            self.late_rows += first
             cut = int(np.searchsorted(t, end, side="left"))
-            ready[name], self._held[name] = rows.iloc[:cut], rows.iloc[cut:]
+            ready[name] = _table(name, {k: v[first:cut] for k, v in rows.items()})
+            self._held[name] = [{k: v[cut:] for k, v in rows.items()}] if cut < len(t) else []
         self._end = end
         return ready, end
 
@@ -242,20 +261,40 @@ class LiveThread(threading.Thread):
         self.feed, self.pipeline, self.period_s = feed, pipeline, period_s
         self.stop_event = threading.Event()
         self.error: str | None = None
+        #: per run: seconds taking the feed's window, and running the pipeline on it
+        self.window_s: list[float] = []
+        self.push_s: list[float] = []
 
     def run(self) -> None:
         try:
             while not self.stop_event.is_set():
                 self.feed.arrived.wait(self.period_s)
                 self.feed.arrived.clear()
+                t0 = time.perf_counter()
                 tables, end = self.feed.window()
+                t1 = time.perf_counter()
                 self.pipeline.push(tables["rx"], tables["tx"], tables["boot"], end)
+                self.window_s.append(t1 - t0)
+                self.push_s.append(time.perf_counter() - t1)
             tables, end = self.feed.window(closing=True)
             self.pipeline.push(tables["rx"], tables["tx"], tables["boot"], end)
             self.pipeline.close()
         except Exception as err:  # the recorder goes on: say why the live output stopped
             self.error = f"{type(err).__name__}: {err}"
             log.error("live output stopped: %s", self.error)
+
+    def cost_line(self) -> str:
+        """Return where the pipeline's time went: runs, time per run, seconds per stage."""
+        if not self.push_s:
+            return "live pipeline: no run"
+        per_run = (np.array(self.window_s) + np.array(self.push_s)) * 1e3
+        stages: dict[str, float] = {"feed": float(np.sum(self.window_s))}
+        for run in self.pipeline.runs:
+            for k, v in run.timer.seconds.items():
+                stages[k] = stages.get(k, 0.0) + v
+        return (f"live pipeline: {len(per_run)} runs, p50 {np.percentile(per_run, 50):.1f} ms, "
+                f"p99 {np.percentile(per_run, 99):.1f} ms per run; seconds: "
+                + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
 
     def finish(self, timeout_s: float = 30.0) -> None:
         """Stop after the rest of the feed is through, waiting at most ``timeout_s``."""
