@@ -36,12 +36,13 @@ class Deliveries:
     def _index(self, column: pd.Series) -> np.ndarray:
         """Return each row's gateway index, adding the gateways not seen before."""
         if isinstance(column.dtype, pd.CategoricalDtype):  # the log's tables: no hashing
-            codes, names = column.cat.codes.to_numpy(), column.cat.categories
+            codes = column.cat.codes.to_numpy()
+            names = [str(n) for n in column.cat.categories]
         else:
-            codes, names = pd.factorize(column.to_numpy())
+            codes, uniques = pd.factorize(column.to_numpy())
+            names = [str(n) for n in uniques]
         idx = np.empty(len(names), dtype=np.int64)
-        for i, name in enumerate(names.tolist()):
-            name = str(name)
+        for i, name in enumerate(names):
             if name not in self.names:
                 self.names.append(name)
                 self.last_ns = np.append(self.last_ns, np.iinfo(np.int64).min)
