@@ -1,0 +1,82 @@
+"""Benchmark: the live pipeline's cost per run, without the recorder: where a fix's time goes.
+
+The session of bench_live_latency.py (8 gateways, 10 tags at 50 Hz, serial reads every 10 ms)
+is simulated, and its reads are parsed and put into a :class:`LiveFeed` in host-time order
+(with the quiet gateways' empty reads a live recorder reports); the :class:`LivePipeline`
+runs once per ``--period-ms`` of session time, on one thread, with nothing else running.
+Printed: per run, milliseconds to take the feed's window, to assemble the epochs, and for
+the clock, measurement, solve and output stages; and the latency the pipeline's own logic
+gives (session time of the run that publishes a fix - host time of its first report).
+
+Run: python benchmarks/bench_live_pipeline.py [--seconds 10] [--period-ms 10] [--config X]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_record import scenario_text  # noqa: E402
+
+import workbench.replay.live as live  # noqa: E402
+from workbench.gateway.ingest import Batch, GatewayIngest  # noqa: E402
+from workbench.live.outputs import LiveOutputs  # noqa: E402
+from workbench.sim.scenario import parse_scenario  # noqa: E402
+from workbench.sim.session import deliver_world  # noqa: E402
+from workbench.sim.world import simulate  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--period-ms", type=float, default=10.0)
+    ap.add_argument("--config", type=Path)
+    args = ap.parse_args()
+    sc = parse_scenario(scenario_text(args.seconds, 10, 50.0).replace(
+        "read_interval_ms = 100", "read_interval_ms = 10"))
+    streams = deliver_world(simulate(sc))
+    reads = sorted((t, gw, data) for gw, s in streams.items() for t, data in s.chunks)
+    ingest = {gw: GatewayIngest(gw, gw) for gw in streams}
+    feed = live.LiveFeed()
+    pipe = live.LivePipeline(sc.survey, ["tdoa-kf"], LiveOutputs([]), args.config)
+    run = pipe.runs[0]
+    session_ns = [0]
+    live.time.time_ns = lambda: session_ns[0]  # type: ignore[attr-defined]  # publish: session time
+    period = int(args.period_ms * 1e6)
+    due = reads[0][0] + period
+    cost: dict[str, list[float]] = {"window": [], "run": []}
+    for t, gw, data in reads:
+        while t >= due:
+            session_ns[0] = due
+            c0 = time.perf_counter()
+            tables, end = feed.window()
+            c1 = time.perf_counter()
+            pipe.push(tables["rx"], tables["tx"], tables["boot"], end)
+            cost["window"].append(c1 - c0)
+            cost["run"].append(time.perf_counter() - c1)
+            due += period
+        feed.put(ingest[gw].feed(t, data))
+        for other in ingest:  # the others' reads found nothing until now
+            if other != gw:
+                feed.put(Batch(other, t, {}))
+    lat = pipe.latency_ms()
+    n = len(cost["run"])
+    print(f"{args.seconds:.0f} s session, {n} runs (one per {args.period_ms:g} ms), "
+          f"{len(lat)} fixes")
+    for name, values in cost.items():
+        ms = np.array(values) * 1e3
+        print(f"  {name}: median {np.median(ms):.1f} ms, p99 {np.percentile(ms, 99):.1f} ms")
+    print("  per run, ms: " + ", ".join(f"{k} {v / n * 1e3:.1f}"
+                                        for k, v in run.timer.seconds.items()))
+    print(f"  latency of the pipeline's logic (session time): p50 {np.percentile(lat, 50):.0f} "
+          f"ms, p99 {np.percentile(lat, 99):.0f} ms, max {lat.max():.0f} ms")
+
+
+if __name__ == "__main__":
+    main()
