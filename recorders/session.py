@@ -55,10 +55,11 @@ _END = object()
 #: At most this many queued items are taken at once, and merged into one chunk.
 _MAX_TAKE = 8192
 _MAX_RUN = 4096
-#: A live recording parses every read at once (ns of host time to defer parsing), takes the
-#: queue without waiting for reads to pile up, and has each reader report a quiet port
-#: after this many seconds (an :class:`~recorders.ports.Idle`: the pipeline's watermark).
-_LIVE_PARSE_NS = 0
+#: A live recording takes the queue without waiting for reads to pile up, keeps each read
+#: a chunk of its own (its lines keep their read time), parses what it took once the queue
+#: is drained (every read at once when it keeps up, many in one pass when behind), and has
+#: each reader report a quiet port after this many seconds (an
+#: :class:`~recorders.ports.Idle`: the pipeline's watermark).
 _LIVE_IDLE_S = 0.005
 
 
@@ -188,6 +189,8 @@ class _WriterThread(threading.Thread):
                         done = True
                         break
                     self._handle(item)
+                if self.tap is not None:  # live: the rows of every read taken, at once
+                    self.writer.parse_pending()
                 self._tick()
         except LogFormatError as err:
             self.error = str(err)
@@ -275,10 +278,8 @@ class Recorder:
         _check_output(self.cfg.out, self.cfg.overwrite)
         first = _first_open(self.cfg.ports)
         try:
-            # a live pipeline gets the lines parsed at once, not every 0.5 s
             writer = LogWriter(self.cfg.out, survey=self.cfg.survey, source="uwb-record",
-                               parse_window_ns=PARSE_WINDOW_NS if self.cfg.tap is None
-                               else _LIVE_PARSE_NS)
+                               parse_window_ns=PARSE_WINDOW_NS)
         except LogFormatError:
             _close_all([ser for ser, _ in first])
             raise
@@ -286,8 +287,8 @@ class Recorder:
             writer.add_gateway(spec.gateway, spec.url, connected=ser is not None)
         live = self.cfg.tap is not None
         self._writer = _WriterThread(writer, self._inbox, self.stop, self.cfg.flush_interval_s,
-                                     self.cfg.coalesce_s, 0.0 if live else self.cfg.batch_s,
-                                     self.cfg.tap)
+                                     0.0 if live else self.cfg.coalesce_s,
+                                     0.0 if live else self.cfg.batch_s, self.cfg.tap)
         self._writer.start()
         inbox: queue.Queue[Chunk | LinkChange | Idle] = self._inbox  # type: ignore[assignment]
         for spec, (ser, why) in zip(self.cfg.ports, first, strict=True):

@@ -194,12 +194,13 @@ class LogWriter:
         self._tick(t_ns)
         return batch
 
-    def parse_pending(self, gateway: str) -> None:
-        """Parse the gateway's deferred raw chunks now (a live tap then has every row read
-        so far)."""
-        self._ingest_of(gateway)
-        if self._unparsed.get(gateway):
-            self._parse_unparsed(gateway)
+    def parse_pending(self, gateway: str | None = None) -> None:
+        """Parse the deferred raw chunks of ``gateway`` (None: of every gateway) now, so a
+        live tap has every row read so far."""
+        for g in [gateway] if gateway is not None else list(self._unparsed):
+            self._ingest_of(g)
+            if self._unparsed.get(g):
+                self._parse_unparsed(g)
 
     def _parse_unparsed(self, gateway: str) -> Batch:
         """Return the batch of the gateway's deferred raw chunks, queued for writing."""

@@ -51,6 +51,8 @@ class StreamSolver:
         self.lag_ns = int(config.clock.smooth_lag_s * 1e9) if self.smoothing else 0
         self._held: dict[int, list[FrameTable]] = {}
         self._last_sync_ns: dict[int, int] = {}
+        #: each fix's measurement table (False: live, whose outputs do not show it)
+        self.details = True
 
     def _cols(self, segment: int, n: int) -> tuple[ClockParams, ...] | None:
         if self.cols is None:
@@ -76,6 +78,7 @@ class StreamSolver:
                     n = len(ep.column_anchor)
                     solver = TimeBaseSolver(base, self.survey, self.config,
                                             None if cols is None else cols[:n])
+                    solver.details = self.details
                     self.solvers[part.segment] = solver
                 else:
                     solver.widen(base, cols)

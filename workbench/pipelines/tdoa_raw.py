@@ -218,6 +218,8 @@ class TimeBaseSolver:
         margin_m = config.solver.bounds_margin_m
         self.bounds = survey.bounds_m(margin_m) if margin_m >= 0 else None
         self.starts: TrackStarts = {}
+        #: build each window's measurement table (residuals per pair); live outputs skip it
+        self.details = True
 
     def widen(self, base: TimeBase, cols: tuple[ClockParams, ...] | None = None) -> None:
         """Take the clock columns appended to the time base (``base`` has every column);
@@ -258,12 +260,14 @@ class TimeBaseSolver:
         with timer.stage("solve"):
             fixes, n_anchors = _solve(view, est, batch, config, self.bounds, progress,
                                       self.starts)
+        details = pd.DataFrame()
         with timer.stage("details"):
-            resid = batch.measured_m - predicted_ddiff_m(
-                base.anchors_m, base.dims, fixes.xyz_m, batch.pair_a, batch.pair_b
-            )
-            details = measurement_frame(base.column_names, batch.pair_a, batch.pair_b,
-                                        batch.measured_m, batch.sigma_m, batch.gated, resid)
+            if self.details:
+                resid = batch.measured_m - predicted_ddiff_m(
+                    base.anchors_m, base.dims, fixes.xyz_m, batch.pair_a, batch.pair_b
+                )
+                details = measurement_frame(base.column_names, batch.pair_a, batch.pair_b,
+                                            batch.measured_m, batch.sigma_m, batch.gated, resid)
         counts = {"measurements_gated_physical": int(batch.gated.sum())}
         out = PipelineOutput(base.dims, frames.t_ns, frames.tag, frames.seq, fixes, n_anchors,
                              details, pd.DataFrame(), counts)

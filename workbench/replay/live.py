@@ -95,10 +95,12 @@ class LivePipeline:
         for name in methods:
             m, cfg = live_config(name, config)
             lag = lag_ns if lag_ns is not None else int(2 * cfg.epochs.frame_gap_ms * 1e6)
+            solver = StreamSolver(survey, cfg)
+            solver.details = False  # no live output shows the measurement table
             self.runs.append(_Run(method_label(m, cfg),
                                   EpochStream(survey, cfg.epochs, None,
                                               cfg.gating.nlos_gap_db, lag, complete=True),
-                                  StreamSolver(survey, cfg)))
+                                  solver))
         self.published = 0
         self.latency_ns: list[np.ndarray] = []
         self.estimates: list[pd.DataFrame] = []
@@ -267,12 +269,16 @@ class LiveThread(threading.Thread):
 
     def run(self) -> None:
         try:
+            last = time.perf_counter()
             while not self.stop_event.is_set():
                 self.feed.arrived.wait(self.period_s)
                 self.feed.arrived.clear()
                 t0 = time.perf_counter()
                 tables, end = self.feed.window()
                 t1 = time.perf_counter()
+                if t1 - last < self.period_s and not any(len(t) for t in tables.values()):
+                    continue  # only quiet reads: nothing can complete, a later run takes the end
+                last = t1
                 self.pipeline.push(tables["rx"], tables["tx"], tables["boot"], end)
                 self.window_s.append(t1 - t0)
                 self.push_s.append(time.perf_counter() - t1)
