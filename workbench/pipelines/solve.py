@@ -195,19 +195,26 @@ def advance_starts(
         starts[tag] = TagStart(prev.count + len(mine), seeds)
 
 
-def merged_waves(waves: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple[np.ndarray,
-                                                                          np.ndarray]]:
-    """Return ``waves`` with each wave joined to the one before it when none of its seeds is
-    solved there: a small live window, whose seeds all come from earlier windows, is one
-    solver call instead of three (a fix's solution does not depend on its batch)."""
-    out = [waves[0]] if waves else []
-    for rows, seed in waves[1:]:
-        prev_rows, prev_seed = out[-1]
-        if np.isin(seed, prev_rows).any():
-            out.append((rows, seed))
-        else:
-            out[-1] = (np.concatenate([prev_rows, rows]), np.concatenate([prev_seed, seed]))
-    return out
+def solve_levels(waves: list[tuple[np.ndarray, np.ndarray]], n: int) -> list[
+        tuple[np.ndarray, np.ndarray]]:
+    """Return the rows of ``waves`` (of a batch of ``n`` frames) regrouped by how many seeds
+    in this batch stand before them: a frame whose seed is not solved here (an earlier
+    window's, or none) is in the first group, one seeded from a frame of group k in group
+    k + 1 (wave order kept within a group). A small live window, whose seeds all come from
+    earlier windows, is then one solver call instead of three; a fix's solution does not
+    depend on its batch, so the fixes stay the same."""
+    level = np.zeros(n, dtype=np.int64)
+    groups: list[tuple[list[np.ndarray], list[np.ndarray]]] = []
+    for rows, seed in waves:
+        inside = (seed >= 0) & (seed < n)
+        lv = np.where(inside, level[np.where(inside, seed, 0)] + 1, 0)
+        level[rows] = lv
+        for k in np.unique(lv).tolist():
+            while len(groups) <= k:
+                groups.append(([], []))
+            groups[k][0].append(rows[lv == k])
+            groups[k][1].append(seed[lv == k])
+    return [(np.concatenate(r), np.concatenate(s)) for r, s in groups]
 
 
 def solve_fixes(
@@ -237,7 +244,7 @@ def solve_fixes(
     if params.start is not StartPoint.TRACK or track is None or params.kind is SolverKind.CHAN:
         waves = [(todo, np.full(len(todo), -1, dtype=np.int64))]
     else:
-        waves = merged_waves(track_waves(track, todo, starts))
+        waves = solve_levels(track_waves(track, todo, starts), n)
         carried = carried_seeds(track, todo, starts)
     xyz = np.concatenate([np.full((n, 3), np.nan), carried])
     parts: list[FixBatch] = []
