@@ -13,6 +13,9 @@ from workbench.epochs.assembly import EpochStream, assemble_epochs, stream_windo
 from workbench.epochs.delivery import Deliveries
 from workbench.epochs.params import EpochParams
 from workbench.logformat.reader import read_log
+from workbench.sim.scenario import parse_scenario
+from workbench.sim.session import deliver_world, write_log
+from workbench.sim.world import simulate
 
 WINDOW_NS = 20_000_000  # about two serial reads
 
@@ -39,23 +42,53 @@ def _live(survey, rx, tx, boot, complete: bool):  # type: ignore[no-untyped-def]
     return time_bases(parts), np.concatenate(delay), stream
 
 
-def test_complete_frames_are_the_whole_log_frames_and_come_at_once(head) -> None:  # type: ignore[no-untyped-def]
-    survey, rx, tx, boot = head
+def _same_as_whole_log(survey, rx, tx, boot):  # type: ignore[no-untyped-def]
     want, counts = assemble_epochs(rx, tx, survey, EpochParams(), boot=boot)
     got, delay_ns, stream = _live(survey, rx, tx, boot, complete=True)
-    assert len(got) == len(want) == 1
-    a, b = got[0], want[0]
-    for x, y in ((a.frames.t_ns, b.frames.t_ns), (a.frames.tag, b.frames.tag),
-                 (a.frames.seq, b.frames.seq), (a.frames.rx_ticks, b.frames.rx_ticks),
-                 (a.syncs.t_tx_ticks, b.syncs.t_tx_ticks), (a.syncs.rx_ticks, b.syncs.rx_ticks),
-                 (a.syncs.t_ns, b.syncs.t_ns)):
-        np.testing.assert_array_equal(x, y)
+    assert len(got) == len(want)
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a.column_anchor, b.column_anchor)
+        for x, y in ((a.frames.t_ns, b.frames.t_ns), (a.frames.tag, b.frames.tag),
+                     (a.frames.seq, b.frames.seq), (a.frames.rx_ticks, b.frames.rx_ticks),
+                     (a.syncs.t_tx_ticks, b.syncs.t_tx_ticks),
+                     (a.syncs.rx_ticks, b.syncs.rx_ticks), (a.syncs.t_ns, b.syncs.t_ns)):
+            np.testing.assert_array_equal(x, y)
     assert stream.counts["frames"] == counts["frames"] and stream.reports_late == 0
+    return got, delay_ns
+
+
+def test_complete_frames_are_the_whole_log_frames_and_come_at_once(head) -> None:  # type: ignore[no-untyped-def]
+    survey, rx, tx, boot = head
+    got, delay_ns = _same_as_whole_log(survey, rx, tx, boot)
+    assert len(got) == 1
     # the host reads every 10 ms: a frame is out within the window after the next read
     # (the first frames wait for the first SYNC), where the fixed waits take a second
     assert np.median(delay_ns) < 3 * WINDOW_NS
     _, fixed_ns, _ = _live(survey, rx, tx, boot, complete=False)
     assert np.median(fixed_ns) >= 2 * EpochParams().frame_gap_ms * 1e6
+
+
+def test_complete_frames_across_reboots_and_lost_lines(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    text = (SAMPLES / "paper-tdoa-100ms.toml").read_text(encoding="utf-8")
+    text = text.replace("duration_s = 120.0", "duration_s = 14.0") + """
+[[reboot]]
+node = "A2"
+at_s = 4.0
+down_s = 0.5
+
+[[reboot]]
+node = "S0"
+at_s = 9.0
+down_s = 0.3
+
+[link]
+lose_line_prob = 0.02
+"""
+    world = simulate(parse_scenario(text))
+    write_log(tmp_path / "f.mcap", world, deliver_world(world))
+    log = read_log(tmp_path / "f.mcap")
+    got, _ = _same_as_whole_log(log.survey, log.rx, log.tx, log.boot)
+    assert len(got) == 2 and len(got[0].column_anchor) > 3  # S0's restart, A2's new column
 
 
 def test_a_gateway_is_complete_when_its_anchors_heard_it_or_it_delivered_later() -> None:
