@@ -55,6 +55,8 @@ class StreamSolver:
         self._held: dict[int, list[FrameTable]] = {}
         self._last_sync_ns: dict[int, int] = {}
         self.track = TrackStream(survey, config) if tracked(config) else None
+        #: each fix's measurement table (False: live, whose outputs do not show it)
+        self.details = True
 
     @property
     def counts(self) -> dict[str, int]:
@@ -86,6 +88,7 @@ class StreamSolver:
                     n = len(ep.column_anchor)
                     solver = TimeBaseSolver(base, self.survey, self.config,
                                             None if cols is None else cols[:n])
+                    solver.details = self.details
                     self.solvers[part.segment] = solver
                 else:
                     solver.widen(base, cols)

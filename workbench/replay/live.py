@@ -10,15 +10,18 @@
 recorder's writer thread puts each parsed batch and goes on; when the pipeline is behind
 the oldest batches are dropped and counted (the recording keeps every line). Each
 :meth:`LiveFeed.window` ends where every gateway has delivered its rows (a watermark:
-the earliest of the gateways' latest read times).
+the earliest of the gateways' latest read times, a read that found nothing included).
 
-Latency: a frame is published once it is closed (no report of it for one frame gap) and
-the stream's lag has passed, so a fix comes about ``lag`` (two frame gaps, 1 s with the
-defaults) after its first report; docs/recording.md, "Live".
+Latency: the stream hands a frame out once complete (every gateway that carries one of its
+anchors has reported it or delivered a later row; :mod:`workbench.epochs.delivery`), and
+:class:`LiveThread` runs as soon as a batch arrives, so a fix comes one serial read and
+the pipeline's own time after its first report; after a frame gap and the stream's lag (two
+frame gaps) when a gateway has gone quiet. docs/recording.md, "Live".
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -33,10 +36,10 @@ import pandas as pd
 
 from workbench.clocks.base import NoiseSource
 from workbench.clocks.registry import ClockModel
-from workbench.epochs.assembly import EpochStream, time_ordered
+from workbench.epochs.assembly import EpochStream
 from workbench.gateway.ingest import TABLE_OF_KIND, Batch
 from workbench.live.outputs import LiveOutputs
-from workbench.logformat.tables import empty_table
+from workbench.logformat.tables import compact, empty_table, table_frame
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
 from workbench.pipelines.incremental import StreamSolver
@@ -97,10 +100,12 @@ class LivePipeline:
         for name in methods:
             m, cfg = live_config(name, config)
             lag = lag_ns if lag_ns is not None else int(2 * cfg.epochs.frame_gap_ms * 1e6)
+            solver = StreamSolver(survey, cfg)
+            solver.details = False  # no live output shows the measurement table
             self.runs.append(_Run(method_label(m, cfg),
                                   EpochStream(survey, cfg.epochs, None,
-                                              cfg.gating.nlos_gap_db, lag),
-                                  StreamSolver(survey, cfg)))
+                                              cfg.gating.nlos_gap_db, lag, complete=True),
+                                  solver))
         self.published = 0
         self.latency_ns: list[np.ndarray] = []
         self.estimates: list[pd.DataFrame] = []
@@ -109,7 +114,12 @@ class LivePipeline:
     def push(self, rx: pd.DataFrame, tx: pd.DataFrame, boot: pd.DataFrame | None,
              end_ns: int) -> int:
         """Return the fixes published after the window ending at ``end_ns``."""
-        return sum(self._publish(run, run.stream.push(rx, tx, boot, end_ns)) for run in self.runs)
+        n = 0
+        for run in self.runs:
+            with run.timer.stage("epochs"):
+                parts = run.stream.push(rx, tx, boot, end_ns)
+            n += self._publish(run, parts)
+        return n
 
     def close(self) -> int:
         """Return the fixes published when the stream ends (every frame still held)."""
@@ -119,10 +129,12 @@ class LivePipeline:
         n = 0
         outs = run.solver.take(parts, run.timer)
         for out in outs + (run.solver.flush(run.timer) if last else []):
-            est = estimates_frame(out, run.label, None)
+            with run.timer.stage("publish"):
+                est = estimates_frame(out, run.label, None)
+                if len(est):
+                    self.outputs.publish(est)
             if not len(est):
                 continue
-            self.outputs.publish(est)
             self.latency_ns.append(time.time_ns() - est["t_ns"].to_numpy())
             if self.keep:
                 self.estimates.append(est)
@@ -135,22 +147,38 @@ class LivePipeline:
         return np.concatenate(self.latency_ns) * 1e-6 if self.latency_ns else np.empty(0)
 
 
-def batch_tables(batches: Sequence[Batch]) -> dict[str, pd.DataFrame]:
-    """Return the RX, TX and BOOT rows of parsed batches as tables sorted by host time."""
+def _columns_by_table(batches: Sequence[Batch]) -> dict[str, list[dict[str, np.ndarray]]]:
+    """Return the RX, TX and BOOT column parts of parsed batches, in batch order."""
     cols: dict[str, list[dict[str, np.ndarray]]] = {t: [] for t in _TABLES}
     for b in batches:
         for kind, c in b.events.items():
             table = TABLE_OF_KIND[kind]
             if table in cols:
-                cols[table].append(c)
+                cols[table].append(dict(c))
+    return cols
+
+
+def _sorted_rows(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Return column parts as one set of columns sorted stably by host time."""
+    t = np.concatenate([p["t_ns"] for p in parts])
+    order = None if bool(np.all(t[1:] >= t[:-1])) else np.argsort(t, kind="stable")
     out = {}
-    for table, parts in cols.items():
-        if not parts:
-            out[table] = empty_table(table)
-            continue
-        out[table] = time_ordered(
-            pd.DataFrame({k: np.concatenate([p[k] for p in parts]) for k in parts[0]}))
+    for k in parts[0]:
+        v = np.concatenate([p[k] for p in parts]) if len(parts) > 1 else parts[0][k]
+        out[k] = v if order is None else v[order]
     return out
+
+
+def _table(table: str, cols: dict[str, np.ndarray]) -> pd.DataFrame:
+    """Return columns as the decoded log's table (strings as categoricals: the stream looks
+    its names up by their codes, and a string column would be converted at every look-up)."""
+    return table_frame(table, compact(table, [cols])) if len(cols["t_ns"]) else _empty(table)
+
+
+@functools.cache
+def _empty(table: str) -> pd.DataFrame:
+    """Return the empty table (one per name: building one costs a millisecond; never changed)."""
+    return empty_table(table)
 
 
 class LiveFeed:
@@ -158,11 +186,13 @@ class LiveFeed:
     waits. ``capacity`` batches (about 50 ms of one gateway each) are held at most.
 
     A gateway's batches come in the order its bytes were read, each row stamped with its
-    read time, so once a gateway has delivered rows up to time t, none of its rows before t
-    is still to come. A window therefore ends at the earliest of the gateways' latest row
-    times, over the gateways heard within ``silent_s`` of the latest one (a gateway that
-    went quiet does not hold the others back). A row older than a window already handed
-    on (its gateway was quiet and came back with older rows) is left out and counted.
+    read time, so once a gateway has delivered rows up to time t (or an empty batch at t: a
+    read that found nothing), none of its rows up to t is still to come. A window
+    therefore ends just after the earliest of the gateways' latest times, over the gateways
+    heard within ``silent_s`` of the latest one (a gateway that went quiet does not hold the
+    others back). A row older than a window already handed on (its gateway was quiet and
+    came back with older rows) is left out and counted. :attr:`arrived` is set by every
+    :meth:`put`.
     """
 
     def __init__(self, capacity: int = 2000, silent_s: float = 1.0) -> None:
@@ -173,20 +203,25 @@ class LiveFeed:
         self.dropped_batches = 0
         self.dropped_lines = 0
         self.late_rows = 0
-        self._held: dict[str, pd.DataFrame] = {}
+        self._held: dict[str, list[dict[str, np.ndarray]]] = {}
         self._latest: dict[str, int] = {}
         self._end = -(2**62)
+        self.arrived = threading.Event()
+        #: per batch with rows: ns from its first row's read to its arrival here
+        self.input_lag_ns: list[int] = []
 
     def put(self, batch: Batch) -> None:
-        """Take a parsed batch (the recorder's writer thread); drop the oldest when full."""
-        if not batch.n_events:
-            return
+        """Take a parsed batch, or an empty one that only says its gateway was read up to
+        ``batch.t_ns`` (the recorder's writer thread); drop the oldest when full."""
         with self._lock:
             if len(self._items) >= self._capacity:
                 old = self._items.popleft()
                 self.dropped_batches += 1
                 self.dropped_lines += old.n_events
             self._items.append(batch)
+            if batch.events:
+                self.input_lag_ns.append(time.time_ns() - batch.t_ns)
+        self.arrived.set()
 
     def window(self, closing: bool = False) -> tuple[dict[str, pd.DataFrame], int]:
         """Return (tables, end) of the rows no later row can precede: the next window for
@@ -195,57 +230,83 @@ class LiveFeed:
             batches = list(self._items)
             self._items.clear()
         for b in batches:
-            last = max(int(c["t_ns"].max()) for c in b.events.values())
+            last = max((int(c["t_ns"].max()) for c in b.events.values()), default=b.t_ns)
             self._latest[b.gateway] = max(self._latest.get(b.gateway, last), last)
-        tables = batch_tables(batches)
+        new = _columns_by_table(batches)
         if closing:
-            last_rows = [int(t["t_ns"].iloc[-1]) for t in (*tables.values(), *self._held.values())
-                         if len(t)]
+            last_rows = [int(p["t_ns"].max()) for parts in (*new.values(), *self._held.values())
+                         for p in parts if len(p["t_ns"])]
             end = max([self._end, *last_rows]) + 1 if last_rows else self._end
         elif self._latest:
             newest = max(self._latest.values())
-            end = min(t for t in self._latest.values() if t >= newest - self.silent_ns)
+            end = min(t for t in self._latest.values() if t >= newest - self.silent_ns) + 1
         else:
             end = self._end
         end = max(end, self._end)
         ready = {}
         for name in _TABLES:
-            rows = tables[name]
-            held = self._held.get(name)
-            if held is not None and len(held):
-                rows = time_ordered(pd.concat([held, rows], ignore_index=True)) if len(rows) \
-                    else held
-            t = rows["t_ns"].to_numpy() if len(rows) else np.empty(0, dtype=np.int64)
-            late = t < self._end
-            if late.any():
-                self.late_rows += int(late.sum())
-                rows, t = rows[~late].reset_index(drop=True), t[~late]
+            parts = [*self._held.get(name, []), *new[name]]
+            if not parts:
+                ready[name] = _empty(name)
+                continue
+            rows = _sorted_rows(parts)
+            t = rows["t_ns"]
+            first = int(np.searchsorted(t, self._end, side="left"))  # older: late
+            self.late_rows += first
             cut = int(np.searchsorted(t, end, side="left"))
-            ready[name], self._held[name] = rows.iloc[:cut], rows.iloc[cut:]
+            ready[name] = _table(name, {k: v[first:cut] for k, v in rows.items()})
+            self._held[name] = [{k: v[cut:] for k, v in rows.items()}] if cut < len(t) else []
         self._end = end
         return ready, end
 
 
 class LiveThread(threading.Thread):
-    """Runs the pipeline on the feed every ``period_s`` until stopped, then on the rest."""
+    """Runs the pipeline on the feed as soon as a batch arrives (at least every
+    ``period_s``) until stopped, then on the rest."""
 
     def __init__(self, feed: LiveFeed, pipeline: LivePipeline, period_s: float = 0.05) -> None:
         super().__init__(name="live-pipeline", daemon=True)
         self.feed, self.pipeline, self.period_s = feed, pipeline, period_s
         self.stop_event = threading.Event()
         self.error: str | None = None
+        #: per run: seconds taking the feed's window, and running the pipeline on it
+        self.window_s: list[float] = []
+        self.push_s: list[float] = []
 
     def run(self) -> None:
         try:
-            while not self.stop_event.wait(self.period_s):
+            last = time.perf_counter()
+            while not self.stop_event.is_set():
+                self.feed.arrived.wait(self.period_s)
+                self.feed.arrived.clear()
+                t0 = time.perf_counter()
                 tables, end = self.feed.window()
+                t1 = time.perf_counter()
+                if t1 - last < self.period_s and not any(len(t) for t in tables.values()):
+                    continue  # only quiet reads: nothing can complete, a later run takes the end
+                last = t1
                 self.pipeline.push(tables["rx"], tables["tx"], tables["boot"], end)
+                self.window_s.append(t1 - t0)
+                self.push_s.append(time.perf_counter() - t1)
             tables, end = self.feed.window(closing=True)
             self.pipeline.push(tables["rx"], tables["tx"], tables["boot"], end)
             self.pipeline.close()
         except Exception as err:  # the recorder goes on: say why the live output stopped
             self.error = f"{type(err).__name__}: {err}"
             log.error("live output stopped: %s", self.error)
+
+    def cost_line(self) -> str:
+        """Return where the pipeline's time went: runs, time per run, seconds per stage."""
+        if not self.push_s:
+            return "live pipeline: no run"
+        per_run = (np.array(self.window_s) + np.array(self.push_s)) * 1e3
+        stages: dict[str, float] = {"feed": float(np.sum(self.window_s))}
+        for run in self.pipeline.runs:
+            for k, v in run.timer.seconds.items():
+                stages[k] = stages.get(k, 0.0) + v
+        return (f"live pipeline: {len(per_run)} runs, p50 {np.percentile(per_run, 50):.1f} ms, "
+                f"p99 {np.percentile(per_run, 99):.1f} ms per run; seconds: "
+                + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
 
     def finish(self, timeout_s: float = 30.0) -> None:
         """Stop after the rest of the feed is through, waiting at most ``timeout_s``."""
