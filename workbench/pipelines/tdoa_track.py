@@ -28,7 +28,7 @@ from workbench.epochs.assembly import assemble_epochs
 from workbench.epochs.tdoa import Epochs
 from workbench.measurements.tdoa import anchor_variances_m2
 from workbench.model.survey import Survey
-from workbench.pipelines.config import MethodConfig
+from workbench.pipelines.config import MethodConfig, WindowParams
 from workbench.pipelines.output import (
     PipelineOutput,
     StageTimer,
@@ -37,7 +37,7 @@ from workbench.pipelines.output import (
     snapshot_fixes,
 )
 from workbench.pipelines.solve import Progress
-from workbench.pipelines.tdoa_meas import run_measurements, tdoa_samples
+from workbench.pipelines.tdoa_meas import run_measurements, tdoa_samples, window_index
 from workbench.pipelines.tdoa_raw import arrivals_m, solve_epochs
 from workbench.pipelines.track_params import Smoother, TrackMode, TrackParams
 from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
@@ -55,6 +55,7 @@ from workbench.tracks.two_filter import (
     Backward,
     backward_in_forward_order,
     reversed_epochs,
+    reversed_snapshots,
     two_filter,
 )
 
@@ -138,12 +139,17 @@ def smoothed(res: TrackResult, dims: int, cfg: TrackConfig) -> tuple[np.ndarray,
 def backward_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Snapshots,
                    dims: int, params: TrackParams,
                    bounds_m: tuple[np.ndarray, np.ndarray]) -> Backward | None:
-    """Return the time-reversed track of the two-filter smoother (None unless it is asked for)."""
+    """Return the time-reversed track of the two-filter smoother (None unless it is asked for).
+
+    ``snaps``: the snapshot fixes, each stamped at the time of its *oldest* measurement (a
+    frame's fix at its frame; a window's at its first sample), so that the backward filter
+    starts past every measurement of the fix (two_filter.reversed_snapshots).
+    """
     if params.mode is not TrackMode.SMOOTH or params.smoother is not Smoother.TWO_FILTER:
         return None
     cfg = params.filter_config()
     t_end = float(np.nanmax(np.concatenate([epochs.t_s.ravel(), snaps.t_s.ravel(), [0.0]])))
-    res = run_track(anchors_m, reversed_epochs(epochs, t_end), reversed_epochs(snaps, t_end),
+    res = run_track(anchors_m, reversed_epochs(epochs, t_end), reversed_snapshots(snaps, t_end),
                     dims=dims, cfg=cfg, bounds_m=bounds_m)
     return backward_in_forward_order(res.x, res.p, res.x_pred, res.p_pred, res.live,
                                      _boundary(res, cfg), epochs.t_s, dims)
@@ -271,6 +277,23 @@ def _details(res: TrackResult, row_of: np.ndarray, ddiff_m: np.ndarray,
     return frame.assign(fix=fix[order_])
 
 
+def window_first_ns(samples: pd.DataFrame, params: WindowParams, tag: np.ndarray,
+                    newest_ns: np.ndarray) -> np.ndarray:
+    """Return (n,) the time of the oldest sample of each windowed fix, given the fixes' tags
+    and newest sample times (n,) and the samples (tdoa_samples) they were solved from."""
+    first = np.full(len(newest_ns), -1, np.int64)
+    t_all = samples["t_ns"].to_numpy(np.int64)
+    tag = np.asarray(tag).astype(str)
+    for name, rows in samples.groupby("tag", sort=True).indices.items():
+        t = t_all[rows]
+        idx, newest = window_index(t, params)
+        oldest = t[np.where(idx >= 0, idx, len(t) - 1).min(axis=1)]
+        mine = np.flatnonzero(tag == name)
+        at = np.clip(np.searchsorted(t[newest], newest_ns[mine]), 0, len(newest) - 1)
+        first[mine] = np.where(t[newest][at] == newest_ns[mine], oldest[at], newest_ns[mine])
+    return first
+
+
 def _t0(t_ns: np.ndarray) -> int:
     return int(np.min(t_ns)) if len(t_ns) else 0
 
@@ -302,10 +325,12 @@ def run_meas_track(tdoa: pd.DataFrame, survey: Survey, config: MethodConfig,
         epochs = PairEpochs(layout.take(t_s, np.nan), layout.take(np.where(gated, -1, a), -1),
                             layout.take(b, -1), layout.take(z, np.nan), layout.take(var, np.nan))
         snaps = snapshots(layout, (snap.t_ns - t0) * 1e-9, snap.fixes, snap.tag, dims)
+        first_ns = window_first_ns(df, config.window, snap.tag, snap.t_ns)
+        snaps_first = snapshots(layout, (first_ns - t0) * 1e-9, snap.fixes, snap.tag, dims)
     with timer.stage("track"):
         res = run_track(anchors_m, epochs, snaps, dims=dims, cfg=config.track.filter_config(),
                         bounds_m=survey.bounds_m(LOST_MARGIN_M))
-        back = backward_track(anchors_m, epochs, snaps, dims, config.track,
+        back = backward_track(anchors_m, epochs, snaps_first, dims, config.track,
                               survey.bounds_m(LOST_MARGIN_M))
     counts = {"tdoa_samples": len(df), "tdoa_samples_unsurveyed": unsurveyed,
               "samples_gated_physical": int(gated.sum())}

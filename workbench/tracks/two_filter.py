@@ -22,6 +22,18 @@ Where the backward filter starts a segment at k (no prediction from k + 1), the 
 prediction is fused with the backward posterior instead; where the backward filter has no
 state, or neither has a prediction, the forward posterior stands. The forward filter decides
 where the track is live, as for the RTS smoother.
+
+The backward filter starts and reacquires from snapshot fixes as the forward one does, and a
+fix must hold only measurements the backward filter has not reached yet when it starts from
+it, or the fusion counts them twice. The forward filter gets this from causal fixes: a fix is
+stamped at its newest measurement, so a track that starts from it has passed the others. The
+backward filter gets the mirror (:func:`reversed_snapshots`): each fix stamped at its oldest
+measurement, reversed, and made available just after that epoch, so the backward filter
+starts at the next epoch (in forward order, the one before the fix's measurements) and its
+start carries only measurements later than the epochs it is fused at. Over the fix's own
+epochs, the last ones of the log among them, the backward filter has no state and the
+forward posterior stands: at the last epoch the smoothed state is the causal one, as it must
+be (docs/methods.md, "Smoother").
 """
 
 from __future__ import annotations
@@ -76,6 +88,21 @@ def reversed_epochs(epochs: Epochs, t_end_s: float) -> Epochs:
     return replace(epochs, **out)  # type: ignore[type-var]
 
 
+#: A reversed snapshot fix becomes available this long after its oldest measurement's epoch,
+#: s: the backward filter starts at the next epoch. Below the 1e-6 s within which the filter
+#: matches a fix to the epoch it was made at (its check of a track against the fixes).
+AFTER_OWN_EPOCH_S = 1e-7
+
+
+def reversed_snapshots(snaps: Epochs, t_end_s: float) -> Epochs:
+    """Return snapshot fixes (a frozen dataclass with a ``t_s`` (T, F) field, each fix stamped
+    at its oldest measurement's time) for the backward filter: in reverse time order, each
+    available from just after that measurement's reversed epoch."""
+    rev = reversed_epochs(snaps, t_end_s)
+    t_s: np.ndarray = rev.t_s  # type: ignore[attr-defined]
+    return replace(rev, t_s=t_s + AFTER_OWN_EPOCH_S)  # type: ignore[type-var]
+
+
 def _flip_velocity(x: np.ndarray, p: np.ndarray, dims: int) -> tuple[np.ndarray, np.ndarray]:
     """Return x, p with the velocity block's sign flipped (reversed time; acceleration keeps)."""
     s = np.ones(x.shape[-1])
@@ -126,5 +153,5 @@ def two_filter(x_f: np.ndarray, p_f: np.ndarray, x_fp: np.ndarray, p_fp: np.ndar
     return x, p
 
 
-__all__ = ["Backward", "backward_in_forward_order", "reverse_order", "reversed_epochs",
-           "two_filter"]
+__all__ = ["AFTER_OWN_EPOCH_S", "Backward", "backward_in_forward_order", "reverse_order",
+           "reversed_epochs", "reversed_snapshots", "two_filter"]

@@ -74,6 +74,25 @@ def test_meas_track_rejects_wrap_outliers_and_holds_a_static_tag() -> None:
         assert r.counts["samples_gated_physical"] == n_bad
 
 
+def _last_ok(result) -> np.ndarray:
+    e = result.estimates
+    cols = ["x_m", "y_m", "z_m", *(c for c in e.columns if c.startswith("cov_"))]
+    return e.loc[e["status"] == "ok", cols].to_numpy()[-1]
+
+
+def test_smoothed_last_epoch_is_the_causal_one(moving) -> None:
+    # No measurement follows the last epoch, so the smoothed state there is the causal one,
+    # covariance included. A backward filter started from a snapshot fix of the samples the
+    # forward filter already used counts them twice there: a different state and a smaller
+    # covariance than the data support (0.297 -> 0.341 m on log05's final fix).
+    causal = {"track": {"mode": "filter"}}  # the same method (clock model), not smoothed
+    lg, _ = make_tdoa_log(3, n=1998)  # ends on a full 100 ms window: 18 samples at 180 Hz
+    for data, method in ((lg, "tdoa-meas-smooth"), (moving, "tdoa-smooth")):
+        np.testing.assert_allclose(_last_ok(replay(data, method)),
+                                   _last_ok(replay(data, method, config=causal)),
+                                   rtol=1e-9, atol=1e-12)
+
+
 def test_crazyflie_log05_final_fix_is_near_the_origin(tmp_path: Path) -> None:
     from workbench.importers.crazyflie import import_crazyflie
 
