@@ -33,7 +33,7 @@ starts at the next epoch (in forward order, the one before the fix's measurement
 start carries only measurements later than the epochs it is fused at. Over the fix's own
 epochs, the last ones of the log among them, the backward filter has no state and the
 forward posterior stands: at the last epoch the smoothed state is the causal one, as it must
-be (docs/methods.md, "Smoother").
+be (docs/methods.md, "The backward filter's start").
 """
 
 from __future__ import annotations

@@ -99,9 +99,11 @@ def test_crazyflie_log05_final_fix_is_near_the_origin(tmp_path: Path) -> None:
     data = REAL / "crazyflie-log05"
     out = tmp_path / "cf.mcap"
     import_crazyflie(data / "log05", data / "anchor_positions.yaml", out)
-    r = replay(read_log(out), "tdoa-meas-track")
-    e = r.estimates[r.estimates["status"] == "ok"]
-    assert np.linalg.norm(e[["x_m", "y_m", "z_m"]].to_numpy()[-1]) < 0.30
+    cf05 = read_log(out)
+    for method in ("tdoa-meas-track", "tdoa-meas-smooth"):
+        r = replay(cf05, method)
+        e = r.estimates[r.estimates["status"] == "ok"]
+        assert np.linalg.norm(e[["x_m", "y_m", "z_m"]].to_numpy()[-1]) < 0.30
 
 
 def test_twr_smooth_beats_twr_ekf_on_the_labyrinth(tmp_path: Path) -> None:

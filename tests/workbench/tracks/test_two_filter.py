@@ -115,3 +115,20 @@ def test_two_filter_smoother_repairs_a_track_that_runs_off_at_a_corner() -> None
         steady = ~near & (np.arange(len(poor)) > 25)
         err = np.linalg.norm(both[0, steady, :3] - truth[steady], axis=-1)
         assert np.sqrt(np.mean(err**2)) < 3 * SIGMA_M  # and away from it the track is good
+
+
+def test_the_backward_filter_starts_past_the_measurements_of_its_fix() -> None:
+    # the last frame's fix is made of the last frame: the backward filter starts from it one
+    # frame on, so no measurement is in both its start and the forward posterior it meets
+    params = TrackParams(mode=TrackMode.SMOOTH, smoother=Smoother.TWO_FILTER)
+    bounds = (ANCHORS.min(0) - 2.0, ANCHORS.max(0) + 2.0)
+    frames, snaps, _, _ = _corner(0)
+    res = run_track(ANCHORS, frames, snaps, dims=3, cfg=params.filter_config(), bounds_m=bounds)
+    back = backward_track(ANCHORS, frames, snaps, 3, params, bounds)
+    assert back is not None
+    assert not back.live[0, -1] and back.live[0, -2] and back.boundary[0, -2]
+    np.testing.assert_allclose(back.x_pred[0, -2, :3], snaps.xyz_m[0, -1])
+    x, p = two_filter(res.x, res.p, res.x_pred, res.p_pred, res.live, res.segment | ~res.live,
+                      back)
+    np.testing.assert_array_equal(x[0, -1], res.x[0, -1])
+    np.testing.assert_array_equal(p[0, -1], res.p[0, -1])
