@@ -281,7 +281,7 @@ def window_first_ns(samples: pd.DataFrame, params: WindowParams, tag: np.ndarray
                     newest_ns: np.ndarray) -> np.ndarray:
     """Return (n,) the time of the oldest sample of each windowed fix, given the fixes' tags
     and newest sample times (n,) and the samples (tdoa_samples) they were solved from."""
-    first = np.full(len(newest_ns), -1, np.int64)
+    first = np.array(newest_ns, np.int64)  # a fix the windows do not name: its newest sample
     t_all = samples["t_ns"].to_numpy(np.int64)
     tag = np.asarray(tag).astype(str)
     for name, rows in samples.groupby("tag", sort=True).indices.items():
