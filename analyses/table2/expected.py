@@ -159,11 +159,13 @@ class Spread:
         r = self.ratio[res]
         inside = np.abs(np.log(r)) <= np.log(within)
         sd = np.std(np.log(r), ddof=1) if len(r) > 1 else float("nan")
-        held = np.mean(self.ratio[self.bounded] >= 1.0) if self.bounded.any() else 1.0
+        bounds = self.ratio[self.bounded]
+        held = np.mean(bounds >= 1.0) if len(bounds) else 1.0
+        loose = f"{np.median(bounds):.2f}" if len(bounds) else "-"
         return (
             f"resolved {res.mean():4.0%}, within {within:g}x {inside.mean() if len(r) else 0:4.0%}"
             f" (sd of log ratio {sd:.2f}, median se {np.median(self.rel_se[res]):.2f});"
-            f" bounds holding the truth {held:4.0%}"
+            f" bounds holding the truth {held:4.0%} of {len(bounds)}, median bound / truth {loose}"
         )
 
 

@@ -20,7 +20,8 @@ variance (its equivalent degrees of freedom, Howe's approximations), iterated on
 model, then refined by the Whittle likelihood of every SYNC (:mod:`workbench.clocks.whittle`),
 whose inverse Fisher information gives the standard errors. A term that is not significant
 (fitted value under twice its standard error) is reported as an upper bound: the largest
-value any measured point allows.
+value every measured point's one-sided 95 % chi-square limit allows (at that point's
+equivalent degrees of freedom), or the fit plus two standard errors where that is larger.
 
 Robustness: SYNC receptions far off a local line through their neighbours (NLOS delays,
 gross outliers) are dropped before the variances (a median-based gate); lost SYNCs are
@@ -38,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from scipy.special import chdtri
 
 from workbench.clocks.base import SyncTable
 from workbench.clocks.nnls import nnls
@@ -67,6 +69,8 @@ REFINE = True
 #: a column that lost more than this share keeps its Allan figures (20 % loss cost a quarter
 #: of the stamps' variance).
 MAX_FILLED = 0.05
+#: One-sided confidence level of each Allan point's chi-square limit behind a reported bound.
+BOUND_LEVEL = 0.95
 #: Relative jitter of SYNC TX times on the SYNC grid that still counts as periodic.
 _GRID_TOL = 0.05
 
@@ -340,19 +344,75 @@ def _fit_selecting_flicker(
     return theta, se, keep
 
 
-def _upper_bounds(e: _Entries, sel: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """Return (4,) the largest coefficient each term could have under every entry ``sel``."""
-    basis = _SCALE * e.tau_s[sel, None] ** _EXPONENTS
-    top = np.abs(e.value[sel]) + 2.0 * sigma[sel]
-    return np.min(top[:, None] / basis, axis=0)
+def _point_limits(
+    tau_s: np.ndarray, m: np.ndarray, value: np.ndarray, n_pairs: np.ndarray, mix: np.ndarray
+) -> np.ndarray:
+    """Return (4,) per term the largest coefficient every Allan point's chi-square limit allows.
+
+    ``tau_s``, ``m``, ``value``, ``n_pairs`` (J,): the points of one Allan variance whose true
+    value is at least that term's share (a column's own variance, or the anchors' mean series
+    for the sync node); ``mix`` (4,) the fitted model of that variance. Each point's true
+    variance is below value * edf / chi2_(1 - BOUND_LEVEL)(edf) with probability BOUND_LEVEL,
+    with edf the smaller of the model's and the term's own (the term at its bound carries the
+    point, and the smaller edf is the wider limit).
+    """
+    basis = _SCALE * tau_s[:, None] ** _EXPONENTS
+    terms = basis * mix
+    shares = terms / np.maximum(terms.sum(axis=1), 1e-300)[:, None]
+    mixed = _edf(n_pairs, m, shares)
+    out = np.empty(4)
+    for t in range(4):
+        alone = _edf(n_pairs, m, np.eye(4)[t])
+        edf = np.minimum(mixed, alone)
+        top = np.maximum(value, 0.0) * edf / chdtri(edf, BOUND_LEVEL)
+        out[t] = np.min(top / basis[:, t])
+    return out
+
+
+def _column_limits(e: _Entries, c: int, theta: np.ndarray, k: int, with_common: bool) -> np.ndarray:
+    """Return (4,) the chi-square limits of column ``c``'s own terms (:func:`_point_limits`)."""
+    sel = (e.a == c) & (e.b == c)
+    mix = theta[4 * c : 4 * c + 4] + (theta[4 * k :] if with_common else 0.0)
+    return _point_limits(e.tau_s[sel], e.m[sel], e.value[sel], e.n_pairs[sel], mix)
+
+
+def _common_limits(
+    tau_s: np.ndarray,
+    cov: np.ndarray,
+    count: np.ndarray,
+    period_s: float,
+    theta: np.ndarray,
+    usable: np.ndarray,
+) -> np.ndarray:
+    """Return (4,) the chi-square limits of the sync node's terms (:func:`_point_limits`).
+
+    The sync node is in every anchor's offsets, so its Allan variance is below that of the
+    anchors' mean phase, sum_ab C_ab / K^2 = M_s + mean(M_a) / K, a proper variance with a
+    chi-square spread (a cross-covariance alone is not); its pairs are the fewest any anchor
+    had. Without such a point the limits are 0 (the fit plus two standard errors stands).
+    """
+    cols = np.flatnonzero(usable)
+    k = cov.shape[1]
+    sub = cov[:, cols][:, :, cols]
+    n_pairs = np.min(count[:, cols, cols], axis=1)
+    ok = (n_pairs >= _MIN_PAIRS) & np.all(np.isfinite(sub), axis=(1, 2))
+    if not ok.any():
+        return np.zeros(4)
+    value = np.mean(sub[ok], axis=(1, 2))
+    own = theta[: 4 * k].reshape(k, 4)[cols]
+    mix = theta[4 * k :] + own.mean(axis=0) / len(cols)
+    m = np.rint(tau_s[ok] / period_s)
+    return _point_limits(tau_s[ok], m, value, n_pairs[ok], mix)
 
 
 def _figures(theta: np.ndarray, se: np.ndarray, envelope: np.ndarray) -> list[NoiseFigure]:
     """Return the four NoiseFigures: values where significant (> 2 se), else upper bounds.
 
-    The bound is the envelope of the measured points (:func:`_upper_bounds`), which holds
-    whatever the other terms are; the fit's own error would understate it where terms trade
-    off (flicker against random-walk FM on a short column).
+    The bound is the envelope of the measured points' chi-square limits
+    (:func:`_point_limits`), which holds whatever the other terms are; the fit's own error
+    would understate it where terms trade off (flicker against random-walk FM on a short
+    column), and a Gaussian error on a point understates the upper tail of a variance with
+    few degrees of freedom (the longest tau).
     """
     out = []
     for t in range(4):
@@ -445,7 +505,6 @@ def _identify(syncs: SyncTable, min_syncs: int) -> ClockIdentification:
         return ClockIdentification(cols, None, period, _empty_allan())
     theta, se, keep = _fit_selecting_flicker(e, k, with_common)
     theta, se = _refine(x, period, usable, theta, se, keep, k, with_common)
-    sigma = _entry_sigma(e, theta, k, with_common)
     cols_out = []
     for c, name in enumerate(syncs.anchors):
         sel = (e.a == c) & (e.b == c)
@@ -453,12 +512,11 @@ def _identify(syncs: SyncTable, min_syncs: int) -> ClockIdentification:
             cols_out.append(_unidentified(name, c, int(n_ok[c])))
             continue
         block = slice(4 * c, 4 * c + 4)
-        env = _upper_bounds(e, sel, sigma)
+        env = _column_limits(e, c, theta, k, with_common)
         cols_out.append(_noise(name, c, int(n_ok[c]), theta[block], se[block], env))
     common = None
     if with_common:
-        sel = e.a != e.b
-        env = _upper_bounds(e, sel, sigma)
+        env = _common_limits(tau, cov, count, period, theta, usable)
         common = _noise("sync", -1, int(len(index)), theta[4 * k :], se[4 * k :], env)
     allan = _allan_frame(syncs, tau, cov, count, theta, k, with_common)
     return ClockIdentification(tuple(cols_out), common, period, allan)

@@ -14,9 +14,10 @@ import math
 import numpy as np
 import pytest
 from clock_synth import oscillator
+from scipy.stats import binom
 
 from workbench.clocks.base import ClockParams, NoiseSource, SyncTable
-from workbench.clocks.identify import NoiseFigure, identify_clocks
+from workbench.clocks.identify import BOUND_LEVEL, NoiseFigure, identify_clocks
 from workbench.clocks.noise import column_params
 from workbench.model.constants import TICK_S
 
@@ -156,3 +157,26 @@ def test_the_whittle_stage_reports_errors_that_match_its_scatter() -> None:
     for name, values in z.items():
         rms = float(np.sqrt(np.mean(np.square(values))))
         assert 0.5 <= rms <= 1.55, (name, rms, values)
+
+
+def test_upper_bounds_hold_the_truth_at_their_stated_level() -> None:
+    # 15 s of crystals (1.7x the simulator's) at 100 ms: random-walk FM has barely shown, so
+    # it is nearly always a bound. Each bound is a one-sided limit at BOUND_LEVEL (or wider),
+    # so the count that fails is at most Binomial(n, 1 - BOUND_LEVEL): it stays under that
+    # distribution's 99.9th percentile. (Here 2 of the anchors' 82 fail; the Gaussian limits
+    # before failed 10 of them.)
+    crystal = (8.5e-18, 8.5e-19)
+    held: list[bool] = []
+    for seed in range(20):
+        ident = identify_clocks(_syncs(300 + seed, [crystal] * 4, n_sync=150))
+        own = [
+            (f, truth)
+            for n in ident.columns
+            for f, truth in ((n.h0, crystal[0]), (n.hm2, crystal[1]))
+        ]
+        assert ident.common is not None
+        sync = ((ident.common.h0, TCXO[0]), (ident.common.hm2, TCXO[1]))
+        held += [truth <= f.value for f, truth in (*own, *sync) if f.upper_bound]
+    n = len(held)
+    assert n >= 60  # the premise: most of these terms are bounds
+    assert held.count(False) <= binom.ppf(0.999, n, 1.0 - BOUND_LEVEL), (held.count(False), n)
