@@ -377,32 +377,34 @@ def _column_limits(e: _Entries, c: int, theta: np.ndarray, k: int, with_common: 
 
 
 def _common_limits(
-    tau_s: np.ndarray,
-    cov: np.ndarray,
-    count: np.ndarray,
-    period_s: float,
-    theta: np.ndarray,
-    usable: np.ndarray,
+    x: np.ndarray, period_s: float, theta: np.ndarray, usable: np.ndarray
 ) -> np.ndarray:
     """Return (4,) the chi-square limits of the sync node's terms (:func:`_point_limits`).
 
     The sync node is in every anchor's offsets, so its Allan variance is below that of the
-    anchors' mean phase, sum_ab C_ab / K^2 = M_s + mean(M_a) / K, a proper variance with a
-    chi-square spread (a cross-covariance alone is not); its pairs are the fewest any anchor
-    had. Without such a point the limits are 0 (the fit plus two standard errors stands).
+    anchors' mean second difference, M_s + mean(M_a) / K, a proper variance with a
+    chi-square spread (a cross-covariance alone is not). The mean is over the usable anchors
+    heard at each step (a rebooted anchor's columns do not overlap). Without such a point
+    the limits are 0 (the fit plus two standard errors stands).
     """
     cols = np.flatnonzero(usable)
-    k = cov.shape[1]
-    sub = cov[:, cols][:, :, cols]
-    n_pairs = np.min(count[:, cols, cols], axis=1)
-    ok = (n_pairs >= _MIN_PAIRS) & np.all(np.isfinite(sub), axis=(1, 2))
+    k = x.shape[1]
+    ms = averaging_factors(len(x))
+    value, n_pairs = np.zeros(len(ms)), np.zeros(len(ms))
+    xs = x[:, cols]
+    for j, m in enumerate(ms):
+        d = xs[2 * m :] - 2.0 * xs[m:-m] + xs[: -2 * m]
+        heard = np.isfinite(d)
+        got = heard.any(axis=1)
+        mean = np.where(heard, d, 0.0)[got].sum(axis=1) / heard[got].sum(axis=1)
+        n_pairs[j] = got.sum()
+        value[j] = np.mean(mean**2) / (2.0 * (m * period_s) ** 2) if got.any() else 0.0
+    ok = n_pairs >= _MIN_PAIRS
     if not ok.any():
         return np.zeros(4)
-    value = np.mean(sub[ok], axis=(1, 2))
     own = theta[: 4 * k].reshape(k, 4)[cols]
     mix = theta[4 * k :] + own.mean(axis=0) / len(cols)
-    m = np.rint(tau_s[ok] / period_s)
-    return _point_limits(tau_s[ok], m, value, n_pairs[ok], mix)
+    return _point_limits(ms[ok] * period_s, ms[ok].astype(float), value[ok], n_pairs[ok], mix)
 
 
 def _figures(theta: np.ndarray, se: np.ndarray, envelope: np.ndarray) -> list[NoiseFigure]:
@@ -516,7 +518,7 @@ def _identify(syncs: SyncTable, min_syncs: int) -> ClockIdentification:
         cols_out.append(_noise(name, c, int(n_ok[c]), theta[block], se[block], env))
     common = None
     if with_common:
-        env = _common_limits(tau, cov, count, period, theta, usable)
+        env = _common_limits(x, period, theta, usable)
         common = _noise("sync", -1, int(len(index)), theta[4 * k :], se[4 * k :], env)
     allan = _allan_frame(syncs, tau, cov, count, theta, k, with_common)
     return ClockIdentification(tuple(cols_out), common, period, allan)
