@@ -39,7 +39,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from scipy.special import chdtri
 
 from workbench.clocks.base import SyncTable
 from workbench.clocks.nnls import nnls
@@ -71,6 +70,9 @@ REFINE = True
 MAX_FILLED = 0.05
 #: One-sided confidence level of each Allan point's chi-square limit behind a reported bound.
 BOUND_LEVEL = 0.95
+#: Chi-square quantiles up to this many degrees of freedom are summed exactly
+#: (:func:`chi2_quantile`); above, a closed form.
+_SERIES_DOF = 30.0
 #: Relative jitter of SYNC TX times on the SYNC grid that still counts as periodic.
 _GRID_TOL = 0.05
 
@@ -344,6 +346,51 @@ def _fit_selecting_flicker(
     return theta, se, keep
 
 
+def chi2_quantile(p: float, dof: np.ndarray) -> np.ndarray:
+    """Return the chi-square quantiles (J,) of probability ``p`` at ``dof`` (J,) degrees of freedom.
+
+    Up to :data:`_SERIES_DOF`, bisection on the regularised lower incomplete gamma
+    P(dof / 2, x / 2), summed as its series; above, Wilson and Hilferty's cube-root normal
+    form (there within 1.2e-4 of the exact 5 % quantile).
+    numpy only, so that a summary that identifies clocks does not import scipy (a third of
+    ``uwb-log info``'s time).
+    """
+    dof = np.asarray(dof, dtype=float)
+    z = _normal_quantile(p)
+    c = 2.0 / (9.0 * dof)
+    out = dof * (1.0 - c + z * np.sqrt(c)) ** 3
+    small = dof <= _SERIES_DOF
+    if small.any():
+        out[small] = 2.0 * _gamma_quantile(p, dof[small] / 2.0)
+    return out
+
+
+def _gamma_quantile(p: float, a: np.ndarray) -> np.ndarray:
+    """Return x (J,) with P(a, x) = p, the regularised lower incomplete gamma, by bisection."""
+    a = a[:, None]
+    lg = np.array([math.lgamma(v + 1.0) for v in a[:, 0]])[:, None]
+    lo, hi = np.zeros_like(a), a + 12.0 * np.sqrt(a) + 12.0
+    k = np.arange(int(3.0 * hi.max()) + 60)
+    log_den = np.cumsum(np.where(k > 0, np.log(a + k), 0.0), axis=1)  # (a + 1) ... (a + k)
+    for _ in range(60):
+        x = (lo + hi) / 2.0
+        terms = k * np.log(x) - log_den
+        top = terms.max(axis=1, keepdims=True)
+        log_s = top + np.log(np.exp(terms - top).sum(axis=1, keepdims=True))
+        below = a * np.log(x) - x - lg + log_s < math.log(p)
+        lo, hi = np.where(below, x, lo), np.where(below, hi, x)
+    return ((lo + hi) / 2.0)[:, 0]
+
+
+def _normal_quantile(p: float) -> float:
+    """Return the standard normal quantile of ``p`` (bisection on erf)."""
+    lo, hi = -40.0, 40.0
+    for _ in range(100):
+        mid = (lo + hi) / 2.0
+        lo, hi = (mid, hi) if 0.5 * math.erfc(-mid / math.sqrt(2.0)) < p else (lo, mid)
+    return (lo + hi) / 2.0
+
+
 def _point_limits(
     tau_s: np.ndarray, m: np.ndarray, value: np.ndarray, n_pairs: np.ndarray, mix: np.ndarray
 ) -> np.ndarray:
@@ -360,13 +407,11 @@ def _point_limits(
     terms = basis * mix
     shares = terms / np.maximum(terms.sum(axis=1), 1e-300)[:, None]
     mixed = _edf(n_pairs, m, shares)
-    out = np.empty(4)
-    for t in range(4):
-        alone = _edf(n_pairs, m, np.eye(4)[t])
-        edf = np.minimum(mixed, alone)
-        top = np.maximum(value, 0.0) * edf / chdtri(edf, BOUND_LEVEL)
-        out[t] = np.min(top / basis[:, t])
-    return out
+    alone = np.stack([_edf(n_pairs, m, np.eye(4)[t]) for t in range(4)], axis=1)
+    edf = np.minimum(mixed[:, None], alone)  # (J, 4)
+    q = chi2_quantile(1.0 - BOUND_LEVEL, edf.ravel()).reshape(edf.shape)
+    top = np.maximum(value, 0.0)[:, None] * edf / q
+    return np.min(top / basis, axis=0)
 
 
 def _column_limits(e: _Entries, c: int, theta: np.ndarray, k: int, with_common: bool) -> np.ndarray:

@@ -3,7 +3,9 @@ and rebooted clocks, one bad crystal kept to its own anchor, and the preset fall
 
 Tolerances come from the estimator's own standard error (the weighted fit's, which the
 number of SYNCs sets): a resolved coefficient must be within 4 of them of the truth (in
-log ratio, se / value), and a truth must never exceed a reported upper bound.
+log ratio, se / value), and a truth must not exceed a reported upper bound in these seeded
+cases; each bound is a one-sided 95 % limit, so over many series the count that fails is
+held to the binomial spread of that level.
 """
 
 from __future__ import annotations
@@ -14,10 +16,11 @@ import math
 import numpy as np
 import pytest
 from clock_synth import oscillator
+from scipy.special import chdtri
 from scipy.stats import binom
 
 from workbench.clocks.base import ClockParams, NoiseSource, SyncTable
-from workbench.clocks.identify import BOUND_LEVEL, NoiseFigure, identify_clocks
+from workbench.clocks.identify import BOUND_LEVEL, NoiseFigure, chi2_quantile, identify_clocks
 from workbench.clocks.noise import column_params
 from workbench.model.constants import TICK_S
 
@@ -180,3 +183,13 @@ def test_upper_bounds_hold_the_truth_at_their_stated_level() -> None:
     n = len(held)
     assert n >= 60  # the premise: most of these terms are bounds
     assert held.count(False) <= binom.ppf(0.999, n, 1.0 - BOUND_LEVEL), (held.count(False), n)
+
+
+def test_the_chi_square_quantiles_match_scipys() -> None:
+    # exact (series) to 30 degrees of freedom, the closed form above it within 1.2e-4
+    dof = np.concatenate([np.linspace(1.0, 30.0, 59), [31.0, 100.0, 1e3, 1e6]])
+    got = chi2_quantile(0.05, dof)
+    want = chdtri(dof, 0.95)
+    exact = dof <= 30.0
+    assert np.allclose(got[exact], want[exact], rtol=1e-6)
+    assert np.all(np.abs(got[~exact] / want[~exact] - 1.0) < 1.2e-4)
