@@ -262,7 +262,8 @@ def sessions(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
 
 
 def spread(name: str, sync_ms: float, draws: int, seed: int) -> list[str]:
-    """Return lines: how often the identified h0 and h-2 meet their targets, over seeded series."""
+    """Return lines: how often the identified h0 and h-2 meet their targets, and their bounds
+    hold the truth, over seeded series."""
     clocks = site_clocks_of(name)
     seeds = range(1000 * seed, 1000 * seed + draws)
     out = []
@@ -321,7 +322,8 @@ def main() -> None:
         default=0,
         metavar="DRAWS",
         help="instead of the replays, the identified / true h0 and h-2 of every anchor over "
-        "DRAWS seeded SYNC series per cell: how often each is resolved and within its target",
+        "DRAWS seeded SYNC series per cell: how often each is resolved and within its target, "
+        "how often its upper bounds hold the truth, and their median bound / truth",
     )
     ap.add_argument(
         "--table2",
