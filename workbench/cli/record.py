@@ -22,7 +22,7 @@ import signal
 import sys
 import threading
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
@@ -143,7 +143,7 @@ def _record(ns: argparse.Namespace) -> int:
     ports = tuple(parse_port_args(ns.port))
     err_console = Console(stderr=True)
     with _console_logging(err_console, ns.quiet):
-        live = open_live(ns, survey) if ns.live else None
+        live = open_live(ns, survey, [p.gateway for p in ports]) if ns.live else None
     if live is None and (ns.mqtt or ns.spawn or ns.connect is not None):
         raise WorkbenchError("--mqtt, --spawn and --connect publish live fixes: add --live METHOD")
     cfg = RecordConfig(
@@ -313,8 +313,10 @@ class LiveSession:
         return "\n".join(text)
 
 
-def open_live(ns: argparse.Namespace, survey: Survey | None) -> LiveSession:
-    """Return the live session of ``--live`` (methods checked, outputs open)."""
+def open_live(ns: argparse.Namespace, survey: Survey | None,
+              gateways: Sequence[str] = ()) -> LiveSession:
+    """Return the live session of ``--live`` (methods checked, outputs open), awaiting
+    ``gateways`` (the ports) from the start."""
     from workbench.live.mqtt import open_mqtt_sink
     from workbench.live.outputs import LiveOutputs
     from workbench.replay.live import LiveFeed, LivePipeline, LiveThread
@@ -332,7 +334,7 @@ def open_live(ns: argparse.Namespace, survey: Survey | None) -> LiveSession:
     except WorkbenchError as err:  # an absent viewer never keeps the recorder from recording
         logging.getLogger("workbench").warning("live Rerun output off: %s", err)
     outputs = LiveOutputs(sinks)
-    pipeline = LivePipeline(survey, methods, outputs, ns.config)
+    pipeline = LivePipeline(survey, methods, outputs, ns.config, gateways=gateways)
     feed = LiveFeed()
     return LiveSession(feed, LiveThread(feed, pipeline), outputs, methods)
 

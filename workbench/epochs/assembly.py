@@ -39,7 +39,7 @@ epochs while RX SYNC lines wait for their TX SYNC. A report of a frame already h
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,6 +71,11 @@ def default_lag_ns(params: EpochParams) -> int:
     """Return the default lag of a stream's frames behind its window end: three frame gaps."""
     return int(3 * params.frame_gap_ms * 1e6)
 
+
+#: A SYNC source row with the TX time of one up to this much host time before it is that
+#: SYNC again (a late delivery), not a step of the sync node's clock: 8 s, under half the
+#: 17.6 s wrap of the 40-bit counter.
+_REPEAT_NS = 8_000_000_000
 
 @dataclass
 class _OpenSync:
@@ -139,6 +144,7 @@ class EpochStream:
         lag_ns: int | None = None,
         ranges: bool = True,
         complete: bool = False,
+        gateways: Sequence[str] = (),
     ) -> None:
         self.survey, self.params, self.tag, self.nlos_gap_db = survey, params, tag, nlos_gap_db
         self.ranges = ranges
@@ -158,6 +164,8 @@ class EpochStream:
         self._anchor_clocks = CarriedClocks(len(self.anchors))
         self._sync_clock = CarriedClocks(1)
         self._sync_tx_first: int | None = None  # host time of the sync node's first TX SYNC
+        #: raw TX time -> (host time of its first row, segment, tick), the last _REPEAT_NS
+        self._sync_seen: dict[int, tuple[int, int, int]] = {}
         self._column_anchor = list(range(len(self.anchors)))
         self._origin = np.zeros(len(self.anchors), dtype=np.int64)
         self._segment = -1
@@ -181,6 +189,7 @@ class EpochStream:
              "sync_receptions", "sync_receptions_unmatched", "sync_receptions_late"), 0)
         self._end = np.iinfo(np.int64).min
         self._deliveries = Deliveries(self.anchors)
+        self._deliveries.expect(gateways)  # a live recorder's ports, awaited from the start
         #: frames handed out lately, (tag code, seq, latest report host time) rows
         self._handed = np.empty((0, 3), dtype=np.int64)
         #: RANGE reports of frames already handed out (a live stream's), left out
@@ -367,18 +376,10 @@ class EpochStream:
                                rx["t_ns"].to_numpy()[with_extra]]).astype(np.int64)
         if self._sync_tx_first is None and len(tx_rows):
             self._sync_tx_first = int(tx["t_ns"].to_numpy()[tx_rows].min())
-        order, unw, stretch, continues = self._sync_clock.run(
-            ts, t_ns, np.zeros(len(ts), dtype=np.int64), self.params,
-            self._sync_reboots(self._boots(boot, (sync,))))
-        segment = np.empty(len(order), dtype=np.int64)
-        if len(order):
-            segment[:] = self._segment + stretch + (0 if continues[0] else 1)
-            self._segment = int(segment[-1])
+        src_seg, src_tick = self._place_sync_rows(
+            ts, t_ns, self._sync_reboots(self._boots(boot, (sync,))))
         self.counts["sync_receptions"] += int(is_sync_rx.sum())
         self.counts["sync_receptions_nlos"] += int((is_sync_rx & nlos).sum())
-        src_seg = np.empty(len(ts), dtype=np.int64)
-        src_tick = np.empty(len(ts), dtype=np.int64)
-        src_seg[order], src_tick[order] = segment, unw
         if len(ts):  # one call per distinct epoch, at the earliest host time of its sources
             keys, inverse = _unique_pairs(src_seg, src_tick)
             first_t = np.full(len(keys), np.iinfo(np.int64).max)
@@ -403,6 +404,52 @@ class EpochStream:
             self._deferred = waiting if self._deferred is None else pd.concat(
                 [self._deferred, waiting], ignore_index=True)
         self._match_deferred(closing=False)
+
+    def _place_sync_rows(self, ts: np.ndarray, t_ns: np.ndarray,
+                         boots: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+        """Return (segment, tick) of each SYNC source row (raw sync-node TX time ``ts``).
+
+        The sync node's clock runs over the first row of each TX time only: every other row
+        of it (the TX SYNC line, each anchor's ``sync_tx_ts``) is the same SYNC and gets the
+        first one's place. A row a gateway delivers late (its read stalled) would otherwise
+        step the series back in device time and read as a restart. A row is a repeat of one
+        up to ``_REPEAT_NS`` of host time before it (under half a wrap, so a TX time cannot
+        recur within it).
+        """
+        n = len(ts)
+        seg, tick = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+        by_time = np.argsort(t_ns, kind="stable")
+        uniq, first, inverse = np.unique(ts[by_time], return_index=True, return_inverse=True)
+        first_row = by_time[first]
+        seen = self._sync_seen
+        known = np.array([int(v) in seen and int(t_ns[r]) - seen[int(v)][0] <= _REPEAT_NS
+                          for v, r in zip(uniq.tolist(), first_row.tolist())], dtype=bool)
+        new_rows = first_row[~known]
+        new_rows.sort()  # in the window's row order, as the rows came
+        order, unw, stretch, continues = self._sync_clock.run(
+            ts[new_rows], t_ns[new_rows], np.zeros(len(new_rows), dtype=np.int64), self.params,
+            boots)
+        segment = np.empty(len(order), dtype=np.int64)
+        if len(order):
+            segment[:] = self._segment + stretch + (0 if continues[0] else 1)
+            self._segment = int(segment[-1])
+        u_seg, u_tick = np.empty(len(uniq), dtype=np.int64), np.empty(len(uniq), dtype=np.int64)
+        placed_seg = np.empty(len(new_rows), dtype=np.int64)
+        placed_tick = np.empty(len(new_rows), dtype=np.int64)
+        placed_seg[order], placed_tick[order] = segment, unw
+        pos = np.searchsorted(uniq, ts[new_rows])
+        u_seg[pos], u_tick[pos] = placed_seg, placed_tick
+        for i in np.flatnonzero(known).tolist():
+            u_seg[i], u_tick[i] = seen[int(uniq[i])][1:]
+        seg[by_time], tick[by_time] = u_seg[inverse], u_tick[inverse]
+        for i, r in enumerate(first_row.tolist()):
+            if not known[i]:
+                seen[int(uniq[i])] = (int(t_ns[r]), int(u_seg[i]), int(u_tick[i]))
+        if len(t_ns):
+            cut = int(t_ns.max()) - _REPEAT_NS
+            for v in [v for v, (t, _, _) in seen.items() if t < cut]:
+                del seen[v]
+        return seg, tick
 
     def _sync_reboots(self, boots: list[tuple[int, int]]) -> list[tuple[int, int]]:
         """Return the sync node's BOOT lines that restart its clock: those after its first
@@ -616,14 +663,16 @@ class EpochStream:
     def _complete_frames(self, rep: _Reports, frame: np.ndarray, first_t: np.ndarray,
                          last_t: np.ndarray) -> np.ndarray:
         """Return (frames,) True for the frames a live stream hands out now: closed (the
-        fixed wait) or complete, after every SYNC epoch still open and every frame not
-        ready that came before them."""
+        fixed wait) or complete, after every SYNC epoch still open, every RX SYNC line still
+        waiting for its TX SYNC, and every frame not ready that came before them."""
         heard = np.zeros((len(first_t), len(self.anchors)), dtype=bool)
         heard[frame, np.array(self._column_anchor, dtype=np.int64)[rep.column]] = True
         closed = (self._end - last_t > self.gap_ns) & (first_t < self._end - self.lag_ns)
         ready = closed | self._deliveries.complete(heard, last_t)
         hold = min([ep.t_ns for ep in self._sync_open.values()],
                    default=_NO_TIME)
+        if self._deferred is not None and len(self._deferred):  # their SYNCs are not open yet
+            hold = min(hold, int(self._deferred["t_ns"].min()))
         hold = min(hold, int(first_t[~ready].min(initial=_NO_TIME)))
         return ready & (first_t < hold)
 

@@ -15,6 +15,8 @@ of the host's reads); docs/recording.md, "Live".
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import pandas as pd
 
@@ -32,6 +34,20 @@ class Deliveries:
         self.last_ns = np.empty(0, dtype=np.int64)
         self.carries = np.zeros((0, len(anchors)), dtype=bool)
         self.sends_tx = np.zeros(0, dtype=bool)
+        self.unseen: set[str] = set()  # awaited gateways (expect) with no row yet
+
+    def expect(self, gateways: Sequence[str]) -> None:
+        """Await ``gateways`` (a recorder's ports) before they are seen: until one delivers
+        its first row it may carry any anchor and send the TX SYNCs, so nothing is complete
+        without a later row of it (the fixed waits still hand items out). Without this, the
+        first items of a session, before the last port has opened, would be complete
+        without its buffered lines."""
+        new = [g for g in gateways if g not in self.names]
+        self.names += new
+        self.last_ns = np.append(self.last_ns, np.full(len(new), np.iinfo(np.int64).min))
+        self.carries = np.vstack([self.carries, np.zeros((len(new), len(self.anchors)), bool)])
+        self.sends_tx = np.append(self.sends_tx, np.zeros(len(new), dtype=bool))
+        self.unseen |= set(new)
 
     def _index(self, column: pd.Series) -> np.ndarray:
         """Return each row's gateway index, adding the gateways not seen before."""
@@ -59,6 +75,8 @@ class Deliveries:
                 continue
             g = self._index(table["gateway"])
             np.maximum.at(self.last_ns, g, table["t_ns"].to_numpy(np.int64))
+            if self.unseen:
+                self.unseen -= {self.names[i] for i in np.unique(g).tolist()}
             if table is rx:
                 k = codes_of(rx["node"], self.anchors)
                 self.carries[g[k >= 0], k[k >= 0]] = True
@@ -75,6 +93,9 @@ class Deliveries:
         ok = np.full(len(last_ns), bool(self.names))
         for g in range(len(self.names)):
             later = self.last_ns[g] > last_ns
+            if self.names[g] in self.unseen:
+                ok &= later
+                continue
             if self.carries[g].any():
                 ok &= later | heard[:, self.carries[g]].all(axis=1)
             if tx is not None and self.sends_tx[g]:

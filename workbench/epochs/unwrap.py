@@ -139,26 +139,31 @@ def segment_starts(
     """Return (n,) True where a node's clock restarts, for rows sorted by (group, host time).
 
     A restart (reboot: the counter begins again at an arbitrary value) is a step of the
-    unwrapped device time that disagrees with the host-time step by more than ``jump_s``
-    (plus 100 ppm of the step), or the first row of a group after one of its BOOT lines
-    (``boot_t_ns``, ``boot_group``). A group's first row is not a restart.
+    unwrapped device time ahead of the host-time step by more than ``jump_s`` (plus 100 ppm
+    of the step) or backwards by more than ``jump_s``, or the first row of a group after one
+    of its BOOT lines (``boot_t_ns``, ``boot_group``). A group's first row is not a restart.
+
+    A device step shorter than the host step is not a restart: host times are read times,
+    and a read that stalled (a busy recorder, a USB hiccup) stamps the lines it had buffered
+    late, so the first of them follows the row before by more host time than device time.
+    A rebooted counter lands there only by chance (the step over a 17.6 s wrap).
     """
     n = len(unwrapped)
     out = np.zeros(n, dtype=bool)
     if n < 2:
         return out
     g = np.asarray(group)
-    # |dev_s - host_s| > jump_s + 1e-4 |host_s|, evaluated in place
+    # dev_s - host_s > jump_s + 1e-4 |host_s| or dev_s < -jump_s, evaluated in place
     dev_s = _diff_float(np.asarray(unwrapped))
     dev_s *= TICK_S
+    backwards = dev_s < -jump_s
     host_s = _diff_float(np.asarray(t_ns, dtype=np.int64))
     host_s *= 1e-9
     dev_s -= host_s
-    np.abs(dev_s, out=dev_s)
     np.abs(host_s, out=host_s)
     host_s *= 1e-4
     host_s += jump_s
-    out[1:] = (g[1:] == g[:-1]) & (dev_s > host_s)
+    out[1:] = (g[1:] == g[:-1]) & ((dev_s > host_s) | backwards)
     if boot_t_ns is not None and len(boot_t_ns):
         _boot_restarts(out, np.asarray(t_ns, dtype=np.int64), g, boot_t_ns, np.asarray(boot_group))
     return out

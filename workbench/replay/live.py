@@ -94,7 +94,8 @@ class LivePipeline:
     """
 
     def __init__(self, survey: Survey, methods: Sequence[str], outputs: LiveOutputs,
-                 config: str | Path | None = None, lag_ns: int | None = None) -> None:
+                 config: str | Path | None = None, lag_ns: int | None = None,
+                 gateways: Sequence[str] = ()) -> None:
         self.outputs = outputs
         self.runs = []
         for name in methods:
@@ -104,7 +105,8 @@ class LivePipeline:
             solver.details = False  # no live output shows the measurement table
             self.runs.append(_Run(method_label(m, cfg),
                                   EpochStream(survey, cfg.epochs, None,
-                                              cfg.gating.nlos_gap_db, lag, complete=True),
+                                              cfg.gating.nlos_gap_db, lag, complete=True,
+                                              gateways=gateways),
                                   solver))
         self.published = 0
         self.latency_ns: list[np.ndarray] = []

@@ -113,3 +113,21 @@ def test_a_gateway_is_complete_when_its_anchors_heard_it_or_it_delivered_later()
         d.complete(heard, np.array([20, 20, 20]), np.array([False, True, True])),
         [False, True, False])
     assert not Deliveries(("A1",)).complete(np.ones((1, 1), bool), np.array([0])).any()
+
+
+def test_an_awaited_gateway_that_has_not_delivered_yet_keeps_items_open() -> None:
+    # a recorder opens its ports one by one: until the last port's first read, a frame is
+    # not complete (its buffered lines may hold a report of it), then it is
+    rx = pd.DataFrame({"t_ns": [10], "gateway": ["g1"], "node": ["A1"]})
+    tx = pd.DataFrame({"t_ns": pd.Series([], dtype=np.int64), "gateway": pd.Series([], dtype=str),
+                       "node": pd.Series([], dtype=str), "frame": pd.Series([], dtype=str)})
+    heard, last = np.array([[True, False]]), np.array([5])
+    unawaited = Deliveries(("A1", "A2"))
+    unawaited.note(rx, tx, None, None)
+    assert unawaited.complete(heard, last)[0]  # g2's buffered lines would come too late
+    d = Deliveries(("A1", "A2"))
+    d.expect(["g1", "g2"])
+    d.note(rx, tx, None, None)
+    assert not d.complete(heard, last)[0]
+    d.note(pd.DataFrame({"t_ns": [20], "gateway": ["g2"], "node": ["A2"]}), tx, None, None)
+    assert d.complete(heard, last)[0]

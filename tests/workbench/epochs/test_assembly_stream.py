@@ -128,3 +128,42 @@ def test_the_sync_nodes_power_up_read_after_the_anchors_is_not_a_restart() -> No
     _, counts = assemble_epochs(lg.rx, tx, survey, EpochParams(),
                                 boot=pd.concat([boot, reboot], ignore_index=True))
     assert counts["sync_clock_segments"] == 2
+
+
+def _stalled(rx: pd.DataFrame, tx: pd.DataFrame, gateway: str, at_ns: int, stall_ns: int
+             ) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Return the tables as a recorder whose read of ``gateway`` stalled for ``stall_ns``
+    from ``at_ns`` would log them: the lines it buffered meanwhile stamped when read."""
+    out = []
+    for table in (rx, tx):
+        t = table["t_ns"].to_numpy()
+        held = (table["gateway"] == gateway).to_numpy() & (t >= at_ns) & (t < at_ns + stall_ns)
+        table = table.assign(t_ns=np.where(held, at_ns + stall_ns, t))
+        out.append(table.sort_values("t_ns", kind="stable", ignore_index=True))
+    return out[0], out[1]
+
+
+@pytest.mark.parametrize(("gateway", "stall_s"), [("A1", 0.4), ("A2", 3.0), ("S0", 1.0)])
+def test_a_stalled_read_is_neither_an_anchor_restart_nor_a_sync_node_restart(
+        gateway: str, stall_s: float) -> None:
+    # the stalled gateway's lines come late and in a burst: its anchor's device steps are
+    # shorter than the host steps, and its SYNC lines (or receptions) come after later SYNCs
+    lg = read_log(SAMPLES / "paper-tdoa-100ms.mcap", tables={"rx", "tx", "boot"})
+    assert lg.survey is not None
+    _, want = assemble_epochs(lg.rx, lg.tx, lg.survey, EpochParams(), boot=lg.boot)
+    at = int(lg.rx["t_ns"].iloc[0]) + 30_000_000_000
+    rx, tx = _stalled(lg.rx, lg.tx, gateway, at, int(stall_s * 1e9))
+    whole, got = assemble_epochs(rx, tx, lg.survey, EpochParams(), boot=lg.boot)
+    assert got["clock_columns"] == want["clock_columns"] == 3
+    assert got["sync_clock_segments"] == want["sync_clock_segments"] == 1
+    stream = EpochStream(lg.survey, EpochParams())
+    parts = []
+    for w_rx, w_tx, w_boot, end in stream_windows(rx, tx, lg.boot, 700_000_000):
+        parts += stream.push(w_rx, w_tx, w_boot, end)
+    streamed = time_bases(parts + stream.close())
+    assert len(streamed) == len(whole) == 1
+    if stall_s * 1e9 < stream.lag_ns:
+        _same(streamed[0], whole[0])
+    else:  # later than the stream's lag: left out of a stream, and counted
+        assert stream.counts["sync_receptions_late"] > 0
+        assert stream.counts["clock_columns"] == 3 and stream.counts["sync_clock_segments"] == 1
