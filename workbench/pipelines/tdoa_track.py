@@ -99,20 +99,33 @@ def lockstep(tag: np.ndarray, t_ns: np.ndarray) -> Lockstep:
     return Lockstep(tags, idx)
 
 
-def snapshots(layout: Lockstep, t_s: np.ndarray, fixes: FixBatch, tag: np.ndarray, dims: int
-              ) -> Snapshots:
-    """Return the ok snapshot fixes per tag of ``layout``, with their per-axis variance."""
+def snapshot_rows(fixes: FixBatch, dims: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (ok (n,), xyz (n, dims) m, per-axis variance (n,) m^2) of snapshot fixes: what
+    a track starts and reacquires from."""
     ok = fixes.ok & np.isfinite(fixes.xyz_m[:, :dims]).all(1)
     cov = np.nan_to_num(fixes.cov_m2[:, :dims, :dims])
-    var = np.trace(cov, axis1=1, axis2=2) / dims
+    return ok, fixes.xyz_m[:, :dims], np.trace(cov, axis1=1, axis2=2) / dims
+
+
+def snapshots_of(layout: Lockstep, t_s: np.ndarray, tag: np.ndarray, ok: np.ndarray,
+                 xyz_m: np.ndarray, var_m2: np.ndarray) -> Snapshots:
+    """Return the ok snapshot fixes per tag of ``layout`` from :func:`snapshot_rows`'
+    columns, the fixes at times ``t_s`` (n,) of tags ``tag`` (n,)."""
+    dims = xyz_m.shape[1]
     rows = [np.flatnonzero(ok & (np.asarray(tag).astype(str) == name)) for name in layout.tags]
     width = max((len(r) for r in rows), default=0)
     ts, xyz = np.full((len(rows), width), np.nan), np.full((len(rows), width, dims), np.nan)
     vs = np.full((len(rows), width), np.nan)
     for i, r in enumerate(rows):
         r = r[np.argsort(t_s[r], kind="stable")]
-        ts[i, : len(r)], xyz[i, : len(r)], vs[i, : len(r)] = t_s[r], fixes.xyz_m[r, :dims], var[r]
+        ts[i, : len(r)], xyz[i, : len(r)], vs[i, : len(r)] = t_s[r], xyz_m[r], var_m2[r]
     return Snapshots(ts, xyz, vs)
+
+
+def snapshots(layout: Lockstep, t_s: np.ndarray, fixes: FixBatch, tag: np.ndarray, dims: int
+              ) -> Snapshots:
+    """Return the ok snapshot fixes per tag of ``layout``, with their per-axis variance."""
+    return snapshots_of(layout, t_s, tag, *snapshot_rows(fixes, dims))
 
 
 def _fq(res: TrackResult, dims: int, cfg: TrackConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -134,6 +147,14 @@ def smoothed(res: TrackResult, dims: int, cfg: TrackConfig) -> tuple[np.ndarray,
     """Return (x, p) of the RTS-smoothed track, (T, E, nx) and (T, E, nx, nx)."""
     f, q = _fq(res, dims, cfg)
     return rts_smooth(res.x, res.p, res.x_pred, res.p_pred, f, q, _boundary(res, cfg))
+
+
+def fused(res: TrackResult, backward: Backward, cfg: TrackConfig
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Return (x, p) of the two-filter smoothed track: the forward track ``res`` fused with
+    the time-reversed one, (T, E, nx) and (T, E, nx, nx)."""
+    return two_filter(res.x, res.p, res.x_pred, res.p_pred, res.live, _boundary(res, cfg),
+                      backward)
 
 
 def backward_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Snapshots,
@@ -250,8 +271,7 @@ def track_output(res: TrackResult, layout: Lockstep, src: _Source, ddiff_m: np.n
     smooth = params.mode is TrackMode.SMOOTH
     x, p = res.x, res.p
     if smooth and backward is not None:
-        x, p = two_filter(res.x, res.p, res.x_pred, res.p_pred, res.live, _boundary(res, cfg),
-                          backward)
+        x, p = fused(res, backward, cfg)
     elif smooth:
         x, p = smoothed(res, dims, cfg)
     n_used, rms = pair_rms(res.pair_a, res.rejected, res.innovation_m)
@@ -433,5 +453,6 @@ def _log_track(out: PipelineOutput, res: TrackResult) -> None:
              len(out.t_ns), int(out.fixes.ok.sum()), int(res.rejected.sum()), int(res.lost.sum()))
 
 
-__all__ = ["Lockstep", "lockstep", "run_meas_track", "run_radio_track", "smoothed",
-           "snapshots", "track_output"]
+__all__ = ["Lockstep", "backward_track", "fused", "lockstep", "run_meas_track",
+           "run_radio_track", "smoothed", "snapshot_rows", "snapshots", "snapshots_of",
+           "track_output"]

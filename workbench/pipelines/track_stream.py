@@ -34,16 +34,17 @@ import pandas as pd
 from workbench.clocks.base import ClockEstimate
 from workbench.epochs.tdoa import FrameTable
 from workbench.measurements.tdoa import TdoaBatch
-from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.output import PipelineOutput
 from workbench.pipelines.tdoa_track import (
     LOST_MARGIN_M,
     Lockstep,
+    backward_track,
     fix_batch,
     frame_ddiff,
     frame_epochs,
+    fused,
     grid_at,
     lockstep,
     pair_details,
@@ -51,22 +52,28 @@ from workbench.pipelines.tdoa_track import (
     rate_grid,
     rate_states,
     smoothed,
+    snapshot_rows,
     snapshots,
+    snapshots_of,
 )
-from workbench.pipelines.track_params import Smoother, TrackMode, TrackParams
+from workbench.pipelines.track_params import Smoother, TrackMode
 from workbench.solvers.fixes import FixBatch
 from workbench.tracks.motion import order
-from workbench.tracks.tdoa_ekf import Snapshots, TrackCarry, TrackResult, run_track
+from workbench.tracks.tdoa_ekf import FrameEpochs, Snapshots, TrackCarry, TrackResult, run_track
 
-#: Per epoch pair slots (n, M), and what pads the slots of a narrower window.
+#: Per epoch pair slots (n, M) and clock columns (n, K), and what pads those of a narrower
+#: window (a time base gains a clock column when an anchor restarts).
 _SLOT_FILL = {"pa": -1, "pb": -1, "innov": np.nan, "sig": np.nan, "rej": False,
-              "ddiff": np.nan}
+              "ddiff": np.nan, "toa": np.nan, "var": np.nan}
 
 
 @dataclass
 class _Rows:
     """Epochs of one time base as flat rows (n, ...) in time order: the filter's result per
-    epoch, the final (smoothed) state ``xs``/``ps`` and ``done`` (output already)."""
+    epoch, the final (smoothed) state ``xs``/``ps`` and ``done`` (output already); for the
+    two-filter smoother also the epoch's inputs (``toa``, ``var`` (n, K) as in
+    :class:`~workbench.tracks.tdoa_ekf.FrameEpochs`) and its snapshot fix (``snap_ok``,
+    ``snap_xyz`` (n, dims), ``snap_var``), which the backward filter runs over."""
 
     cols: dict[str, np.ndarray]
 
@@ -84,14 +91,14 @@ class _Rows:
 
     @staticmethod
     def concat(a: _Rows | None, b: _Rows) -> _Rows:
-        """Return a's rows then b's, the pair slots padded to the wider."""
+        """Return a's rows then b's, the pair slots and clock columns padded to the wider."""
         if a is None or not len(a):
             return b
-        m = max(a.pa.shape[1], b.pa.shape[1])
         out = {}
         for k in b.cols:
             va, vb = a.cols[k], b.cols[k]
             if k in _SLOT_FILL:
+                m = max(va.shape[1], vb.shape[1])
                 va, vb = (_pad(v, m, _SLOT_FILL[k]) for v in (va, vb))
             out[k] = np.concatenate([va, vb])
         return _Rows(out)
@@ -140,6 +147,8 @@ class _TimeBaseTrack:
         self.bounds = survey.bounds_m(LOST_MARGIN_M)
         self.t0_ns = t0_ns
         self.smooth = self.params.mode is TrackMode.SMOOTH
+        self.two_filter = self.smooth and self.params.smoother is Smoother.TWO_FILTER
+        self.anchors_m = np.empty((0, 3))  # the newest window's: every clock column so far
         self.rate_hz = self.params.rate_hz
         self.carry = TrackCarry.start(0, order(self.cfg.model) * self.dims, self.cfg)
         self.tag_row: dict[str, int] = {}
@@ -154,7 +163,7 @@ class _TimeBaseTrack:
     def step(self, frames: FrameTable, fixes: FixBatch, est: ClockEstimate, batch: TdoaBatch,
              anchors_m: np.ndarray, names: tuple[str, ...]) -> PipelineOutput | None:
         """Return the output the frames (time order, after the ones before) make final."""
-        self.names = names
+        self.names, self.anchors_m = names, anchors_m
         new = self._filter(frames, fixes, est, batch, anchors_m)
         self.newest_s = max(self.newest_s, float(new.t_s.max()))
         rows = _Rows.concat(self.held, new)
@@ -196,6 +205,10 @@ class _TimeBaseTrack:
                 "sig": flat(res.sigma_m), "rej": flat(res.rejected),
                 "ddiff": flat(frame_ddiff(res, layout, toa))}
         cols.update(xs=cols["x"].copy(), ps=cols["p"].copy(), done=np.zeros(len(t_s), bool))
+        if self.two_filter:
+            ok, xyz, var = snapshot_rows(fixes, self.dims)
+            cols.update(toa=flat(epochs.toa_m), var=flat(epochs.var_m2), snap_ok=ok,
+                        snap_xyz=xyz, snap_var=var)
         return _Rows(cols)
 
     def _carry_rows(self, tags: np.ndarray) -> np.ndarray:
@@ -239,9 +252,20 @@ class _TimeBaseTrack:
         return out
 
     def _smooth(self, rows: _Rows) -> None:
-        """Smooth the rows not yet out: RTS backward from the newest epoch."""
-        layout, res, _ = _result(rows)
-        x, p = smoothed(res, self.dims, self.cfg)
+        """Smooth the rows not yet out: RTS backward from the newest epoch, or the fusion
+        with the backward filter run from the newest epoch over the rows (two-filter)."""
+        layout, res, t_s = _result(rows)
+        if self.two_filter:
+            epochs = FrameEpochs(t_s, layout.take(rows.toa, np.nan),
+                                 layout.take(rows.var, np.nan))
+            snaps = snapshots_of(layout, rows.t_s, rows.tag, rows.snap_ok, rows.snap_xyz,
+                                 rows.snap_var)
+            back = backward_track(self.anchors_m, epochs, snaps, self.dims, self.params,
+                                  self.bounds)
+            assert back is not None  # the params ask for the two-filter smoother
+            x, p = fused(res, back, self.cfg)
+        else:
+            x, p = smoothed(res, self.dims, self.cfg)
         present = layout.present
         todo = ~rows.done[layout.idx[present]]
         at = layout.idx[present][todo]
@@ -345,23 +369,12 @@ class _TimeBaseTrack:
         return s[order_], r[order_]
 
 
-def check_streamable(name: str, params: TrackParams) -> None:
-    """Raise MethodError (one line) for a track a stream cannot run: the two-filter
-    smoother, whose backward filter starts from the end of the log."""
-    if params.mode is TrackMode.SMOOTH and params.smoother is Smoother.TWO_FILTER:
-        raise MethodError(
-            f"{name} cannot stream with [track] smoother = \"two-filter\" (its backward "
-            "filter starts from the end of the log); stream it with smoother = \"rts\", a "
-            "fixed-lag RTS, or replay it whole")
-
-
 class TrackStream:
     """The track stage over windows: :meth:`take` each window's mapped frames of a time base
     with their snapshot fixes, :meth:`close` when the stream ends. :attr:`counts`: the
     whole-log track's counts (rejected measurements, losses)."""
 
     def __init__(self, survey: Survey, config: MethodConfig) -> None:
-        check_streamable("the track", config.track)
         self.survey, self.config = survey, config
         self.t0_ns: int | None = None
         self.runs: dict[int, _TimeBaseTrack] = {}

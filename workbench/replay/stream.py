@@ -48,7 +48,6 @@ from workbench.pipelines.incremental import StreamSolver
 from workbench.pipelines.output import TRUTH_COLUMNS, PipelineOutput, StageTimer
 from workbench.pipelines.pool import processes, submit, warm, worker_peak_rss_mb
 from workbench.pipelines.registry import Layer, Method, method_label
-from workbench.pipelines.track_stream import check_streamable
 from workbench.replay.run import estimates_format, estimates_frame, resolve
 
 logger = logging.getLogger(__name__)
@@ -132,7 +131,6 @@ def streamable(method: Method, config: MethodConfig) -> None:
             f"{method.name} cannot stream: a streamed replay runs the forward-TDoA methods "
             "(tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-rts, tdoa-track, tdoa-smooth and their "
             "variants); replay it whole")
-    check_streamable(method.name, config.track)
 
 
 def identify_columns(path: Path, survey: Survey, config: MethodConfig,
