@@ -14,13 +14,17 @@ in :func:`~workbench.pipelines.tdoa_track.run_radio_track`. What it holds betwee
   track's last point go with it) and the epochs whose measurement details wait for their
   output row. The grid is the whole-log one: from the tag's first live epoch,
   ``np.arange``'s points.
-* the smoother (``tdoa-smooth``): a fixed-lag RTS. An epoch is output once the track has
-  run ``[track] smooth_lag_s`` past it (the newest epoch of the time base); until then it
-  is held, and each window's backward pass runs from the newest epoch over the held ones.
+* the smoother (``tdoa-smooth``): a fixed lag. An epoch is output once the track has run
+  ``[track] smooth_lag_s`` past it (the newest epoch of the time base); until then it is
+  held, and each window's backward pass runs from the newest epoch over the held ones:
+  RTS (``smoother = "rts"``), or the two-filter smoother's backward EKF, started afresh
+  from the newest epoch with the held epochs' arrivals and snapshot fixes (which the held
+  rows keep for it) and fused with the forward filter's states as the whole log does.
 
 The filter's output is bit for bit the whole-log one (tests/workbench/pipelines/
-test_track_stream.py); the smoother's differs by what the lag leaves out (docs/methods.md,
-"Incremental replay").
+test_track_stream.py); the smoother's differs by what the lag leaves out: the backward pass
+from the end of the log reaches an epoch with what it learnt after the lag, which the
+stream's has not seen (docs/methods.md, "Incremental replay").
 """
 
 from __future__ import annotations

@@ -121,7 +121,8 @@ class _ParquetOut:
 
 
 def streamable(method: Method, config: MethodConfig) -> None:
-    """Raise MethodError (one line, why) for a method a streamed replay cannot run."""
+    """Raise MethodError (one line, why) for a method a streamed replay cannot run (every
+    radio-event method with its ``config`` streams: the smoothers as fixed-lag passes)."""
     if method.layer is Layer.TDOA:
         raise MethodError(
             f"{method.name} cannot stream: the stream reads radio events, not the logged tdoa "

@@ -1,8 +1,8 @@
 """tdoa-track in host-time windows gives the whole-log track bit for bit (per frame, and on
 the whole-log rate grid), on every bundled TDoA sample and across an anchor reboot, a
 sync-node reboot and lost lines, for windows of 0.137 s to 7 s; tdoa-smooth as a fixed-lag
-smoother stays within its documented bound of the whole-log smoother and holds only the
-lag's worth of track."""
+smoother (RTS, and the default two-filter smoother) stays within its documented bound of the
+whole-log smoother and holds only the lag's worth of track."""
 
 from __future__ import annotations
 
@@ -33,6 +33,14 @@ SAMPLES = Path(__file__).resolve().parents[3] / "data_samples"
 #: second of lag (1 s: 2.3e-2 m, 2 s: 9.4e-4 m, 3 s: 2.7e-5 m on the drone flight), so the
 #: bound, 15x the largest measured, is what about 0.8 s less lag would give.
 SMOOTH_BOUND_M = 1e-5
+#: The fixed-lag two-filter smoother's (the backward filter run from the newest epoch over
+#: the held ones): measured with the default 5 s lag, windows of 0.5 s to 7 s, 1.4e-4 m
+#: (paper 500 ms, 0.5 s windows; 3.8e-5 m in 7 s windows), 9.8e-6 m (drone flight),
+#: 6.2e-6 m (paper 300 ms), 3.3e-7 m (paper 100 ms), 2.1e-7 m (the faulty log, 0.137 s).
+#: It falls about 5x per second of lag on the paper 500 ms log (2 s: 2.1e-2 m, 10 s:
+#: 1.1e-8 m), so the bound, 7x the largest measured, is what about 1.2 s less lag would give.
+TWO_FILTER_BOUND_M = 1e-3
+BOUNDS_M = {Smoother.RTS: SMOOTH_BOUND_M, Smoother.TWO_FILTER: TWO_FILTER_BOUND_M}
 
 
 def _config(method: str, **track: object) -> MethodConfig:
@@ -130,30 +138,48 @@ def test_the_imm_track_streams_as_the_whole_log_one(logs: dict[str, Log]) -> Non
     _check(logs["paper-tdoa-300ms"], 3.0, model=MotionModel.IMM)
 
 
-def _smooth_difference(log: Log, window_s: float) -> float:
-    whole, windowed = _runs(log, window_s, _config("tdoa-smooth"))
+def _smooth_difference(log: Log, window_s: float, smoother: Smoother) -> float:
+    whole, windowed = _runs(log, window_s, _config("tdoa-smooth", smoother=smoother))
     np.testing.assert_array_equal(whole.t_ns, windowed.t_ns)
+    np.testing.assert_array_equal(whole.tag, windowed.tag)
     np.testing.assert_array_equal(whole.fixes.status, windowed.fixes.status)
+    assert whole.counts == windowed.counts
     d = np.nan_to_num(whole.fixes.xyz_m - windowed.fixes.xyz_m)
     return float(np.sqrt((d * d).sum(1)).max())
 
 
+@pytest.mark.parametrize("smoother", [Smoother.RTS, Smoother.TWO_FILTER])
 @pytest.mark.parametrize(("name", "window_s"), [("drone-flight", 7.0),
                                                 ("paper-tdoa-500ms", 3.0)])
 def test_the_fixed_lag_smoother_stays_within_its_bound(
-        logs: dict[str, Log], name: str, window_s: float) -> None:
-    d = _smooth_difference(logs[name], window_s)
-    assert 0 < d < SMOOTH_BOUND_M  # 0 would mean it smoothed the whole track
+        logs: dict[str, Log], name: str, window_s: float, smoother: Smoother) -> None:
+    d = _smooth_difference(logs[name], window_s, smoother)
+    assert 0 < d < BOUNDS_M[smoother]  # 0 would mean it smoothed the whole track
 
 
-def test_the_fixed_lag_smoother_in_short_windows_across_reboots(logs: dict[str, Log]) -> None:
-    assert _smooth_difference(logs["faulty"], 0.137) < SMOOTH_BOUND_M
+@pytest.mark.parametrize("smoother", [Smoother.RTS, Smoother.TWO_FILTER])
+def test_the_fixed_lag_smoother_in_short_windows_across_reboots(
+        logs: dict[str, Log], smoother: Smoother) -> None:
+    assert _smooth_difference(logs["faulty"], 0.137, smoother) < BOUNDS_M[smoother]
 
 
-def test_the_smoother_holds_only_the_lags_worth_of_track(logs: dict[str, Log]) -> None:
+def test_the_fixed_lag_two_filter_smoother_on_a_rate_grid(logs: dict[str, Log]) -> None:
+    cfg = _config("tdoa-smooth", smoother=Smoother.TWO_FILTER, rate_hz=10.0)
+    whole, windowed = _runs(logs["faulty"], 0.137, cfg)
+    a, b = _by_tag_time(whole), _by_tag_time(windowed)
+    np.testing.assert_array_equal(whole.t_ns[a], windowed.t_ns[b])
+    np.testing.assert_array_equal(whole.fixes.status[a], windowed.fixes.status[b])
+    pd.testing.assert_frame_equal(_details(whole), _details(windowed))
+    d = np.nan_to_num(whole.fixes.xyz_m[a] - windowed.fixes.xyz_m[b])
+    assert 0 < np.sqrt((d * d).sum(1)).max() < TWO_FILTER_BOUND_M
+
+
+@pytest.mark.parametrize("smoother", [Smoother.RTS, Smoother.TWO_FILTER])
+def test_the_smoother_holds_only_the_lags_worth_of_track(
+        logs: dict[str, Log], smoother: Smoother) -> None:
     log = logs["drone-flight"]
     assert log.survey is not None
-    cfg = _config("tdoa-smooth")
+    cfg = _config("tdoa-smooth", smoother=smoother)
     window_s, lag_s = 2.0, cfg.track.smooth_lag_s
     stream = EpochStream(log.survey, cfg.epochs, None, cfg.gating.nlos_gap_db)
     solver = StreamSolver(log.survey, cfg)

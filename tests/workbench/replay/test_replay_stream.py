@@ -54,7 +54,7 @@ def test_a_streamed_csv_matches_the_parquet(tmp_path: Path) -> None:
     assert (a["status"].astype(str).to_numpy() == b["status"].to_numpy()).all()
 
 
-@pytest.mark.parametrize("method", ["tdoa-meas-track", "tdoa-meas", "twr-ekf", "tdoa-smooth"])
+@pytest.mark.parametrize("method", ["tdoa-meas-track", "tdoa-meas", "twr-ekf"])
 def test_methods_that_need_the_whole_log_are_refused(method: str) -> None:
     with pytest.raises(MethodError, match="cannot stream"):
         replay_stream(SAMPLES / "paper-tdoa-300ms.mcap", method)
@@ -101,15 +101,25 @@ def test_a_stream_on_worker_processes_gives_the_same_estimates(
     np.testing.assert_array_equal(got["status"].astype(str), want.estimates["status"].astype(str))
 
 
-def test_the_track_smoother_streams_as_a_fixed_lag_smoother(tmp_path: Path) -> None:
+#: Per smoother, the largest coordinate difference measured on the drone flight (10 s
+#: windows, the default 5 s lag) and the bound: the RTS 3e-9 m; the two-filter smoother
+#: 8.5e-7 m (2 s lag: 3.6e-3 m, 10 s: 4.9e-12 m, about 16x per second of lag), bound 12x
+#: it, what about 0.9 s less lag would give. docs/methods.md, "Incremental replay".
+SMOOTHERS = [("rts", 1e-5), ("two-filter", 1e-5)]
+
+
+@pytest.mark.parametrize(("smoother", "bound_m"), SMOOTHERS)
+def test_the_track_smoother_streams_as_a_fixed_lag_smoother(
+        tmp_path: Path, smoother: str, bound_m: float) -> None:
     path = SAMPLES / "drone-flight.mcap"  # both lags: the clock's 10 s, the track's 5 s
-    rts = {"track": {"smoother": "rts"}}  # the two-filter smoother does not stream
-    replay_stream(path, "tdoa-smooth", config=rts, estimates=tmp_path / "s.parquet",
+    config = {"track": {"smoother": smoother}}
+    replay_stream(path, "tdoa-smooth", config=config, estimates=tmp_path / "s.parquet",
                   window_s=10.0)
     got = pd.read_parquet(tmp_path / "s.parquet")
-    want = replay(read_log(path), "tdoa-smooth", config=rts)
+    want = replay(read_log(path), "tdoa-smooth", config=config)
     np.testing.assert_array_equal(got["t_ns"], want.estimates["t_ns"])
+    np.testing.assert_array_equal(got["tag"].astype(str), want.estimates["tag"].astype(str))
     np.testing.assert_array_equal(got["status"].astype(str), want.estimates["status"].astype(str))
     d = np.nan_to_num(got[["x_m", "y_m", "z_m"]].to_numpy() -
                       want.estimates[["x_m", "y_m", "z_m"]].to_numpy())
-    assert np.abs(d).max() < 1e-5  # measured 3e-9 m; docs/methods.md, "Incremental replay"
+    assert 0 < np.abs(d).max() < bound_m  # 0 would mean it smoothed the whole track
