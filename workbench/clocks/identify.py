@@ -20,7 +20,8 @@ variance (its equivalent degrees of freedom, Howe's approximations), iterated on
 model, then refined by the Whittle likelihood of every SYNC (:mod:`workbench.clocks.whittle`),
 whose inverse Fisher information gives the standard errors. A term that is not significant
 (fitted value under twice its standard error) is reported as an upper bound: the largest
-value any measured point allows.
+value every measured point's one-sided 95 % chi-square limit allows (at that point's
+equivalent degrees of freedom), or the fit plus two standard errors where that is larger.
 
 Robustness: SYNC receptions far off a local line through their neighbours (NLOS delays,
 gross outliers) are dropped before the variances (a median-based gate); lost SYNCs are
@@ -67,6 +68,11 @@ REFINE = True
 #: a column that lost more than this share keeps its Allan figures (20 % loss cost a quarter
 #: of the stamps' variance).
 MAX_FILLED = 0.05
+#: One-sided confidence level of each Allan point's chi-square limit behind a reported bound.
+BOUND_LEVEL = 0.95
+#: Chi-square quantiles up to this many degrees of freedom are summed exactly
+#: (:func:`chi2_quantile`); above, a closed form.
+_SERIES_DOF = 30.0
 #: Relative jitter of SYNC TX times on the SYNC grid that still counts as periodic.
 _GRID_TOL = 0.05
 
@@ -340,19 +346,120 @@ def _fit_selecting_flicker(
     return theta, se, keep
 
 
-def _upper_bounds(e: _Entries, sel: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """Return (4,) the largest coefficient each term could have under every entry ``sel``."""
-    basis = _SCALE * e.tau_s[sel, None] ** _EXPONENTS
-    top = np.abs(e.value[sel]) + 2.0 * sigma[sel]
-    return np.min(top[:, None] / basis, axis=0)
+def chi2_quantile(p: float, dof: np.ndarray) -> np.ndarray:
+    """Return the chi-square quantiles (J,) of probability ``p`` at ``dof`` (J,) degrees of freedom.
+
+    Up to :data:`_SERIES_DOF`, bisection on the regularised lower incomplete gamma
+    P(dof / 2, x / 2), summed as its series; above, Wilson and Hilferty's cube-root normal
+    form (there within 1.2e-4 of the exact 5 % quantile).
+    numpy only, so that a summary that identifies clocks does not import scipy (a third of
+    ``uwb-log info``'s time).
+    """
+    dof = np.asarray(dof, dtype=float)
+    z = _normal_quantile(p)
+    c = 2.0 / (9.0 * dof)
+    out = dof * (1.0 - c + z * np.sqrt(c)) ** 3
+    small = dof <= _SERIES_DOF
+    if small.any():
+        out[small] = 2.0 * _gamma_quantile(p, dof[small] / 2.0)
+    return out
+
+
+def _gamma_quantile(p: float, a: np.ndarray) -> np.ndarray:
+    """Return x (J,) with P(a, x) = p, the regularised lower incomplete gamma, by bisection."""
+    a = a[:, None]
+    lg = np.array([math.lgamma(v + 1.0) for v in a[:, 0]])[:, None]
+    lo, hi = np.zeros_like(a), a + 12.0 * np.sqrt(a) + 12.0
+    k = np.arange(int(3.0 * hi.max()) + 60)
+    log_den = np.cumsum(np.where(k > 0, np.log(a + k), 0.0), axis=1)  # (a + 1) ... (a + k)
+    for _ in range(60):
+        x = (lo + hi) / 2.0
+        terms = k * np.log(x) - log_den
+        top = terms.max(axis=1, keepdims=True)
+        log_s = top + np.log(np.exp(terms - top).sum(axis=1, keepdims=True))
+        below = a * np.log(x) - x - lg + log_s < math.log(p)
+        lo, hi = np.where(below, x, lo), np.where(below, hi, x)
+    return ((lo + hi) / 2.0)[:, 0]
+
+
+def _normal_quantile(p: float) -> float:
+    """Return the standard normal quantile of ``p`` (bisection on erf)."""
+    lo, hi = -40.0, 40.0
+    for _ in range(100):
+        mid = (lo + hi) / 2.0
+        lo, hi = (mid, hi) if 0.5 * math.erfc(-mid / math.sqrt(2.0)) < p else (lo, mid)
+    return (lo + hi) / 2.0
+
+
+def _point_limits(
+    tau_s: np.ndarray, m: np.ndarray, value: np.ndarray, n_pairs: np.ndarray, mix: np.ndarray
+) -> np.ndarray:
+    """Return (4,) per term the largest coefficient every Allan point's chi-square limit allows.
+
+    ``tau_s``, ``m``, ``value``, ``n_pairs`` (J,): the points of one Allan variance whose true
+    value is at least that term's share (a column's own variance, or the anchors' mean series
+    for the sync node); ``mix`` (4,) the fitted model of that variance. Each point's true
+    variance is below value * edf / chi2_(1 - BOUND_LEVEL)(edf) with probability BOUND_LEVEL,
+    with edf the smaller of the model's and the term's own (the term at its bound carries the
+    point, and the smaller edf is the wider limit).
+    """
+    basis = _SCALE * tau_s[:, None] ** _EXPONENTS
+    terms = basis * mix
+    shares = terms / np.maximum(terms.sum(axis=1), 1e-300)[:, None]
+    mixed = _edf(n_pairs, m, shares)
+    alone = np.stack([_edf(n_pairs, m, np.eye(4)[t]) for t in range(4)], axis=1)
+    edf = np.minimum(mixed[:, None], alone)  # (J, 4)
+    q = chi2_quantile(1.0 - BOUND_LEVEL, edf.ravel()).reshape(edf.shape)
+    top = np.maximum(value, 0.0)[:, None] * edf / q
+    return np.min(top / basis, axis=0)
+
+
+def _column_limits(e: _Entries, c: int, theta: np.ndarray, k: int, with_common: bool) -> np.ndarray:
+    """Return (4,) the chi-square limits of column ``c``'s own terms (:func:`_point_limits`)."""
+    sel = (e.a == c) & (e.b == c)
+    mix = theta[4 * c : 4 * c + 4] + (theta[4 * k :] if with_common else 0.0)
+    return _point_limits(e.tau_s[sel], e.m[sel], e.value[sel], e.n_pairs[sel], mix)
+
+
+def _common_limits(
+    x: np.ndarray, period_s: float, theta: np.ndarray, usable: np.ndarray
+) -> np.ndarray:
+    """Return (4,) the chi-square limits of the sync node's terms (:func:`_point_limits`).
+
+    The sync node is in every anchor's offsets, so its Allan variance is below that of the
+    anchors' mean second difference, M_s + mean(M_a) / K, a proper variance with a
+    chi-square spread (a cross-covariance alone is not). The mean is over the usable anchors
+    heard at each step (a rebooted anchor's columns do not overlap). Without such a point
+    the limits are 0 (the fit plus two standard errors stands).
+    """
+    cols = np.flatnonzero(usable)
+    k = x.shape[1]
+    ms = averaging_factors(len(x))
+    value, n_pairs = np.zeros(len(ms)), np.zeros(len(ms))
+    xs = x[:, cols]
+    for j, m in enumerate(ms):
+        d = xs[2 * m :] - 2.0 * xs[m:-m] + xs[: -2 * m]
+        heard = np.isfinite(d)
+        got = heard.any(axis=1)
+        mean = np.where(heard, d, 0.0)[got].sum(axis=1) / heard[got].sum(axis=1)
+        n_pairs[j] = got.sum()
+        value[j] = np.mean(mean**2) / (2.0 * (m * period_s) ** 2) if got.any() else 0.0
+    ok = n_pairs >= _MIN_PAIRS
+    if not ok.any():
+        return np.zeros(4)
+    own = theta[: 4 * k].reshape(k, 4)[cols]
+    mix = theta[4 * k :] + own.mean(axis=0) / len(cols)
+    return _point_limits(ms[ok] * period_s, ms[ok].astype(float), value[ok], n_pairs[ok], mix)
 
 
 def _figures(theta: np.ndarray, se: np.ndarray, envelope: np.ndarray) -> list[NoiseFigure]:
     """Return the four NoiseFigures: values where significant (> 2 se), else upper bounds.
 
-    The bound is the envelope of the measured points (:func:`_upper_bounds`), which holds
-    whatever the other terms are; the fit's own error would understate it where terms trade
-    off (flicker against random-walk FM on a short column).
+    The bound is the envelope of the measured points' chi-square limits
+    (:func:`_point_limits`), which holds whatever the other terms are; the fit's own error
+    would understate it where terms trade off (flicker against random-walk FM on a short
+    column), and a Gaussian error on a point understates the upper tail of a variance with
+    few degrees of freedom (the longest tau).
     """
     out = []
     for t in range(4):
@@ -445,7 +552,6 @@ def _identify(syncs: SyncTable, min_syncs: int) -> ClockIdentification:
         return ClockIdentification(cols, None, period, _empty_allan())
     theta, se, keep = _fit_selecting_flicker(e, k, with_common)
     theta, se = _refine(x, period, usable, theta, se, keep, k, with_common)
-    sigma = _entry_sigma(e, theta, k, with_common)
     cols_out = []
     for c, name in enumerate(syncs.anchors):
         sel = (e.a == c) & (e.b == c)
@@ -453,12 +559,11 @@ def _identify(syncs: SyncTable, min_syncs: int) -> ClockIdentification:
             cols_out.append(_unidentified(name, c, int(n_ok[c])))
             continue
         block = slice(4 * c, 4 * c + 4)
-        env = _upper_bounds(e, sel, sigma)
+        env = _column_limits(e, c, theta, k, with_common)
         cols_out.append(_noise(name, c, int(n_ok[c]), theta[block], se[block], env))
     common = None
     if with_common:
-        sel = e.a != e.b
-        env = _upper_bounds(e, sel, sigma)
+        env = _common_limits(x, period, theta, usable)
         common = _noise("sync", -1, int(len(index)), theta[4 * k :], se[4 * k :], env)
     allan = _allan_frame(syncs, tau, cov, count, theta, k, with_common)
     return ClockIdentification(tuple(cols_out), common, period, allan)
