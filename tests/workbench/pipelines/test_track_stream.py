@@ -34,11 +34,11 @@ SAMPLES = Path(__file__).resolve().parents[3] / "data_samples"
 #: bound, 15x the largest measured, is what about 0.8 s less lag would give.
 SMOOTH_BOUND_M = 1e-5
 #: The fixed-lag two-filter smoother's (the backward filter run from the newest epoch over
-#: the held ones): measured with the default 5 s lag, windows of 0.5 s to 7 s, 1.4e-4 m
-#: (paper 500 ms, 0.5 s windows; 3.8e-5 m in 7 s windows), 9.8e-6 m (drone flight),
-#: 6.2e-6 m (paper 300 ms), 3.3e-7 m (paper 100 ms), 2.1e-7 m (the faulty log, 0.137 s).
-#: It falls about 5x per second of lag on the paper 500 ms log (2 s: 2.1e-2 m, 10 s:
-#: 1.1e-8 m), so the bound, 7x the largest measured, is what about 1.2 s less lag would give.
+#: the held ones): measured with the default 5 s lag, windows of 0.5 s to 7 s, 2.6e-4 m
+#: (paper 500 ms; 2.0e-4 m in 3 s windows), 1.2e-5 m (drone flight), 1.6e-5 m (paper
+#: 300 ms), 4.8e-7 m (paper 100 ms), 2.8e-7 m (the faulty log, 0.137 s). It falls about 6x
+#: per second of lag on the paper 500 ms log (2 s: 5.1e-2 m, 10 s: 5.4e-8 m), so the bound,
+#: 4x the largest measured, is what about 0.8 s less lag would give.
 TWO_FILTER_BOUND_M = 1e-3
 BOUNDS_M = {Smoother.RTS: SMOOTH_BOUND_M, Smoother.TWO_FILTER: TWO_FILTER_BOUND_M}
 

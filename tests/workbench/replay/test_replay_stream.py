@@ -103,8 +103,8 @@ def test_a_stream_on_worker_processes_gives_the_same_estimates(
 
 #: Per smoother, the largest coordinate difference measured on the drone flight (10 s
 #: windows, the default 5 s lag) and the bound: the RTS 3e-9 m; the two-filter smoother
-#: 8.5e-7 m (2 s lag: 3.6e-3 m, 10 s: 4.9e-12 m, about 16x per second of lag), bound 12x
-#: it, what about 0.9 s less lag would give. docs/methods.md, "Incremental replay".
+#: 9.7e-7 m (2 s lag: 5.0e-3 m, 10 s: 1.0e-10 m, about 17x per second of lag), bound 10x
+#: it, what about 0.8 s less lag would give. docs/methods.md, "Incremental replay".
 SMOOTHERS = [("rts", 1e-5), ("two-filter", 1e-5)]
 
 
