@@ -25,6 +25,8 @@ FAST = MqttOptions(reconnect_min_s=0.1, reconnect_max_s=0.2, keepalive_s=5)
 #: A publish of 10 fixes costs under 1 ms, but the GIL is shared with the outbox's and
 #: paho's threads on a loaded 2-core machine; waiting on the broker would cost seconds.
 PUT_BUDGET_S = 0.2
+#: Longer than any publish of one batch takes unless it waits on the broker.
+NEVER_WAITS_S = 2.0
 
 
 @pytest.fixture
@@ -166,7 +168,11 @@ def test_a_broker_that_reads_nothing_bounds_what_is_held_and_counts_every_fix() 
         assert time.monotonic() - t < 3
     finally:
         stalled.close()
-    assert worst < 0.5  # a batch of 500 fixes is encoded on the caller's thread
+    # A publish that waited on this broker, which never reads, would not return at all; the
+    # caller's thread only encodes its batch (500 fixes: 4-10 ms, benchmarks/bench_live.py).
+    # 2 s keeps that apart from the scheduling stalls of a busy test machine (0.63 s seen
+    # under a full test run; the speed itself is the benchmark's to measure).
+    assert worst < NEVER_WAITS_S
     assert c.sent + c.dropped == len(est) and c.pending == 0
 
 
