@@ -164,8 +164,8 @@ class EpochStream:
         self._anchor_clocks = CarriedClocks(len(self.anchors))
         self._sync_clock = CarriedClocks(1)
         self._sync_tx_first: int | None = None  # host time of the sync node's first TX SYNC
-        #: raw TX time -> (host time of its first row, segment, tick), the last _REPEAT_NS
-        self._sync_seen: dict[int, tuple[int, int, int]] = {}
+        #: (raw TX time, host time of its first row, segment, tick) of the last _REPEAT_NS
+        self._sync_seen = np.empty((0, 4), dtype=np.int64)  # rows sorted by raw TX time
         self._column_anchor = list(range(len(self.anchors)))
         self._origin = np.zeros(len(self.anchors), dtype=np.int64)
         self._segment = -1
@@ -422,8 +422,9 @@ class EpochStream:
         uniq, first, inverse = np.unique(ts[by_time], return_index=True, return_inverse=True)
         first_row = by_time[first]
         seen = self._sync_seen
-        known = np.array([int(v) in seen and int(t_ns[r]) - seen[int(v)][0] <= _REPEAT_NS
-                          for v, r in zip(uniq.tolist(), first_row.tolist())], dtype=bool)
+        at = np.minimum(np.searchsorted(seen[:, 0], uniq), max(len(seen) - 1, 0))
+        known = (seen[at, 0] == uniq) & (t_ns[first_row] - seen[at, 1] <= _REPEAT_NS) \
+            if len(seen) else np.zeros(len(uniq), dtype=bool)
         new_rows = first_row[~known]
         new_rows.sort()  # in the window's row order, as the rows came
         order, unw, stretch, continues = self._sync_clock.run(
@@ -433,22 +434,19 @@ class EpochStream:
         if len(order):
             segment[:] = self._segment + stretch + (0 if continues[0] else 1)
             self._segment = int(segment[-1])
-        u_seg, u_tick = np.empty(len(uniq), dtype=np.int64), np.empty(len(uniq), dtype=np.int64)
+        u_seg = seen[at, 2].copy() if len(seen) else np.empty(len(uniq), dtype=np.int64)
+        u_tick = seen[at, 3].copy() if len(seen) else np.empty(len(uniq), dtype=np.int64)
         placed_seg = np.empty(len(new_rows), dtype=np.int64)
         placed_tick = np.empty(len(new_rows), dtype=np.int64)
         placed_seg[order], placed_tick[order] = segment, unw
         pos = np.searchsorted(uniq, ts[new_rows])
         u_seg[pos], u_tick[pos] = placed_seg, placed_tick
-        for i in np.flatnonzero(known).tolist():
-            u_seg[i], u_tick[i] = seen[int(uniq[i])][1:]
         seg[by_time], tick[by_time] = u_seg[inverse], u_tick[inverse]
-        for i, r in enumerate(first_row.tolist()):
-            if not known[i]:
-                seen[int(uniq[i])] = (int(t_ns[r]), int(u_seg[i]), int(u_tick[i]))
+        fresh = np.column_stack([uniq, t_ns[first_row], u_seg, u_tick])[~known]
+        both = np.concatenate([seen, fresh])
         if len(t_ns):
-            cut = int(t_ns.max()) - _REPEAT_NS
-            for v in [v for v, (t, _, _) in seen.items() if t < cut]:
-                del seen[v]
+            both = both[both[:, 1] >= int(t_ns.max()) - _REPEAT_NS]
+        self._sync_seen = both[np.argsort(both[:, 0], kind="stable")]
         return seg, tick
 
     def _sync_reboots(self, boots: list[tuple[int, int]]) -> list[tuple[int, int]]:

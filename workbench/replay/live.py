@@ -71,7 +71,7 @@ def live_config(method: str, config: str | Path | None) -> tuple[Any, Any]:
         raise MethodError(f"{m.name} cannot run live: the track smoother outputs an epoch only "
                           "once the track has run [track] smooth_lag_s past it; use tdoa-track "
                           "live, and tdoa-smooth on the recording")
-    streamable(m, cfg)
+    streamable(m)
     if cfg.clock_model is ClockModel.RTS:
         raise MethodError(f"{m.name} cannot run live: the smoothing clock waits for the SYNCs "
                           "after each frame; use a causal clock (tdoa-kf) live, and tdoa-rts "

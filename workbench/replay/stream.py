@@ -120,9 +120,9 @@ class _ParquetOut:
             self._writer.close()
 
 
-def streamable(method: Method, config: MethodConfig) -> None:
+def streamable(method: Method) -> None:
     """Raise MethodError (one line, why) for a method a streamed replay cannot run (every
-    radio-event method with its ``config`` streams: the smoothers as fixed-lag passes)."""
+    radio-event method streams: the smoothers as fixed-lag passes)."""
     if method.layer is Layer.TDOA:
         raise MethodError(
             f"{method.name} cannot stream: the stream reads radio events, not the logged tdoa "
@@ -220,7 +220,7 @@ def replay_stream(
     """
     t0 = time.perf_counter()
     m, cfg = resolve(method, config)
-    streamable(m, cfg)
+    streamable(m)
     path = Path(path)
     site = survey if isinstance(survey, Survey) else (
         load_survey(survey) if survey is not None else read_survey(path))
