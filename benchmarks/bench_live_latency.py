@@ -7,8 +7,9 @@ devices' clocks) on ptys, serial reads every 10 ms. ``uwb-record --live tdoa-kf 
 records it and publishes each fix to an amqtt broker started here; a subscriber stamps
 each message on arrival. Latency = arrival at the subscriber - the host time of the
 frame's first report (the read that brought its first RANGE line in). Also printed: the
-recorder's own latency line (first report -> published), its CPU use (psutil, sampled
-once a second) and whether every byte sent is in the log.
+recorder's own latency line (first report -> published), its CPU use and that of its
+child processes (the live process; psutil, sampled once a second) and whether every byte
+sent is in the log.
 
 Run: python benchmarks/bench_live_latency.py [--seconds 30] [--tags 10] [--rate 50]
      [--config VARIANT.toml]
@@ -70,6 +71,8 @@ def main() -> None:
         sub._client.on_message = stamped
         procs: list[subprocess.Popen[str]] = []
         cpu: list[float] = []
+        child_cpu: list[float] = []
+        children: dict[int, psutil.Process] = {}
         hold, stop = threading.Event(), threading.Event()
 
         def ready(urls: dict[str, str]) -> None:
@@ -98,6 +101,7 @@ def main() -> None:
             time.sleep(1.0)
             try:
                 cpu.append(ps.cpu_percent(None))
+                child_cpu.append(_children_cpu(ps, children))
             except psutil.NoSuchProcess:
                 break
         server.join()
@@ -116,9 +120,27 @@ def main() -> None:
               f"{np.percentile(lat, 50):.0f} ms, p99 {np.percentile(lat, 99):.0f} ms, "
               f"max {lat.max():.0f} ms")
     if cpu:
-        print(f"recorder CPU: mean {np.mean(cpu):.0f} %, max {np.max(cpu):.0f} % of one core")
+        print(f"recorder CPU: mean {np.mean(cpu):.0f} %, max {np.max(cpu):.0f} % of one core; "
+              f"its child processes: mean {np.mean(child_cpu[1:] or [0.0]):.0f} %, "
+              f"max {np.max(child_cpu[1:] or [0.0]):.0f} %")
     if stderr.strip():
         print("recorder stderr:", stderr.strip().splitlines()[-1])
+
+
+def _children_cpu(ps: psutil.Process, seen: dict[int, psutil.Process]) -> float:
+    """Return the CPU of ``ps``'s child processes since the last call, % of one core
+    (a child first seen now counts from the next call)."""
+    total = 0.0
+    for child in ps.children():
+        if child.pid not in seen:
+            seen[child.pid] = child
+            child.cpu_percent(None)
+            continue
+        try:
+            total += seen[child.pid].cpu_percent(None)
+        except psutil.NoSuchProcess:
+            pass
+    return total
 
 
 if __name__ == "__main__":

@@ -22,23 +22,22 @@ import signal
 import sys
 import threading
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
 from workbench.cli.guard import exit_status_help, guarded
 from workbench.model.errors import WorkbenchError
-from workbench.viewer.options import add_live_rerun_arguments, open_live_rerun
+from workbench.viewer.options import add_live_rerun_arguments
 
 if TYPE_CHECKING:  # the recorder and the log writer load when a session starts
     from rich.console import Console
 
     from recorders.session import RecordConfig, RecordResult
-    from workbench.live.outputs import LiveOutputs
-    from workbench.model.sinks import SinkCounts
+    from workbench.gateway.ingest import Batch
     from workbench.model.survey import Survey
-    from workbench.replay.live import LiveFeed, LiveThread
+    from workbench.replay.live_process import LiveProcess
 
 #: Exit status of a session in which a port never opened (the log is still complete).
 EXIT_ABSENT = 3
@@ -152,14 +151,12 @@ def _record(ns: argparse.Namespace) -> int:
         survey=survey,
         duration_s=ns.duration,
         overwrite=ns.force,
-        tap=None if live is None else live.feed.put,
+        tap=None if live is None else live.put,
     )
     stop = threading.Event()
     previous = _install_signals(stop)
     try:
         with _console_logging(err_console, ns.quiet):
-            if live is not None:
-                live.start()
             try:
                 if ns.quiet or not err_console.is_terminal:
                     result = record(cfg, stop=stop)
@@ -255,88 +252,75 @@ def _install_signals(stop: threading.Event) -> dict[int, Any]:
     return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
 
 
-#: How often a thread holding the interpreter lock lets another run, s (live).
-_SWITCH_INTERVAL_S = 0.001
-
-
 class LiveSession:
-    """What ``--live`` runs beside the recording: the feed the writer thread fills, the
-    pipeline thread and the outputs; its status line and summary."""
+    """What ``--live`` runs beside the recording: the live process (the pipeline and its
+    outputs, docs/recording.md, "Live") that the writer thread feeds; its status line and
+    summary."""
 
-    def __init__(self, feed: LiveFeed, thread: LiveThread, outputs: LiveOutputs,
-                 methods: list[str]) -> None:
-        self.feed, self.thread, self.outputs, self.methods = feed, thread, outputs, methods
-        self.final: tuple[SinkCounts, ...] | None = None
+    def __init__(self, process: LiveProcess, methods: list[str]) -> None:
+        self.process, self.methods = process, methods
 
-    def start(self) -> None:
-        import sys
-
-        # The readers, the writer and the pipeline share one interpreter lock: hand it on
-        # every millisecond (not 5), so a read or a parsed batch does not wait behind a run.
-        sys.setswitchinterval(_SWITCH_INTERVAL_S)
-        self.thread.start()
+    @property
+    def put(self) -> Callable[[Batch], None]:
+        """Return what the writer thread hands each parsed batch to (never waits)."""
+        return self.process.put
 
     def finish(self) -> None:
-        self.thread.finish()
-        self.final = self.outputs.close()
-
-    def _sinks(self) -> str:
-        counts = self.final if self.final is not None else self.outputs.counts()
-        return "; ".join(c.summary() for c in counts)
+        self.process.finish()
 
     def status_line(self) -> str:
-        p = self.thread.pipeline
-        lines = f"live {', '.join(self.methods)}: {p.published} fixes"
-        sinks = self._sinks()
-        return f"{lines}; {sinks}" if sinks else lines
+        st = self.process.status
+        text = [f"live {', '.join(self.methods)}: {st.published} fixes",
+                *(c.summary() for c in st.sinks)]
+        if dropped := self.process.input_dropped():
+            text.append(f"{dropped} input lines dropped")
+        if self.process.error or st.error:
+            text.append("stopped")
+        return "; ".join(text)
 
     def summary(self) -> str:
         import numpy as np
 
-        p, feed = self.thread.pipeline, self.feed
-        lat = p.latency_ms()
+        proc = self.process
         text = [self.status_line()]
-        if len(lat):
+        rep = proc.report
+        if rep is not None and len(rep.latency_ms):
+            lat = rep.latency_ms
             text.append(f"live latency (first report -> published): p50 "
                         f"{np.percentile(lat, 50):.0f} ms, p99 {np.percentile(lat, 99):.0f} ms, "
                         f"max {lat.max():.0f} ms")
-            text.append(self.thread.cost_line())
-            if feed.input_lag_ns:
-                lag = np.array(feed.input_lag_ns) * 1e-6
+            text.append(rep.cost_line)
+            if len(rep.input_lag_ms):
+                lag = rep.input_lag_ms
                 text.append(f"live input (read -> pipeline feed): p50 {np.percentile(lag, 50):.1f}"
                             f" ms, p99 {np.percentile(lag, 99):.1f} ms")
-        if feed.dropped_lines or feed.late_rows:
-            text.append(f"live input: {feed.dropped_lines} lines dropped (pipeline behind; "
-                        f"recorded), {feed.late_rows} lines late")
-        if self.thread.error:
-            text.append(f"live output stopped: {self.thread.error} (the recording is complete)")
+        if proc.input_dropped() or proc.status.late_rows:
+            text.append(f"live input: {proc.input_dropped()} lines dropped (pipeline behind; "
+                        f"recorded), {proc.status.late_rows} lines late")
+        if proc.status.error:
+            text.append(f"live output stopped: {proc.status.error} (the recording is complete)")
+        elif proc.error:
+            text.append(f"live output stopped: {proc.error} (the recording is complete)")
         return "\n".join(text)
 
 
 def open_live(ns: argparse.Namespace, survey: Survey | None,
               gateways: Sequence[str] = ()) -> LiveSession:
-    """Return the live session of ``--live`` (methods checked, outputs open), awaiting
-    ``gateways`` (the ports) from the start."""
-    from workbench.live.mqtt import open_mqtt_sink
-    from workbench.live.outputs import LiveOutputs
-    from workbench.replay.live import LiveFeed, LivePipeline, LiveThread
+    """Return the live session of ``--live`` with its process running (methods checked,
+    outputs open), awaiting ``gateways`` (the ports) from the start."""
+    from workbench.live.target import parse_mqtt_url
+    from workbench.replay.live_process import LiveProcess, LiveSpec
 
     if survey is None:
         raise WorkbenchError("--live needs --survey site.toml: the anchors' positions")
     methods = [m.strip() for m in ns.live.split(",") if m.strip()]
     if not methods:
         raise WorkbenchError("--live needs at least one method name")
-    sinks: list[Any] = []
     if ns.mqtt:
-        sinks.append(open_mqtt_sink(ns.mqtt))
-    try:
-        sinks += open_live_rerun(ns, survey, methods)
-    except WorkbenchError as err:  # an absent viewer never keeps the recorder from recording
-        logging.getLogger("workbench").warning("live Rerun output off: %s", err)
-    outputs = LiveOutputs(sinks)
-    pipeline = LivePipeline(survey, methods, outputs, ns.config, gateways=gateways)
-    feed = LiveFeed()
-    return LiveSession(feed, LiveThread(feed, pipeline), outputs, methods)
+        parse_mqtt_url(ns.mqtt)  # a bad URL is an error before the process starts
+    spec = LiveSpec(survey, tuple(methods), ns.config, tuple(gateways), ns.mqtt,
+                    ns.spawn, ns.connect, ns.rrd)
+    return LiveSession(LiveProcess(spec).start(), methods)
 
 
 if __name__ == "__main__":
