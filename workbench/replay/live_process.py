@@ -286,6 +286,11 @@ class LiveProcess:
                 raise LiveProcessError(msg[1])
             self._handle(msg)
 
+    @property
+    def pid(self) -> int | None:
+        """Return the live process's id (None before it starts)."""
+        return self._proc.pid
+
     def put(self, batch: Batch) -> None:
         """Queue a parsed batch for the live process (the recorder's writer thread); never
         waits: when the queue is full the oldest batch is dropped and counted."""
@@ -326,10 +331,11 @@ class LiveProcess:
             self._handle(msg)
         self._gone = True
         if self.report is None:
-            self._proc.join(2.0)
-            code = self._proc.exitcode
-            self.error = (f"the live process ended (exit code {code})" if code is not None
-                          else "the live process closed its channel")
+            if self.error is None:  # not stopped by finish: it died
+                self._proc.join(2.0)
+                code = self._proc.exitcode
+                self.error = (f"the live process ended (exit code {code})" if code is not None
+                              else "the live process closed its channel")
             log.error("live output stopped: %s; the recording goes on", self.error)
 
     def _handle(self, msg: tuple[Any, ...]) -> None:
@@ -353,10 +359,11 @@ class LiveProcess:
                 t.join(max(0.0, deadline - time.monotonic()))
         self._proc.join(max(0.0, deadline - time.monotonic()))
         if self._proc.is_alive():
+            self.error = self.error or (f"the live process did not end within {timeout_s:g} s "
+                                        "(stalled); killed")
             self._proc.kill()
             self._proc.join(5.0)
             self._receiver.join(2.0)
-            self.error = self.error or f"the live process did not end within {timeout_s:.0f} s"
         self._inbox.close()
         self._back.close()
 
