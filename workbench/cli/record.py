@@ -309,7 +309,7 @@ def open_live(ns: argparse.Namespace, survey: Survey | None,
     """Return the live session of ``--live`` with its process running (methods checked,
     outputs open), awaiting ``gateways`` (the ports) from the start."""
     from workbench.live.target import parse_mqtt_url
-    from workbench.replay.live_process import LiveProcess, LiveSpec
+    from workbench.replay.live_process import SWITCH_INTERVAL_S, LiveProcess, LiveSpec
 
     if survey is None:
         raise WorkbenchError("--live needs --survey site.toml: the anchors' positions")
@@ -320,7 +320,11 @@ def open_live(ns: argparse.Namespace, survey: Survey | None,
         parse_mqtt_url(ns.mqtt)  # a bad URL is an error before the process starts
     spec = LiveSpec(survey, tuple(methods), ns.config, tuple(gateways), ns.mqtt,
                     ns.spawn, ns.connect, ns.rrd)
-    return LiveSession(LiveProcess(spec).start(), methods)
+    session = LiveSession(LiveProcess(spec).start(), methods)
+    # the readers, the writer and the sender share one interpreter lock: hand it on every
+    # millisecond (not 5), so a parsed batch goes down the pipe without waiting for a parse
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    return session
 
 
 if __name__ == "__main__":

@@ -6,9 +6,10 @@
 --stream``, no second implementation), and every fix offered to the live outputs
 (:class:`~workbench.live.outputs.LiveOutputs`: MQTT, Rerun), which never wait.
 
-:class:`LiveFeed` carries the recorder's parsed lines to the pipeline's thread: the
-recorder's writer thread puts each parsed batch and goes on; when the pipeline is behind
-the oldest batches are dropped and counted (the recording keeps every line). Each
+:class:`LiveFeed` carries the recorder's parsed lines to the pipeline's thread: in the live
+process (:mod:`workbench.replay.live_process`) the batches the recorder's writer thread
+handed over are put as they arrive from its pipe; when the pipeline is behind the oldest
+batches are dropped and counted (the recording keeps every line). Each
 :meth:`LiveFeed.window` ends where every gateway has delivered its rows (a watermark:
 the earliest of the gateways' latest read times, a read that found nothing included).
 
@@ -214,7 +215,8 @@ class LiveFeed:
 
     def put(self, batch: Batch) -> None:
         """Take a parsed batch, or an empty one that only says its gateway was read up to
-        ``batch.t_ns`` (the recorder's writer thread); drop the oldest when full."""
+        ``batch.t_ns`` (as the recorder's writer thread handed it on); drop the oldest when
+        full."""
         with self._lock:
             if len(self._items) >= self._capacity:
                 old = self._items.popleft()
