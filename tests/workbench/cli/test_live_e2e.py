@@ -4,6 +4,7 @@ replay's of the recorded log; a broker killed mid-session costs fixes, never a l
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import threading
@@ -11,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 
 from tests.support.broker import Subscriber, running_broker
@@ -37,7 +39,8 @@ def _world(tmp_path: Path) -> tuple[object, Path]:
 
 def _record(tmp_path: Path, broker_url: str, during: object = None) -> tuple[
         subprocess.CompletedProcess[str], Path]:
-    """Serve the session in real time to a live recorder; ``during(t_s)`` runs meanwhile."""
+    """Serve the session in real time to a live recorder; ``during(t_s, recorder)`` runs
+    meanwhile (``recorder``: its Popen, None before it started)."""
     world, survey = _world(tmp_path)
     streams = deliver_world(world)  # type: ignore[arg-type]
     out = tmp_path / "live.mcap"
@@ -63,7 +66,7 @@ def _record(tmp_path: Path, broker_url: str, during: object = None) -> tuple[
     if during is not None:
         started = time.monotonic()
         while server.is_alive() and time.monotonic() - started < SESSION_S + 30:
-            during(time.monotonic() - started)  # type: ignore[operator]
+            during(time.monotonic() - started, procs[0] if procs else None)  # type: ignore[operator]
             time.sleep(0.05)
     server.join(timeout=SESSION_S + 60)
     stop.set()
@@ -102,7 +105,7 @@ def test_a_killed_broker_loses_no_recorded_line_and_counts_the_dropped_fixes(
     with running_broker(tmp_path) as broker:
         state = {"killed": False, "restarted": False}
 
-        def during(t_s: float) -> None:
+        def during(t_s: float, _recorder: object) -> None:
             if t_s > 3.0 and not state["killed"]:
                 broker.kill()
                 state["killed"] = True
@@ -117,10 +120,33 @@ def test_a_killed_broker_loses_no_recorded_line_and_counts_the_dropped_fixes(
     dropped = int(line.split(" dropped")[0].rsplit(" ", 1)[-1])
     assert dropped > 0  # about 2 s of fixes while the broker was down
     # every byte the gateways sent is in the log, the live output notwithstanding
+    _assert_every_byte_recorded(tmp_path, out)
+
+
+def _assert_every_byte_recorded(tmp_path: Path, out: Path) -> None:
     world, _ = _world(tmp_path)
     streams = deliver_world(world)  # type: ignore[arg-type]
     for gw, s in streams.items():
         assert b"".join(c.data for c in iter_raw(out, gw)) == s.payload()
+
+
+def test_a_killed_live_process_is_one_line_and_the_recording_goes_on(tmp_path: Path) -> None:
+    killed: list[int] = []
+
+    def during(t_s: float, recorder: subprocess.Popen[str] | None) -> None:
+        if t_s > 3.0 and recorder is not None and not killed:
+            for child in psutil.Process(recorder.pid).children():  # the live process
+                child.kill()
+                killed.append(child.pid)
+
+    with running_broker(tmp_path) as broker:
+        done, out = _record(tmp_path, broker.url, during)
+    assert killed and done.returncode == 0, done.stderr
+    errors = [ln for ln in done.stderr.splitlines() if ln.startswith("error")]
+    assert errors == [f"error: live output stopped: the live process ended (exit code "
+                      f"{-signal.SIGKILL}); the recording goes on"], done.stderr
+    assert "live output stopped: the live process ended" in done.stdout  # the summary
+    _assert_every_byte_recorded(tmp_path, out)
 
 
 @pytest.mark.parametrize(("args", "message"), [
