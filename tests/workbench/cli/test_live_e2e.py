@@ -134,10 +134,12 @@ def test_a_killed_live_process_is_one_line_and_the_recording_goes_on(tmp_path: P
     killed: list[int] = []
 
     def during(t_s: float, recorder: subprocess.Popen[str] | None) -> None:
-        if t_s > 3.0 and recorder is not None and not killed:
-            for child in psutil.Process(recorder.pid).children():  # the live process
-                child.kill()
-                killed.append(child.pid)
+        recording = (tmp_path / "live.mcap").exists()  # the live process is running
+        if t_s > 3.0 and recording and recorder is not None and not killed:
+            for child in psutil.Process(recorder.pid).children():
+                if any("spawn_main" in a for a in child.cmdline()):  # the live process
+                    child.kill()
+                    killed.append(child.pid)
 
     with running_broker(tmp_path) as broker:
         done, out = _record(tmp_path, broker.url, during)
