@@ -158,10 +158,10 @@ def sync_grid(t_tx_ticks: np.ndarray) -> tuple[np.ndarray, float] | None:
 def gridded_phase_s(syncs: SyncTable, grid: np.ndarray) -> np.ndarray:
     """Return (N, K) phase x = measured offset, seconds, on the SYNC grid (NaN: not heard)."""
     x = np.full((int(grid[-1]) + 1, syncs.n_anchors), np.nan)
-    off = syncs.offsets_ticks()
-    heard = ~np.isnan(off)
-    first = off[np.argmax(heard, axis=0), np.arange(off.shape[1])]
-    x[grid] = (off - np.where(heard.any(axis=0), first, 0.0)) * TICK_S
+    for c in range(syncs.n_anchors):  # a column at a time: no (N, K) temporaries
+        off = syncs.rx_ticks[:, c] - (syncs.t_tx_ticks + syncs.zeta_ticks[c])
+        heard = np.flatnonzero(~np.isnan(off))
+        x[grid, c] = (off - (off[heard[0]] if len(heard) else 0.0)) * TICK_S
     return x
 
 
@@ -171,8 +171,17 @@ def reject_outliers(x: np.ndarray, passes: int = 3) -> np.ndarray:
     A sample is compared with the mean of its two neighbours, or where one is missing with
     the line through the two on the other side, in that predictor's robust sigma (1.4826
     MAD). Only the worst sample of a neighbourhood goes per pass: an outlier pulls its
-    neighbours' residuals by half its own, and they must not go with it.
+    neighbours' residuals by half its own, and they must not go with it. Each column is
+    gated on its own (its temporaries are of one column).
     """
+    x = x.copy()
+    for c in range(x.shape[1]):
+        x[:, c : c + 1] = _gated_column(x[:, c : c + 1], passes)
+    return x
+
+
+def _gated_column(x: np.ndarray, passes: int) -> np.ndarray:
+    """Return the column ``x`` (N, 1) of :func:`reject_outliers`, gated."""
     x = x.copy()
     for _ in range(passes):
         pad = np.pad(x, ((2, 2), (0, 0)), constant_values=np.nan)
@@ -208,15 +217,26 @@ def allan_covariances(x: np.ndarray, period_s: float) -> tuple[np.ndarray, np.nd
     k = x.shape[1]
     cov, count = np.full((len(ms), k, k), np.nan), np.zeros((len(ms), k, k))
     for j, m in enumerate(ms):
-        d = x[2 * m :] - 2.0 * x[m:-m] + x[: -2 * m]
-        ok = ~np.isnan(d)
-        d0 = np.where(ok, d, 0.0)
-        n = ok.T.astype(float) @ ok.astype(float)
+        d0 = x[2 * m :] - 2.0 * x[m:-m]
+        d0 += x[: -2 * m]
+        ok = ~np.isnan(d0)
+        d0[~ok] = 0.0
+        n = _pair_counts(ok)
         tau = m * period_s
         with np.errstate(all="ignore"):
             cov[j] = (d0.T @ d0) / n / (2.0 * tau * tau)
         count[j] = n
     return ms * period_s, cov, count
+
+
+def _pair_counts(ok: np.ndarray, rows: int = 1 << 14) -> np.ndarray:
+    """Return (K, K) the rows of ``ok`` (n, K) bool where both columns are True (integers in
+    float, so that summing them by blocks of ``rows`` is exact)."""
+    n = np.zeros((ok.shape[1], ok.shape[1]))
+    for lo in range(0, len(ok), rows):
+        b = ok[lo : lo + rows].astype(float)
+        n += b.T @ b
+    return n
 
 
 def _edf(n_pairs: np.ndarray, m: np.ndarray, shares: np.ndarray) -> np.ndarray:
@@ -436,20 +456,31 @@ def _common_limits(
     k = x.shape[1]
     ms = averaging_factors(len(x))
     value, n_pairs = np.zeros(len(ms)), np.zeros(len(ms))
-    xs = x[:, cols]
     for j, m in enumerate(ms):
-        d = xs[2 * m :] - 2.0 * xs[m:-m] + xs[: -2 * m]
-        heard = np.isfinite(d)
-        got = heard.any(axis=1)
-        mean = np.where(heard, d, 0.0)[got].sum(axis=1) / heard[got].sum(axis=1)
-        n_pairs[j] = got.sum()
-        value[j] = np.mean(mean**2) / (2.0 * (m * period_s) ** 2) if got.any() else 0.0
+        mean = _mean_second_differences(x, cols, int(m))
+        n_pairs[j] = len(mean)
+        value[j] = np.mean(mean**2) / (2.0 * (m * period_s) ** 2) if len(mean) else 0.0
     ok = n_pairs >= _MIN_PAIRS
     if not ok.any():
         return np.zeros(4)
     own = theta[: 4 * k].reshape(k, 4)[cols]
     mix = theta[4 * k :] + own.mean(axis=0) / len(cols)
     return _point_limits(ms[ok] * period_s, ms[ok].astype(float), value[ok], n_pairs[ok], mix)
+
+
+def _mean_second_differences(x: np.ndarray, cols: np.ndarray, m: int,
+                             rows: int = 1 << 14) -> np.ndarray:
+    """Return the mean over ``cols`` of x's second differences at lag ``m``, at each step that
+    has one (computed by blocks of ``rows`` steps: each step's mean is of its own row)."""
+    out = []
+    for lo in range(0, len(x) - 2 * m, rows):
+        hi = min(lo + rows, len(x) - 2 * m)
+        xs = x[lo : hi + 2 * m][:, cols]
+        d = xs[2 * m :] - 2.0 * xs[m:-m] + xs[: -2 * m]
+        heard = np.isfinite(d)
+        got = heard.any(axis=1)
+        out.append(np.where(heard, d, 0.0)[got].sum(axis=1) / heard[got].sum(axis=1))
+    return out[0] if len(out) == 1 else np.concatenate(out) if out else np.zeros(0)
 
 
 def _figures(theta: np.ndarray, se: np.ndarray, envelope: np.ndarray) -> list[NoiseFigure]:
@@ -588,7 +619,8 @@ def _refine(
     if with_common:
         blocks.append(range(4 * k, 4 * k + 4))
     idx = np.array([i for b in blocks for i in b])
-    th, s = whittle_fit(x[:, cols], period, theta[idx], keep[idx], with_common)
+    xs = x if len(cols) == x.shape[1] else x[:, cols]  # (a copy only when some are left out)
+    th, s = whittle_fit(xs, period, theta[idx], keep[idx], with_common)
     out_t, out_s = theta.copy(), se.copy()
     out_t[idx] = th
     out_s[idx] = np.where(keep[idx], s, se[idx])

@@ -32,6 +32,8 @@ fraction at long lags).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -45,14 +47,20 @@ _FLOOR = 1e-6
 _LEVEL_FLOOR = 1e-12
 #: Share of a column's span tapered at each end.
 _TAPER = 0.1
+#: Values (frequencies x K^2) of the cross-periodogram in one block of the likelihood's sums.
+#: A block's arrays take about 90 bytes per value (the expected spectra of the four terms,
+#: the weights and their products); a series that fits in one block (9,700 SYNCs of 16
+#: anchors, 19,500 of 8, 1.1 hours at 10 Hz) is summed in one piece.
+_BLOCK_VALUES = 1_250_000
 
 
 def term_spectra(omega: np.ndarray, period_s: float) -> np.ndarray:
     """Return (4, F) spectra of d2 per unit coefficient (white PM, h0, h-1, h-2) at ``omega``."""
     t = period_s
     s4 = (2.0 * np.sin(omega / 2.0)) ** 4
-    k = np.arange(-60, 61)[:, None]
-    alias = np.sum(np.abs(omega[None, :] + 2.0 * math.pi * k) ** -3.0, axis=0)
+    alias = np.abs(omega + 2.0 * math.pi * -60) ** -3.0
+    for k in range(-59, 61):  # a row at a time: the sum over k in order, no (121, F) array
+        alias += np.abs(omega + 2.0 * math.pi * k) ** -3.0
     return np.stack(
         [
             s4,
@@ -70,23 +78,79 @@ def _short_lags(period_s: float) -> np.ndarray:
     return np.stack([np.mean(spec * np.cos(h * grid), axis=1) for h in range(3)], axis=1)
 
 
-def _masked_spectra(omega: np.ndarray, mask: np.ndarray, period_s: float) -> np.ndarray:
-    """Return (4, F, K, K): the expected cross-periodogram per unit coefficient under the mask."""
+def _mask_overlaps(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (rho (3, K, K), far (K, K)): the shares of sample pairs 0, 1, 2 apart that both
+    exist in ``mask`` (n, K), and at long lags (the product of the columns' shares)."""
     n, k = mask.shape
     m = mask.astype(float)
-    lags = _short_lags(period_s)
     rho = np.empty((3, k, k))
     for h in range(3):
         r = m[h:].T @ m[: n - h] / n  # r[a, b] = mean m_a(t + h) m_b(t)
         rho[h] = (r + r.T) / 2.0
     p = m.mean(axis=0)
-    far = np.outer(p, p)
+    return rho, np.outer(p, p)
+
+
+def _masked_spectra(
+    omega: np.ndarray, overlaps: tuple[np.ndarray, np.ndarray], lags: np.ndarray,
+    period_s: float,
+) -> np.ndarray:
+    """Return (4, F, K, K): the expected cross-periodogram per unit coefficient under the mask
+    (``overlaps``, :func:`_mask_overlaps`; ``lags``, :func:`_short_lags`)."""
+    rho, far = overlaps
     full = term_spectra(omega, period_s)  # (4, F)
     cos = np.stack([np.ones_like(omega), 2.0 * np.cos(omega), 2.0 * np.cos(2.0 * omega)])  # (3, F)
     short = lags[:, :, None] * cos[None]  # (4, 3, F)
     rest = full - short.sum(axis=1)  # flicker's long tail (zero for the other terms)
-    out = np.einsum("thf,hab->tfab", short, rho) + rest[:, :, None, None] * far
+    out = np.einsum("thf,hab->tfab", short, rho)
+    for t in range(4):  # a term at a time: one (F, K, K) temporary
+        out[t] += rest[t, :, None, None] * far
     return out
+
+
+@dataclass(frozen=True)
+class _Block:
+    """One block of Fourier frequencies: its cross-periodogram (F, K, K) and the expected
+    one per unit coefficient ``g`` (4, F, K, K), with ``gdiag`` (4, F, K) the diagonal's view."""
+
+    per: np.ndarray
+    g: np.ndarray
+    gdiag: np.ndarray
+
+
+class _Spectrum:
+    """The likelihood's frequencies in blocks of at most :data:`_BLOCK_VALUES` / K^2.
+
+    Only the Fourier transform of the series (F, K) is held; each block's periodogram and
+    expected spectra are computed when asked for, except when one block covers every
+    frequency (it is then kept: the same arrays as in one piece).
+    """
+
+    def __init__(self, d0: np.ndarray, weight: np.ndarray, period_s: float) -> None:
+        n, k = d0.shape
+        self.n, self.k, self.period_s = n, k, period_s
+        self.spec = np.fft.rfft(d0, axis=0)[1 : (n + 1) // 2]  # 0 < omega < pi
+        self.omega = 2.0 * math.pi * np.arange(1, len(self.spec) + 1) / n
+        self.overlaps = _mask_overlaps(weight)
+        self.lags = _short_lags(period_s)
+        size = max(1, _BLOCK_VALUES // (k * k))
+        self.bounds = [(lo, min(lo + size, len(self.spec)))
+                       for lo in range(0, len(self.spec), size)]
+        self._kept = self._block(*self.bounds[0]) if len(self.bounds) == 1 else None
+
+    def _block(self, lo: int, hi: int) -> _Block:
+        spec = self.spec[lo:hi]
+        per = np.real(spec[:, :, None] * np.conj(spec[:, None, :])) / self.n  # (F, K, K)
+        g = _masked_spectra(self.omega[lo:hi], self.overlaps, self.lags, self.period_s)
+        return _Block(per, g, np.einsum("tfaa->tfa", g))
+
+    def blocks(self) -> Iterator[_Block]:
+        """Yield the blocks in frequency order."""
+        if self._kept is not None:
+            yield self._kept
+            return
+        for lo, hi in self.bounds:
+            yield self._block(lo, hi)
 
 
 def whittle_fit(
@@ -99,31 +163,52 @@ def whittle_fit(
     terms in the model. Every column of ``x`` must have enough second differences.
     """
     d0, weight = _tapered_differences(x)
-    n, k = d0.shape
-    spec = np.fft.rfft(d0, axis=0)[1 : (n + 1) // 2]  # 0 < omega < pi
-    omega = 2.0 * math.pi * np.arange(1, len(spec) + 1) / n
-    per = np.real(spec[:, :, None] * np.conj(spec[:, None, :])) / n  # (F, K, K)
-    g = _masked_spectra(omega, weight, period_s)  # (4, F, K, K)
-    gdiag = np.einsum("tfaa->tfa", g)  # (4, F, K)
+    k = d0.shape[1]
+    spectrum = _Spectrum(d0, weight, period_s)
+    efficiency = _efficiency(weight, k, with_common)
+    del d0, weight  # the blocks need only the transform and the mask's overlaps
     blocks = k + (1 if with_common else 0)
     keep = keep.copy()
     theta = np.where(keep, theta0, 0.0)
-    scale = np.array([float(np.max(gdiag[t])) for t in range(4)])
-    level = _white_level(per, gdiag)
+    scale, level = _scale_and_level(spectrum)
     for _ in range(_ITERATIONS):
         theta = _floored(theta, keep, scale, level, blocks)
-        w = np.linalg.inv(_model(theta, gdiag, g, k, with_common))
-        fisher, rhs = _normal_equations(w, per, gdiag, g, k, with_common)
+        fisher, rhs = _scoring_sums(theta, spectrum, with_common)
         theta = _nonnegative_solve(fisher, rhs, keep)
     theta_w = _floored(theta, keep, scale, level, blocks)
-    w = np.linalg.inv(_model(theta_w, gdiag, g, k, with_common))
-    fisher, _ = _normal_equations(w, per, gdiag, g, k, with_common)
-    fisher = fisher * _efficiency(weight, k, with_common)
+    fisher, _ = _scoring_sums(theta_w, spectrum, with_common)
+    fisher = fisher * efficiency
     se = np.full(len(theta), np.nan)
     used = keep & np.any(fisher != 0, axis=0)
     cov = np.linalg.pinv(fisher[np.ix_(used, used)])
     se[used] = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return theta, se
+
+
+def _scale_and_level(spectrum: _Spectrum) -> tuple[np.ndarray, np.ndarray]:
+    """Return (scale (4,): each term's largest expected periodogram ordinate, the columns'
+    white levels (K,), :func:`_white_level`) over every block."""
+    scale = np.full(4, -np.inf)
+    ratios = []
+    for b in spectrum.blocks():
+        scale = np.maximum(scale, [float(np.max(b.gdiag[t])) for t in range(4)])
+        ratios.append(_white_ratio(b.per, b.gdiag))
+    ratio = ratios[0] if len(ratios) == 1 else np.concatenate(ratios)
+    return scale, np.nan_to_num(np.nanmedian(ratio, axis=0))
+
+
+def _scoring_sums(
+    theta: np.ndarray, spectrum: _Spectrum, with_common: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (Fisher information, right-hand side) of a scoring step at ``theta``, summed
+    over the blocks of frequencies (:func:`_normal_equations`)."""
+    fisher, rhs = None, None
+    for b in spectrum.blocks():
+        w = np.linalg.inv(_model(theta, b.gdiag, b.g, spectrum.k, with_common))
+        f, r = _normal_equations(w, b.per, b.gdiag, b.g, spectrum.k, with_common)
+        fisher, rhs = (f, r) if fisher is None or rhs is None else (fisher + f, rhs + r)
+    assert fisher is not None and rhs is not None
+    return fisher, rhs
 
 
 def _tapered_differences(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -175,11 +260,12 @@ def _efficiency(weight: np.ndarray, k: int, with_common: bool) -> np.ndarray:
     return np.sqrt(np.outer(per_param, per_param))
 
 
-def _white_level(per: np.ndarray, gdiag: np.ndarray) -> np.ndarray:
-    """Return (K,) the white-PM coefficient of each column that explains its periodogram."""
+def _white_ratio(per: np.ndarray, gdiag: np.ndarray) -> np.ndarray:
+    """Return (F, K) each periodogram ordinate over white PM's expected one (NaN where that is 0):
+    their median per column is the white-PM coefficient that explains the periodogram."""
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.einsum("faa->fa", per) / gdiag[0]
-    return np.nan_to_num(np.nanmedian(np.where(gdiag[0] > 0, ratio, np.nan), axis=0))
+    return np.where(gdiag[0] > 0, ratio, np.nan)
 
 
 def _floored(
@@ -229,7 +315,10 @@ def _normal_equations(
     ob = np.einsum("tfa,fa->at", gdiag, wiw_d).reshape(4 * k)
     if not with_common:
         return oo, ob
-    wgw = w[None] @ g @ w[None]  # (4, F, K, K)
+    del wiw, wiw_d, w2
+    wgw = np.empty_like(g)  # (4, F, K, K); a term at a time: one (F, K, K) temporary
+    for t in range(4):
+        np.matmul(w @ g[t], w, out=wgw[t])
     wgw_d = np.einsum("tfaa->tfa", wgw)
     oc = np.einsum("tfa,ufa->atu", gdiag, wgw_d).reshape(4 * k, 4)
     cc = np.einsum("tfab,ufba->tu", wgw, g)
