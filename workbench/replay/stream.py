@@ -144,7 +144,9 @@ def identify_columns(path: Path, survey: Survey, config: MethodConfig,
     for w in iter_windows(path, window_ns, tables=_TABLES):
         parts += stream.push(w.table("rx"), w.table("tx"), w.table("boot"), w.end_ns)
     parts += stream.close()
-    return [column_params(ep.syncs, config.clock) for ep in time_bases(parts)]
+    bases = time_bases(parts)
+    del parts  # the joined time bases hold the SYNCs now
+    return [column_params(ep.syncs, config.clock) for ep in bases]
 
 
 def _identify_logged(path: Path, survey: Survey, config: MethodConfig, window_ns: int

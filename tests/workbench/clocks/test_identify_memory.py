@@ -22,7 +22,7 @@ _FLOATS_PER_SAMPLE = 6
 
 
 def _peak_bytes(n_sync: int, k: int) -> int:
-    """Return the tracemalloc peak of column_params on n_sync SYNCs of k anchors, its input aside."""
+    """Return the tracemalloc peak of column_params on n_sync SYNCs of k anchors (input aside)."""
     s = _syncs(7, [TCXO] * k, n_sync=n_sync)
     identify._CACHE.clear()
     tracemalloc.start()
