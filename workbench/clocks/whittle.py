@@ -307,22 +307,24 @@ def _normal_equations(
     Own term (a, t): A = e_a e_a^T gdiag_t,a; common term t: A = g_t. The information entry is
     sum_omega tr(W A_i W A_j), the right-hand side sum_omega tr(W A_i W I).
     """
-    wiw = w @ per @ w  # (F, K, K)
     w2 = w * w  # (F, K, K): W_ab^2
-    wiw_d = np.einsum("faa->fa", wiw)
     # own-own: sum_f gdiag[t,f,a] gdiag[u,f,b] W_ab^2
     oo = np.einsum("tfa,fab,ufb->atbu", gdiag, w2, gdiag).reshape(4 * k, 4 * k)
-    ob = np.einsum("tfa,fa->at", gdiag, wiw_d).reshape(4 * k)
+    del w2  # each (F, K, K) product goes before the next is made
+    wiw = w @ per @ w  # (F, K, K)
+    ob = np.einsum("tfa,fa->at", gdiag, np.einsum("faa->fa", wiw)).reshape(4 * k)
+    del wiw
     if not with_common:
         return oo, ob
-    del wiw, wiw_d, w2
-    wgw = np.empty_like(g)  # (4, F, K, K); a term at a time: one (F, K, K) temporary
-    for t in range(4):
-        np.matmul(w @ g[t], w, out=wgw[t])
-    wgw_d = np.einsum("tfaa->tfa", wgw)
-    oc = np.einsum("tfa,ufa->atu", gdiag, wgw_d).reshape(4 * k, 4)
-    cc = np.einsum("tfab,ufba->tu", wgw, g)
-    cb = np.einsum("tfab,fba->t", wgw, per)
+    oc_atu, cc, cb = np.empty((k, 4, 4)), np.empty((4, 4)), np.empty(4)
+    for u in range(4):  # a term at a time: (F, K, K) products, not (4, F, K, K)
+        wgw = w @ g[u] @ w
+        oc_atu[:, :, u] = np.einsum("tfa,fa->at", gdiag, np.einsum("faa->fa", wgw))
+        cc[u] = np.einsum("fab,tfba->t", wgw, g)
+        # over a view of this term repeated four times: the additions in the order of the
+        # four terms' sum at once (the one-term sum adds in another order)
+        cb[u] = np.einsum("tfab,fba->t", np.broadcast_to(wgw, g.shape), per)[0]
+    oc = oc_atu.reshape(4 * k, 4)
     fisher = np.block([[oo, oc], [oc.T, cc]])
     return fisher, np.concatenate([ob, cb])
 
