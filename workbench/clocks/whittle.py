@@ -324,6 +324,7 @@ def _normal_equations(
         # over a view of this term repeated four times: the additions in the order of the
         # four terms' sum at once (the one-term sum adds in another order)
         cb[u] = np.einsum("tfab,fba->t", np.broadcast_to(wgw, g.shape), per)[0]
+        del wgw  # before the next term's is made
     oc = oc_atu.reshape(4 * k, 4)
     fisher = np.block([[oo, oc], [oc.T, cc]])
     return fisher, np.concatenate([ob, cb])
