@@ -193,6 +193,7 @@ def _scale_and_level(spectrum: _Spectrum) -> tuple[np.ndarray, np.ndarray]:
     for b in spectrum.blocks():
         scale = np.maximum(scale, [float(np.max(b.gdiag[t])) for t in range(4)])
         ratios.append(_white_ratio(b.per, b.gdiag))
+        del b  # before the next block is made
     ratio = ratios[0] if len(ratios) == 1 else np.concatenate(ratios)
     return scale, np.nan_to_num(np.nanmedian(ratio, axis=0))
 
@@ -207,6 +208,7 @@ def _scoring_sums(
         w = np.linalg.inv(_model(theta, b.gdiag, b.g, spectrum.k, with_common))
         f, r = _normal_equations(w, b.per, b.gdiag, b.g, spectrum.k, with_common)
         fisher, rhs = (f, r) if fisher is None or rhs is None else (fisher + f, rhs + r)
+        del b, w  # before the next block is made
     assert fisher is not None and rhs is not None
     return fisher, rhs
 
