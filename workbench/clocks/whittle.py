@@ -48,9 +48,9 @@ _LEVEL_FLOOR = 1e-12
 #: Share of a column's span tapered at each end.
 _TAPER = 0.1
 #: Values (frequencies x K^2) of the cross-periodogram in one block of the likelihood's sums.
-#: A block's arrays take about 90 bytes per value (the expected spectra of the four terms,
-#: the weights and their products); a series that fits in one block (9,700 SYNCs of 16
-#: anchors, 19,500 of 8, 1.1 hours at 10 Hz) is summed in one piece.
+#: A block's arrays take about 70 bytes per value (the expected spectra of the four terms,
+#: the weights and one term's products with them): 90 MB. A series that fits in one block
+#: (19,500 SYNCs of 16 anchors, 39,000 of 8: 65 minutes at 10 Hz) is summed in one piece.
 _BLOCK_VALUES = 1_250_000
 
 
