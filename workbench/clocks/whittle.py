@@ -27,6 +27,10 @@ Lost SYNCs: a missing second difference is a zero in the periodogram's input; th
 lag-h autocovariances are multiplied by the fraction of sample pairs h apart that both exist
 (exact for the three short-memory terms, and for flicker's long tail approximately, with the
 fraction at long lags).
+
+Memory: the sums over frequencies are accumulated by blocks of at most :data:`_BLOCK_VALUES`
+cross-periodogram values, each block's periodogram and expected spectra made from the held
+Fourier transform when a step needs them; a series within one block is summed in one piece.
 """
 
 from __future__ import annotations

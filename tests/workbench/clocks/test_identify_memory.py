@@ -36,9 +36,9 @@ def _peak_bytes(n_sync: int, k: int) -> int:
 def test_peak_memory_grows_by_a_few_floats_per_sync_and_column(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    # blocks of 16,000 values (250 frequencies of 8 anchors): both series span several
-    monkeypatch.setattr(whittle, "_BLOCK_VALUES", 16000)
-    k, n = 8, 2000
+    # blocks of 32,000 values (500 frequencies of 8 anchors): both series span several
+    monkeypatch.setattr(whittle, "_BLOCK_VALUES", 32000)
+    k, n = 8, 1000
     short, long = _peak_bytes(n, k), _peak_bytes(4 * n, k)
     # before the blocks the Whittle stage alone took 16 K^2 bytes per SYNC (its (4, F, K, K)
     # spectra and their products with the weights), 0.5 kB per SYNC and column at K = 8
