@@ -5,7 +5,7 @@ is simulated, and its reads are parsed and put into a :class:`LiveFeed` in host-
 (with the quiet gateways' empty reads a live recorder reports); the :class:`LivePipeline`
 runs once per ``--period-ms`` of session time, on one thread, with nothing else running.
 Printed: per run, milliseconds to take the feed's window, to assemble the epochs, and for
-the clock, measurement, solve and output stages; and the latency the pipeline's own logic
+the clock, measurement, solve and output stages (mean, and median / p99 over the runs); and the latency the pipeline's own logic
 gives (session time of the run that publishes a fix - host time of its first report).
 
 Run: python benchmarks/bench_live_pipeline.py [--seconds 10] [--period-ms 10] [--config X]
@@ -51,15 +51,22 @@ def main() -> None:
     period = int(args.period_ms * 1e6)
     due = reads[0][0] + period
     cost: dict[str, list[float]] = {"window": [], "run": []}
+    per_stage: dict[str, list[float]] = {}
     for t, gw, data in reads:
         while t >= due:
             session_ns[0] = due
             c0 = time.perf_counter()
             tables, end = feed.window()
             c1 = time.perf_counter()
+            before = dict(run.timer.seconds)
             pipe.push(tables["rx"], tables["tx"], tables["boot"], end)
             cost["window"].append(c1 - c0)
             cost["run"].append(time.perf_counter() - c1)
+            for stage, total in run.timer.seconds.items():
+                per_stage.setdefault(stage, [0.0] * (len(cost["run"]) - 1)).append(
+                    total - before.get(stage, 0.0))
+            for stage, values in per_stage.items():  # a stage this run did not enter
+                values += [0.0] * (len(cost["run"]) - len(values))
             due += period
         feed.put(ingest[gw].feed(t, data))
         for other in ingest:  # the others' reads found nothing until now
@@ -74,6 +81,9 @@ def main() -> None:
         print(f"  {name}: median {np.median(ms):.1f} ms, p99 {np.percentile(ms, 99):.1f} ms")
     print("  per run, ms: " + ", ".join(f"{k} {v / n * 1e3:.1f}"
                                         for k, v in run.timer.seconds.items()))
+    print("  per run, median / p99 ms: " + ", ".join(
+        f"{k} {np.median(v) * 1e3:.2f} / {np.percentile(v, 99) * 1e3:.2f}"
+        for k, v in per_stage.items()))
     print(f"  latency of the pipeline's logic (session time): p50 {np.percentile(lat, 50):.0f} "
           f"ms, p99 {np.percentile(lat, 99):.0f} ms, max {lat.max():.0f} ms")
 

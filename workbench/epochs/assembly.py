@@ -49,7 +49,7 @@ from workbench.clocks.base import SyncTable
 from workbench.epochs.corrections import power_bias_ticks
 from workbench.epochs.delivery import Deliveries
 from workbench.epochs.params import EpochParams
-from workbench.epochs.tables import codes_of, column_rows
+from workbench.epochs.tables import Columns, column_rows
 from workbench.epochs.tdoa import (
     Epochs,
     FrameTable,
@@ -222,7 +222,10 @@ class EpochStream:
         if end_ns < self._end:
             raise MethodError("stream windows must come in time order")
         self._end = end_ns
-        frames = codes_of(rx["frame"], [Frame.RANGE.value, Frame.SYNC.value])
+        return self._push(Columns(rx), Columns(tx), None if boot is None else Columns(boot))
+
+    def _push(self, rx: Columns, tx: Columns, boot: Columns | None) -> list[StreamPart]:
+        frames = rx.codes_of("frame", [Frame.RANGE.value, Frame.SYNC.value])
         self._seen["range"] |= bool((frames == 0).any())
         self._seen["sync"] |= bool((frames == 1).any())
         if self.sync is None:
@@ -231,9 +234,9 @@ class EpochStream:
         nlos = nlos_mask(rx, self.nlos_gap_db)
         if self.complete:
             self._deliveries.note(rx, tx, boot, self.sync)
-        self._heard |= set(self._values(rx["node"], frames >= 0))
+        self._heard |= set(self._values(rx, "node", frames >= 0))
         if self.sync is not None:
-            is_sync_rx = (frames == 1) & (codes_of(rx["src"], [self.sync]) == 0) & (of_row >= 0)
+            is_sync_rx = (frames == 1) & (rx.codes_of("src", [self.sync]) == 0) & (of_row >= 0)
             self._sync_rows(rx, tx, boot, is_sync_rx, of_row, local, nlos)
         if self.ranges:
             self._range_rows(rx, frames, of_row, local, nlos)
@@ -270,14 +273,15 @@ class EpochStream:
         return parts
 
     @staticmethod
-    def _values(column: pd.Series, rows: np.ndarray) -> list[str]:
-        cat = column if isinstance(column.dtype, pd.CategoricalDtype) else column.astype("category")
-        codes = cat.cat.codes.to_numpy()[rows]
-        return [str(c) for c in cat.cat.categories[np.unique(codes[codes >= 0])]]
+    def _values(table: Columns, name: str, rows: np.ndarray) -> list[str]:
+        """Return the distinct values of string column ``name`` at ``rows``."""
+        codes, categories = table.categories(name)
+        codes = codes[rows]
+        return [categories[c] for c in np.unique(codes[codes >= 0]).tolist()]
 
-    def _pick_sync_node(self, rx: pd.DataFrame, frames: np.ndarray) -> str | None:
+    def _pick_sync_node(self, rx: Columns, frames: np.ndarray) -> str | None:
         """Return the surveyed sync node heard most in this window (None: none heard yet)."""
-        src = rx["src"].astype(str).to_numpy()[frames == 1]
+        src = rx.table["src"].astype(str).to_numpy()[frames == 1]
         names, counts = np.unique(src, return_counts=True)
         self._sync_sources |= {str(n) for n in names}
         heard = [(int(c), str(n)) for n, c in zip(names, counts) if n in self.survey.sync_nodes]
@@ -285,12 +289,12 @@ class EpochStream:
 
     # -- clocks ------------------------------------------------------------------------
 
-    def _anchor_rows(self, rx: pd.DataFrame, tx: pd.DataFrame,
-                     boot: pd.DataFrame | None) -> tuple[np.ndarray, np.ndarray]:
+    def _anchor_rows(self, rx: Columns, tx: Columns,
+                     boot: Columns | None) -> tuple[np.ndarray, np.ndarray]:
         """Return every RX row's clock column (-1: none) and local ticks since its origin."""
-        k_rx, k_tx = codes_of(rx["node"], self.anchors), codes_of(tx["node"], self.anchors)
-        rx_rows = np.flatnonzero((k_rx >= 0) & (rx["ts"].to_numpy() >= 0))
-        tx_rows = np.flatnonzero((k_tx >= 0) & (tx["ts"].to_numpy() >= 0))
+        k_rx, k_tx = rx.codes_of("node", self.anchors), tx.codes_of("node", self.anchors)
+        rx_rows = np.flatnonzero((k_rx >= 0) & (rx["ts"] >= 0))
+        tx_rows = np.flatnonzero((k_tx >= 0) & (tx["ts"] >= 0))
         ts = np.concatenate([column_rows(rx, "ts", rx_rows), column_rows(tx, "ts", tx_rows)])
         t_ns = np.concatenate([column_rows(rx, "t_ns", rx_rows),
                                column_rows(tx, "t_ns", tx_rows)])
@@ -331,51 +335,49 @@ class EpochStream:
         of_row[target] = row_column[from_rx]
         local[target] = since[from_rx].astype(float)
         if self.params.power_bias_correction:
-            rxp = rx["rxp_dbm"].to_numpy(dtype=float)
+            rxp = rx.floats("rxp_dbm")
             if len(rx_rows) == len(rx):  # every row: no gather and scatter
                 local += power_bias_ticks(rxp)
             else:
                 local[rx_rows] += power_bias_ticks(rxp[rx_rows])
         return of_row, local
 
-    def _tag_codes(self, column: pd.Series, rows: np.ndarray) -> np.ndarray:
+    def _tag_codes(self, table: Columns, name: str, rows: np.ndarray) -> np.ndarray:
         """Return the stream's code (order of first appearance) of the tag of each row."""
-        cat = column if isinstance(column.dtype, pd.CategoricalDtype) else column.astype(
-            "category")
-        lut = np.empty(len(cat.cat.categories), dtype=np.int64)
-        for i, name in enumerate(cat.cat.categories):
-            code = self._tag_code.get(str(name))
+        codes, categories = table.categories(name)
+        lut = np.empty(len(categories), dtype=np.int64)
+        for i, tag in enumerate(categories):
+            code = self._tag_code.get(tag)
             if code is None:
-                code = self._tag_code[str(name)] = len(self._tag_names)
-                self._tag_names.append(str(name))
+                code = self._tag_code[tag] = len(self._tag_names)
+                self._tag_names.append(tag)
             lut[i] = code
-        return lut[cat.cat.codes.to_numpy()[rows]]
+        return lut[codes[rows]]
 
     @staticmethod
-    def _boots(boot: pd.DataFrame | None, names: tuple[str, ...]) -> list[tuple[int, int]]:
+    def _boots(boot: Columns | None, names: tuple[str, ...]) -> list[tuple[int, int]]:
         if boot is None or not len(boot):
             return []
-        g = codes_of(boot["node"], names)
-        t = boot["t_ns"].to_numpy(np.int64)
+        g = boot.codes_of("node", names)
+        t = boot["t_ns"].astype(np.int64, copy=False)
         return [(int(a), int(b)) for a, b in zip(t[g >= 0], g[g >= 0])]
 
     # -- SYNC epochs -------------------------------------------------------------------
 
-    def _sync_rows(self, rx: pd.DataFrame, tx: pd.DataFrame, boot: pd.DataFrame | None,
+    def _sync_rows(self, rx: Columns, tx: Columns, boot: Columns | None,
                    is_sync_rx: np.ndarray, of_row: np.ndarray, local: np.ndarray,
                    nlos: np.ndarray) -> None:
         """Place the window's SYNC sources in epochs and attach the anchors' receptions."""
         sync = self.sync or ""
-        is_tx = (codes_of(tx["node"], [sync]) == 0) & (
-            codes_of(tx["frame"], [Frame.SYNC.value]) == 0)
-        tx_rows = np.flatnonzero(is_tx & (tx["ts"].to_numpy() >= 0))
-        extra = rx["sync_tx_ts"].to_numpy()
+        is_tx = (tx.codes_of("node", [sync]) == 0) & (
+            tx.codes_of("frame", [Frame.SYNC.value]) == 0)
+        tx_rows = np.flatnonzero(is_tx & (tx["ts"] >= 0))
+        extra = rx["sync_tx_ts"]
         with_extra = np.flatnonzero(is_sync_rx & (extra >= 0))
-        ts = np.concatenate([tx["ts"].to_numpy()[tx_rows], extra[with_extra]]).astype(np.int64)
-        t_ns = np.concatenate([tx["t_ns"].to_numpy()[tx_rows],
-                               rx["t_ns"].to_numpy()[with_extra]]).astype(np.int64)
+        ts = np.concatenate([tx["ts"][tx_rows], extra[with_extra]]).astype(np.int64)
+        t_ns = np.concatenate([tx["t_ns"][tx_rows], rx["t_ns"][with_extra]]).astype(np.int64)
         if self._sync_tx_first is None and len(tx_rows):
-            self._sync_tx_first = int(tx["t_ns"].to_numpy()[tx_rows].min())
+            self._sync_tx_first = int(tx["t_ns"][tx_rows].min())
         src_seg, src_tick = self._place_sync_rows(
             ts, t_ns, self._sync_reboots(self._boots(boot, (sync,))))
         self.counts["sync_receptions"] += int(is_sync_rx.sum())
@@ -391,15 +393,15 @@ class EpochStream:
         n_tx = len(tx_rows)
         for i, row in enumerate(with_extra.tolist()):
             self._reception(src_seg[n_tx + i], src_tick[n_tx + i], row, of_row, local, nlos)
-        tx_t = tx["t_ns"].to_numpy()[tx_rows].astype(np.int64)
-        tx_seq = tx["seq"].to_numpy()[tx_rows].astype(np.int64)
+        tx_t = tx["t_ns"][tx_rows].astype(np.int64)
+        tx_seq = tx["seq"][tx_rows].astype(np.int64)
         recent = np.column_stack([tx_t, tx_seq, src_seg[:n_tx], src_tick[:n_tx]])
         self._tx_recent = np.concatenate([self._tx_recent, recent])
         missing = np.flatnonzero(is_sync_rx & (extra < 0))
         if len(missing):
             waiting = pd.DataFrame({
-                "t_ns": rx["t_ns"].to_numpy()[missing].astype(np.int64),
-                "seq": rx["seq"].to_numpy()[missing].astype(np.int64),
+                "t_ns": rx["t_ns"][missing].astype(np.int64),
+                "seq": rx["seq"][missing].astype(np.int64),
                 "column": of_row[missing], "local": local[missing], "nlos": nlos[missing]})
             self._deferred = waiting if self._deferred is None else pd.concat(
                 [self._deferred, waiting], ignore_index=True)
@@ -572,23 +574,23 @@ class EpochStream:
 
     # -- RANGE frames ------------------------------------------------------------------
 
-    def _range_rows(self, rx: pd.DataFrame, frames: np.ndarray, of_row: np.ndarray,
+    def _range_rows(self, rx: Columns, frames: np.ndarray, of_row: np.ndarray,
                     local: np.ndarray, nlos: np.ndarray) -> None:
         is_range = frames == 0
         if is_range.any():
-            self._tags |= set(self._values(rx["src"], is_range))
+            self._tags |= set(self._values(rx, "src", is_range))
         if self.tag is not None:
-            is_range &= codes_of(rx["src"], [self.tag]) == 0
-        node_known = codes_of(rx["node"], self.anchors) >= 0
+            is_range &= rx.codes_of("src", [self.tag]) == 0
+        node_known = rx.codes_of("node", self.anchors) >= 0
         self.counts["range_reports"] += int(is_range.sum())
         self.counts["range_reports_unsurveyed"] += int((is_range & ~node_known).sum())
         self.counts["range_reports_nlos"] += int((is_range & nlos & (of_row >= 0)).sum())
         rows = np.flatnonzero(is_range & ~nlos & (of_row >= 0))
         new = _Reports(
-            self._tag_codes(rx["src"], rows),
-            rx["seq"].to_numpy()[rows].astype(np.int64),
-            rx["t_ns"].to_numpy()[rows].astype(np.int64),
-            of_row[rows], local[rows], rx["rxp_dbm"].to_numpy(dtype=float)[rows])
+            self._tag_codes(rx, "src", rows),
+            rx["seq"][rows].astype(np.int64),
+            rx["t_ns"][rows].astype(np.int64),
+            of_row[rows], local[rows], rx.floats("rxp_dbm")[rows])
         if self.complete:
             new = self._without_handed(new)
         self._reports = self._reports + new

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
-from workbench.epochs.tables import codes_of
+from workbench.epochs.tables import Columns
 from workbench.model.events import Frame
 
 
@@ -49,14 +49,9 @@ class Deliveries:
         self.sends_tx = np.append(self.sends_tx, np.zeros(len(new), dtype=bool))
         self.unseen |= set(new)
 
-    def _index(self, column: pd.Series) -> np.ndarray:
+    def _index(self, table: Columns) -> np.ndarray:
         """Return each row's gateway index, adding the gateways not seen before."""
-        if isinstance(column.dtype, pd.CategoricalDtype):  # the log's tables: no hashing
-            codes = column.cat.codes.to_numpy()
-            names = [str(n) for n in column.cat.categories]
-        else:
-            codes, uniques = pd.factorize(column.to_numpy())
-            names = [str(n) for n in uniques]
+        codes, names = table.categories("gateway")
         idx = np.empty(len(names), dtype=np.int64)
         for i, name in enumerate(names):
             if name not in self.names:
@@ -67,22 +62,23 @@ class Deliveries:
             idx[i] = self.names.index(name)
         return idx[codes]
 
-    def note(self, rx: pd.DataFrame, tx: pd.DataFrame, boot: pd.DataFrame | None,
-             sync: str | None) -> None:
+    def note(self, rx: pd.DataFrame | Columns, tx: pd.DataFrame | Columns,
+             boot: pd.DataFrame | Columns | None, sync: str | None) -> None:
         """Take a window's rows (every table with a ``gateway`` column)."""
-        for table in (rx, tx, boot):
-            if table is None or not len(table) or "gateway" not in table:
+        for which, frame in enumerate((rx, tx, boot)):
+            if frame is None or not len(frame) or "gateway" not in frame:
                 continue
-            g = self._index(table["gateway"])
-            np.maximum.at(self.last_ns, g, table["t_ns"].to_numpy(np.int64))
+            table = Columns.of(frame)
+            g = self._index(table)
+            np.maximum.at(self.last_ns, g, table["t_ns"].astype(np.int64, copy=False))
             if self.unseen:
                 self.unseen -= {self.names[i] for i in np.unique(g).tolist()}
-            if table is rx:
-                k = codes_of(rx["node"], self.anchors)
+            if which == 0:
+                k = table.codes_of("node", self.anchors)
                 self.carries[g[k >= 0], k[k >= 0]] = True
-            elif table is tx and sync is not None:
-                is_sync = (codes_of(tx["node"], [sync]) == 0) & (
-                    codes_of(tx["frame"], [Frame.SYNC.value]) == 0)
+            elif which == 1 and sync is not None:
+                is_sync = (table.codes_of("node", [sync]) == 0) & (
+                    table.codes_of("frame", [Frame.SYNC.value]) == 0)
                 self.sends_tx[g[is_sync]] = True
 
     def complete(self, heard: np.ndarray, last_ns: np.ndarray,

@@ -1,4 +1,5 @@
-"""Column helpers for the reader's categorical tables: codes of named values, rows of a column.
+"""Column helpers for the reader's categorical tables: codes of named values, rows of a column,
+and :class:`Columns`, a table's columns taken once each.
 """
 
 from __future__ import annotations
@@ -9,12 +10,77 @@ import pandas as pd
 
 def codes_of(column: pd.Series, names: list[str] | tuple[str, ...]) -> np.ndarray:
     """Return, per row, the index of the row's value in ``names`` (-1: not there / missing)."""
-    cat = column if isinstance(column.dtype, pd.CategoricalDtype) else column.astype("category")
-    lut = np.array([names.index(c) if c in names else -1 for c in cat.cat.categories] + [-1])
-    return lut[cat.cat.codes.to_numpy()]
+    codes, categories = _categorical(column)
+    return _lookup(codes, categories, names)
 
 
-def column_rows(df: pd.DataFrame, name: str, rows: np.ndarray) -> np.ndarray:
+def column_rows(df: pd.DataFrame | Columns, name: str, rows: np.ndarray) -> np.ndarray:
     """Return column ``name`` at the ascending ``rows`` (the column itself, read-only, for all)."""
-    values = df[name].to_numpy()
+    values = df[name] if isinstance(df, Columns) else df[name].to_numpy()
     return values if len(rows) == len(values) else values[rows]
+
+
+def _categorical(column: pd.Series) -> tuple[np.ndarray, list[str]]:
+    """Return (codes (n,), category names) of a column (categorised first if it is not)."""
+    cat = column if isinstance(column.dtype, pd.CategoricalDtype) else column.astype("category")
+    values = cat.array  # the Categorical itself: its codes without a Series around them
+    assert isinstance(values, pd.Categorical)
+    return values.codes, [str(c) for c in values.categories.tolist()]
+
+
+def _lookup(codes: np.ndarray, categories: list[str],
+            names: list[str] | tuple[str, ...]) -> np.ndarray:
+    lut = np.array([names.index(c) if c in names else -1 for c in categories] + [-1])
+    return lut[codes]
+
+
+class Columns:
+    """The columns of one table (a window's rows), each taken from the DataFrame once.
+
+    Taking a column from a DataFrame costs a fixed ~0.1-0.2 ms, and a categorical's codes
+    and categories as much again: on a window of a few rows that overhead is the whole
+    cost, so a stream step reads every column through this. ``table[name]`` is the column
+    as a numpy array (read-only: shared with the DataFrame); :meth:`codes_of` and
+    :meth:`categories` read a string column's categorical codes.
+    """
+
+    def __init__(self, table: pd.DataFrame) -> None:
+        self.table = table
+        self.names = frozenset(table.columns)
+        self._n = len(table)
+        self._values: dict[str, np.ndarray] = {}
+        self._cats: dict[str, tuple[np.ndarray, list[str]]] = {}
+
+    @classmethod
+    def of(cls, table: pd.DataFrame | Columns) -> Columns:
+        """Return ``table``'s columns (itself when it already is one)."""
+        return table if isinstance(table, Columns) else cls(table)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.names
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        v = self._values.get(name)
+        if v is None:
+            v = self._values[name] = self.table[name].to_numpy()
+        return v
+
+    def floats(self, name: str) -> np.ndarray:
+        """Return column ``name`` as float64."""
+        v = self[name]
+        return v if v.dtype == np.float64 else v.astype(float)
+
+    def categories(self, name: str) -> tuple[np.ndarray, list[str]]:
+        """Return (codes (n,), category names) of string column ``name``."""
+        c = self._cats.get(name)
+        if c is None:
+            c = self._cats[name] = _categorical(self.table[name])
+        return c
+
+    def codes_of(self, name: str, names: list[str] | tuple[str, ...]) -> np.ndarray:
+        """Return, per row, the index of column ``name``'s value in ``names`` (-1: not there)."""
+        codes, categories = self.categories(name)
+        return _lookup(codes, categories, names)

@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from workbench.clocks.base import SyncTable
+from workbench.epochs.tables import Columns
 from workbench.epochs.unwrap import group_starts, group_time_order
 
 
@@ -131,11 +132,12 @@ def frames_of(
     return order, frame, order[np.flatnonzero(new)]
 
 
-def nlos_mask(rx: pd.DataFrame, gap_db: float) -> np.ndarray:
+def nlos_mask(rx: pd.DataFrame | Columns, gap_db: float) -> np.ndarray:
     """Return (n,) True where a reception looks NLOS: rxp - fpp > gap_db (never when gap_db = 0)."""
     if gap_db <= 0:
         return np.zeros(len(rx), dtype=bool)
-    gap = rx["rxp_dbm"].to_numpy(dtype=float) - rx["fpp_dbm"].to_numpy(dtype=float)
+    cols = Columns.of(rx)
+    gap = cols.floats("rxp_dbm") - cols.floats("fpp_dbm")
     with np.errstate(invalid="ignore"):
         return gap > gap_db
 
