@@ -420,6 +420,8 @@ class EpochStream:
         """
         n = len(ts)
         seg, tick = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+        if not n and not boots and not self._sync_clock.boots:
+            return seg, tick  # most live windows: no SYNC, and no state to carry on
         by_time = np.argsort(t_ns, kind="stable")
         uniq, first, inverse = np.unique(ts[by_time], return_index=True, return_inverse=True)
         first_row = by_time[first]
