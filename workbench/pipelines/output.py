@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -60,6 +61,14 @@ class PipelineOutput:
     timings_s: dict[str, float] = field(default_factory=dict)
     velocity_mps: np.ndarray | None = None
     snapshots: PipelineOutput | None = None
+
+
+_NO_ROWS = pd.DataFrame()
+
+
+def no_rows() -> pd.DataFrame:
+    """Return a new empty table (a shallow copy of one: a third of building it)."""
+    return _NO_ROWS.copy(deep=False)
 
 
 def snapshot_fixes(out: PipelineOutput) -> PipelineOutput:
@@ -147,8 +156,16 @@ def str_categorical(values: np.ndarray) -> pd.Categorical:
         codes, uniques = pd.factorize(values, use_na_sentinel=False)
     names = np.asarray(uniques, dtype=object).astype(str)
     categories, remap = np.unique(names, return_inverse=True)
-    return pd.Categorical.from_codes(remap.ravel()[codes], categories=pd.Index(categories),
+    return pd.Categorical.from_codes(remap.ravel()[codes],
+                                     dtype=_categories_dtype(tuple(categories.tolist())),
                                      validate=False)
+
+
+@functools.lru_cache(maxsize=1024)
+def _categories_dtype(names: tuple[str, ...]) -> pd.CategoricalDtype:
+    """Return the categorical dtype of the sorted ``names``: validating a new set of
+    categories costs about a millisecond, and a stream's windows repeat the same few."""
+    return pd.CategoricalDtype(pd.Index(np.array(names)))
 
 
 def _factorize_strings(values: np.ndarray, few: int = 16) -> tuple[np.ndarray, np.ndarray]:

@@ -28,6 +28,7 @@ from workbench.pipelines.output import (
     StageTimer,
     concat_outputs,
     measurement_frame,
+    no_rows,
 )
 from workbench.pipelines.solve import (
     Progress,
@@ -249,7 +250,7 @@ class TimeBaseSolver:
         base, config = self.base, self.config
         with timer.stage("clock"):
             self.clock.advance(syncs)
-            est = ClockEstimate(*self.clock.estimate(frames.rx_ticks), pd.DataFrame())
+            est = ClockEstimate(*self.clock.estimate(frames.rx_ticks), no_rows())
         with timer.stage("measurements"):
             margin = config.gating.physical_margin_m if config.gating.physical else None
             batch = build_tdoa(est.t_sync_ticks, est.var_ticks2, frames.rxp_dbm, base.anchors_m,
@@ -260,7 +261,7 @@ class TimeBaseSolver:
         with timer.stage("solve"):
             fixes, n_anchors = _solve(view, est, batch, config, self.bounds, progress,
                                       self.starts)
-        details = pd.DataFrame()
+        details = no_rows()
         with timer.stage("details"):
             if self.details:
                 resid = batch.measured_m - predicted_ddiff_m(
@@ -270,7 +271,7 @@ class TimeBaseSolver:
                                             batch.measured_m, batch.sigma_m, batch.gated, resid)
         counts = {"measurements_gated_physical": int(batch.gated.sum())}
         out = PipelineOutput(base.dims, frames.t_ns, frames.tag, frames.seq, fixes, n_anchors,
-                             details, pd.DataFrame(), counts)
+                             details, no_rows(), counts)
         return out, est, batch
 
     def close(self) -> pd.DataFrame:
