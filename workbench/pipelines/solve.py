@@ -98,6 +98,22 @@ class TagStart:
 TrackStarts = dict[str, TagStart]
 
 
+#: Below this many keys a dictionary factorizes faster than pandas (~40 us a call).
+_FEW_KEYS = 256
+
+
+def factorize_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (codes (n,), distinct keys in order of first appearance), as ``pd.factorize``."""
+    if len(keys) >= _FEW_KEYS:
+        codes, uniques = pd.factorize(keys)
+        return codes, np.asarray(uniques)
+    index: dict[object, int] = {}
+    codes = np.array([index.setdefault(k, len(index)) for k in keys.tolist()], dtype=np.int64)
+    uniques = np.empty(len(index), dtype=keys.dtype if keys.dtype == object else object)
+    uniques[:] = list(index)
+    return codes, uniques
+
+
 def track_waves(
     track: Track, rows: np.ndarray, starts: TrackStarts | None = None
 ) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -113,7 +129,7 @@ def track_waves(
     an earlier window is ``n + 2 c + s``, n = len(track.key), c the tag's position in
     :func:`carried_seeds`, s = 0 for the 16th frame, 1 for the 4th.
     """
-    key, tags = pd.factorize(track.key[rows])  # hashing: no sort of the tag strings
+    key, tags = factorize_keys(track.key[rows])  # hashing: no sort of the tag strings
     order = np.lexsort((track.t_ns[rows], key))  # by tag, then time
     first = np.r_[True, key[order][1:] != key[order][:-1]]
     start = np.maximum.accumulate(np.where(first, np.arange(len(rows)), 0))
@@ -172,7 +188,7 @@ def _carried(tags: pd.Index | np.ndarray, starts: TrackStarts | None) -> _Carrie
 
 def carried_seeds(track: Track, rows: np.ndarray, starts: TrackStarts | None) -> np.ndarray:
     """Return (2 T, 3) the positions of the seeds in earlier windows (:func:`track_waves`)."""
-    tags = pd.factorize(track.key[rows])[1]
+    tags = factorize_keys(track.key[rows])[1]
     return _carried(tags, starts).xyz_m.reshape(-1, 3)
 
 
@@ -181,7 +197,7 @@ def advance_starts(
 ) -> None:
     """Update ``starts`` in place after the frames ``rows`` solved to ``xyz_m`` (n, 3) (NaN:
     not solved), so the next window's ranks and seeds continue from them."""
-    key, tags = pd.factorize(track.key[rows])
+    key, tags = factorize_keys(track.key[rows])
     t = track.t_ns[rows]
     for c, tag in enumerate(tags):
         mine = np.flatnonzero(key == c)  # in time order: rows are
