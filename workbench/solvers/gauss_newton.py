@@ -84,6 +84,12 @@ class _State:
         )
 
 
+def _row_norms(v: np.ndarray) -> np.ndarray:
+    """Return (m,) the Euclidean norm of each row of ``v`` (m, d): ``np.linalg.norm(v,
+    axis=1)`` to the bit, without its argument handling (twice per iteration)."""
+    return np.sqrt(np.add.reduce(v * v, axis=1))
+
+
 def _damped_step(st: _State, loss: Loss, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """Return the Levenberg-Marquardt steps (m, dims) of every fix in ``st``.
 
@@ -112,7 +118,7 @@ def _damped_step(st: _State, loss: Loss, low: np.ndarray, high: np.ndarray) -> n
         damped = damped + np.eye(dims) * held[:, :, None]
         grad = np.where(held, 0.0, grad)
     step = solve_small(damped, grad)
-    size = np.linalg.norm(step, axis=1)
+    size = _row_norms(step)
     cap = np.where(st.fine & (size > _FINE_STEP_M), _FINE_STEP_M / np.maximum(size, 1e-300), 1.0)
     return step * cap[:, None]
 
@@ -153,7 +159,7 @@ def solve_gn_core(
             st.x[accept], st.e[accept], st.jw[accept] = x_try[accept], e_try[accept], jw_try[accept]
             st.cost[accept] = cost_try[accept]
         st.lam = np.where(accept, np.maximum(st.lam * 0.1, 1e-12), st.lam * 10.0)
-        size = np.linalg.norm(step, axis=1)
+        size = _row_norms(step)
         st.fine |= accept & (size < _FINE_STEP_M)
         contracted = (size < XTOL_M) & (size < CONTRACTION * st.last)
         done = contracted | (size < XTOL_FLOOR_M) | (~accept & (size < _ROUNDING_STEP_M)) | flat

@@ -14,6 +14,7 @@ residuals in metres with threshold f_scale_m.
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -88,8 +89,10 @@ class TdoaProblem:
 
     def rows(self, idx: np.ndarray) -> TdoaProblem:
         """Return the sub-problem of rows ``idx``."""
-        return replace(
-            self,
+        # the constructor, not dataclasses.replace: a Gauss-Newton call compacts its rows a
+        # few times, and replace() costs more than the row copies of a small batch
+        return TdoaProblem(
+            anchors=self.anchors,
             pa=self.pa[idx],
             pb=self.pb[idx],
             ddiff=self.ddiff[idx],
@@ -97,6 +100,8 @@ class TdoaProblem:
             var=self.var[idx],
             cov=None if self.cov is None else self.cov[idx],
             x0=self.x0[idx],
+            low=self.low,
+            high=self.high,
         )
 
 
@@ -114,9 +119,19 @@ def int_pairs(pair: np.ndarray, name: str, k: int) -> np.ndarray:
 
 
 def anchor_centroid(anchors: np.ndarray) -> np.ndarray:
-    """Return the centroid of the distinct anchor positions: a restarted anchor's second
-    clock column is the same anchor, and does not pull it."""
-    return np.unique(anchors, axis=0).mean(axis=0)
+    """Return the centroid (dims,) of the distinct anchor positions (read-only): a restarted
+    anchor's second clock column is the same anchor, and does not pull it."""
+    a = np.ascontiguousarray(anchors, dtype=float)
+    return _centroid(a.shape, a.tobytes())
+
+
+@functools.lru_cache(maxsize=64)
+def _centroid(shape: tuple[int, ...], data: bytes) -> np.ndarray:
+    """Return :func:`anchor_centroid` of the anchors ``data``: a stream solves against the
+    same few anchor sets thousands of times, and the distinct rows cost 0.1 ms a call."""
+    centre = np.unique(np.frombuffer(data).reshape(shape), axis=0).mean(axis=0)
+    centre.flags.writeable = False
+    return centre
 
 
 def _start_points(x0: np.ndarray | None, anchors: np.ndarray, n: int) -> np.ndarray:

@@ -9,6 +9,7 @@ problem they return the same point.
 from __future__ import annotations
 
 import enum
+import functools
 import logging
 from collections.abc import Callable
 
@@ -91,10 +92,20 @@ def gate_physical(
             f"{pa.shape}, {pb.shape}, {dd.shape}"
         )
     used = (pa >= 0) & (pb >= 0) & np.isfinite(dd)
-    baseline_m = np.linalg.norm(anchors[:, None, :] - anchors[None, :, :], axis=-1)  # K x K once
-    base = baseline_m[np.where(used, pa, 0), np.where(used, pb, 0)]
+    a = np.ascontiguousarray(anchors)
+    base = _baselines(a.shape, a.tobytes())[np.where(used, pa, 0), np.where(used, pb, 0)]
     with np.errstate(invalid="ignore"):
         return used & (np.abs(dd) < base + margin_m)
+
+
+@functools.lru_cache(maxsize=64)
+def _baselines(shape: tuple[int, ...], data: bytes) -> np.ndarray:
+    """Return (K, K) the distances between the anchors ``data`` (read-only): a stream gates
+    against the same few anchor sets thousands of times."""
+    anchors = np.frombuffer(data).reshape(shape)
+    baseline_m = np.linalg.norm(anchors[:, None, :] - anchors[None, :, :], axis=-1)
+    baseline_m.flags.writeable = False
+    return baseline_m
 
 
 def _solve_trf_core(
