@@ -5,8 +5,9 @@ is simulated, and its reads are parsed and put into a :class:`LiveFeed` in host-
 (with the quiet gateways' empty reads a live recorder reports); the :class:`LivePipeline`
 runs once per ``--period-ms`` of session time, on one thread, with nothing else running.
 Printed: per run, milliseconds to take the feed's window, to assemble the epochs, and for
-the clock, measurement, solve and output stages (mean, and median / p99 over the runs); and the latency the pipeline's own logic
-gives (session time of the run that publishes a fix - host time of its first report).
+the clock, measurement, solve and output stages (mean, and median / p99 over the runs); and
+the latency the pipeline's own logic gives (session time of the run that publishes a fix -
+host time of its first report).
 
 Run: python benchmarks/bench_live_pipeline.py [--seconds 10] [--period-ms 10] [--config X]
 """
@@ -65,7 +66,7 @@ def main() -> None:
             for stage, total in run.timer.seconds.items():
                 per_stage.setdefault(stage, [0.0] * (len(cost["run"]) - 1)).append(
                     total - before.get(stage, 0.0))
-            for stage, values in per_stage.items():  # a stage this run did not enter
+            for values in per_stage.values():  # a stage this run did not enter
                 values += [0.0] * (len(cost["run"]) - len(values))
             due += period
         feed.put(ingest[gw].feed(t, data))
