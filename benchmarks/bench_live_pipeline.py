@@ -9,7 +9,7 @@ the clock, measurement, solve and output stages (mean, and median / p99 over the
 the latency the pipeline's own logic gives (session time of the run that publishes a fix -
 host time of its first report).
 
-Run: python benchmarks/bench_live_pipeline.py [--seconds 10] [--period-ms 10] [--config X]
+Run: python benchmarks/bench_live_pipeline.py [--seconds 10] [--period-ms 10] [--config X] [--cpu]
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_record import scenario_text  # noqa: E402
 
+import workbench.pipelines.output as output  # noqa: E402
 import workbench.replay.live as live  # noqa: E402
 from workbench.gateway.ingest import Batch, GatewayIngest  # noqa: E402
 from workbench.live.outputs import LiveOutputs  # noqa: E402
@@ -38,7 +40,12 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--period-ms", type=float, default=10.0)
     ap.add_argument("--config", type=Path)
+    ap.add_argument("--cpu", action="store_true",
+                    help="time in this thread's CPU time, steadier than wall time under load")
     args = ap.parse_args()
+    clock = time.thread_time if args.cpu else time.perf_counter
+    if args.cpu:  # the stages' timer too
+        output.time = types.SimpleNamespace(perf_counter=time.thread_time)  # type: ignore[assignment]
     sc = parse_scenario(scenario_text(args.seconds, 10, 50.0).replace(
         "read_interval_ms = 100", "read_interval_ms = 10"))
     streams = deliver_world(simulate(sc))
@@ -56,13 +63,13 @@ def main() -> None:
     for t, gw, data in reads:
         while t >= due:
             session_ns[0] = due
-            c0 = time.perf_counter()
+            c0 = clock()
             tables, end = feed.window()
-            c1 = time.perf_counter()
+            c1 = clock()
             before = dict(run.timer.seconds)
             pipe.push(tables["rx"], tables["tx"], tables["boot"], end)
             cost["window"].append(c1 - c0)
-            cost["run"].append(time.perf_counter() - c1)
+            cost["run"].append(clock() - c1)
             for stage, total in run.timer.seconds.items():
                 per_stage.setdefault(stage, [0.0] * (len(cost["run"]) - 1)).append(
                     total - before.get(stage, 0.0))
