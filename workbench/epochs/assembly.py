@@ -49,6 +49,7 @@ from workbench.clocks.base import SyncTable
 from workbench.epochs.corrections import power_bias_ticks
 from workbench.epochs.delivery import Deliveries
 from workbench.epochs.params import EpochParams
+from workbench.epochs.sync_clock import SyncPlacement
 from workbench.epochs.tables import Columns, column_rows
 from workbench.epochs.tdoa import (
     Epochs,
@@ -71,11 +72,6 @@ def default_lag_ns(params: EpochParams) -> int:
     """Return the default lag of a stream's frames behind its window end: three frame gaps."""
     return int(3 * params.frame_gap_ms * 1e6)
 
-
-#: A SYNC source row with the TX time of one up to this much host time before it is that
-#: SYNC again (a late delivery), not a step of the sync node's clock: 8 s, under half the
-#: 17.6 s wrap of the 40-bit counter.
-_REPEAT_NS = 8_000_000_000
 
 @dataclass
 class _OpenSync:
@@ -162,13 +158,9 @@ class EpochStream:
         if self.sync is None and len(survey.sync_nodes) == 1:
             self.sync = survey.sync_nodes[0]
         self._anchor_clocks = CarriedClocks(len(self.anchors))
-        self._sync_clock = CarriedClocks(1)
-        self._sync_tx_first: int | None = None  # host time of the sync node's first TX SYNC
-        #: (raw TX time, host time of its first row, segment, tick) of the last _REPEAT_NS
-        self._sync_seen = np.empty((0, 4), dtype=np.int64)  # rows sorted by raw TX time
+        self._sync_place = SyncPlacement(params)
         self._column_anchor = list(range(len(self.anchors)))
         self._origin = np.zeros(len(self.anchors), dtype=np.int64)
-        self._segment = -1
         self._sync_open: dict[tuple[int, int], _OpenSync] = {}
         self._sync_done: dict[int, int] = {}  # segment -> last tick handed out
         self._sync_first: dict[int, int] = {}  # segment -> tick of its first SYNC row
@@ -376,10 +368,10 @@ class EpochStream:
         with_extra = np.flatnonzero(is_sync_rx & (extra >= 0))
         ts = np.concatenate([tx["ts"][tx_rows], extra[with_extra]]).astype(np.int64)
         t_ns = np.concatenate([tx["t_ns"][tx_rows], rx["t_ns"][with_extra]]).astype(np.int64)
-        if self._sync_tx_first is None and len(tx_rows):
-            self._sync_tx_first = int(tx["t_ns"][tx_rows].min())
-        src_seg, src_tick = self._place_sync_rows(
-            ts, t_ns, self._sync_reboots(self._boots(boot, (sync,))))
+        place = self._sync_place
+        if place.tx_first is None and len(tx_rows):
+            place.tx_first = int(tx["t_ns"][tx_rows].min())
+        src_seg, src_tick = place.place(ts, t_ns, place.reboots(self._boots(boot, (sync,))))
         self.counts["sync_receptions"] += int(is_sync_rx.sum())
         self.counts["sync_receptions_nlos"] += int((is_sync_rx & nlos).sum())
         if len(ts):  # one call per distinct epoch, at the earliest host time of its sources
@@ -406,60 +398,6 @@ class EpochStream:
             self._deferred = waiting if self._deferred is None else pd.concat(
                 [self._deferred, waiting], ignore_index=True)
         self._match_deferred(closing=False)
-
-    def _place_sync_rows(self, ts: np.ndarray, t_ns: np.ndarray,
-                         boots: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
-        """Return (segment, tick) of each SYNC source row (raw sync-node TX time ``ts``).
-
-        The sync node's clock runs over the first row of each TX time only: every other row
-        of it (the TX SYNC line, each anchor's ``sync_tx_ts``) is the same SYNC and gets the
-        first one's place. A row a gateway delivers late (its read stalled) would otherwise
-        step the series back in device time and read as a restart. A row is a repeat of one
-        up to ``_REPEAT_NS`` of host time before it (under half a wrap, so a TX time cannot
-        recur within it).
-        """
-        n = len(ts)
-        seg, tick = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
-        if not n and not boots and not self._sync_clock.boots:
-            return seg, tick  # most live windows: no SYNC, and no state to carry on
-        by_time = np.argsort(t_ns, kind="stable")
-        uniq, first, inverse = np.unique(ts[by_time], return_index=True, return_inverse=True)
-        first_row = by_time[first]
-        seen = self._sync_seen
-        at = np.minimum(np.searchsorted(seen[:, 0], uniq), max(len(seen) - 1, 0))
-        known = (seen[at, 0] == uniq) & (t_ns[first_row] - seen[at, 1] <= _REPEAT_NS) \
-            if len(seen) else np.zeros(len(uniq), dtype=bool)
-        new_rows = first_row[~known]
-        new_rows.sort()  # in the window's row order, as the rows came
-        order, unw, stretch, continues = self._sync_clock.run(
-            ts[new_rows], t_ns[new_rows], np.zeros(len(new_rows), dtype=np.int64), self.params,
-            boots)
-        segment = np.empty(len(order), dtype=np.int64)
-        if len(order):
-            segment[:] = self._segment + stretch + (0 if continues[0] else 1)
-            self._segment = int(segment[-1])
-        u_seg = seen[at, 2].copy() if len(seen) else np.empty(len(uniq), dtype=np.int64)
-        u_tick = seen[at, 3].copy() if len(seen) else np.empty(len(uniq), dtype=np.int64)
-        placed_seg = np.empty(len(new_rows), dtype=np.int64)
-        placed_tick = np.empty(len(new_rows), dtype=np.int64)
-        placed_seg[order], placed_tick[order] = segment, unw
-        pos = np.searchsorted(uniq, ts[new_rows])
-        u_seg[pos], u_tick[pos] = placed_seg, placed_tick
-        seg[by_time], tick[by_time] = u_seg[inverse], u_tick[inverse]
-        fresh = np.column_stack([uniq, t_ns[first_row], u_seg, u_tick])[~known]
-        both = np.concatenate([seen, fresh])
-        if len(t_ns):
-            both = both[both[:, 1] >= int(t_ns.max()) - _REPEAT_NS]
-        self._sync_seen = both[np.argsort(both[:, 0], kind="stable")]
-        return seg, tick
-
-    def _sync_reboots(self, boots: list[tuple[int, int]]) -> list[tuple[int, int]]:
-        """Return the sync node's BOOT lines that restart its clock: those after its first
-        TX SYNC. The others are its power-up, which precedes every SYNC of its clock, even
-        the receptions that other gateways' host times place before the BOOT line (a port
-        read earlier than the sync node's own delivers those rows earlier)."""
-        first = self._sync_tx_first
-        return [b for b in boots if first is not None and b[0] > first]
 
     def _source(self, segment: int, tick: int, t_ns: int) -> None:
         """Open (or update the host time of) the epoch ``(segment, tick)``."""
