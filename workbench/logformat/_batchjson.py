@@ -76,12 +76,17 @@ class Layout:
 class CompactDecoder:
     """Decodes groups of batch messages of one layout; see the module docstring."""
 
-    def __init__(self, layout: Layout) -> None:
+    def __init__(self, layout: Layout, skip: frozenset[str] = frozenset()) -> None:
+        """``skip``: arrays (or the scalar "gateway") located but not parsed, left out of
+        the columns; never t_ns, whose items are the rows."""
         if not layout.supported:
             raise LogFormatError("the compact decoder parses str, int and float arrays only")
         self._layout = layout
         if not layout.columns or layout.columns[0][0] != "t_ns":
             raise LogFormatError("a batch's first array is t_ns, whose length is the rows'")
+        if "t_ns" in skip:
+            raise LogFormatError("t_ns cannot be skipped: its items are the batch's rows")
+        self._skip = skip
         first = "," if layout.per_gateway else "{"
         self._keys = [f'{first if i == 0 else ","}"{name}":['.encode()
                       for i, (name, _) in enumerate(layout.columns)]
@@ -101,12 +106,14 @@ class CompactDecoder:
         gateways, starts, ends = located
         rows = _rows(payloads, starts[0], ends[0])
         cols: dict[str, Any] = {}
-        if self._layout.per_gateway:
+        if self._layout.per_gateway and "gateway" not in self._skip:
             gateway = _gateway_column(gateways, rows)
             if gateway is None:
                 return None
             cols["gateway"] = gateway
         for k, (name, ctype) in enumerate(self._layout.columns):
+            if name in self._skip:
+                continue
             col = _column(payloads, starts[k], ends[k], rows, ctype)
             if col is None:
                 return None

@@ -23,7 +23,7 @@ import logging
 import os
 import warnings
 from collections import deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +53,7 @@ from workbench.logformat.tables import (
     columns_of_groups,
     empty_table,
     table_frame,
+    table_specs,
     used_codes,
 )
 from workbench.model.errors import LogFormatError
@@ -72,8 +73,8 @@ _Piece = dict[str, Any]
 class Window:
     """The rows of each requested table whose t_ns is in [start_ns, end_ns).
 
-    Each table has the columns and dtypes of ``read_log``'s, sorted stably by t_ns (rows
-    of equal time in file order); a string column's categories are the sorted values
+    Each table has the columns and dtypes of ``read_log``'s (those requested), sorted
+    stably by t_ns (rows of equal time in file order); a string column's categories are the sorted values
     present in this window, so they differ from window to window.
     """
 
@@ -106,12 +107,15 @@ _Job = tuple[_ChunkAt, ...]
 
 
 def iter_windows(path: str | Path, window_ns: int, *,
-                 tables: set[str] | frozenset[str] | None = None) -> Iterator[Window]:
+                 tables: set[str] | frozenset[str] | None = None,
+                 columns: Mapping[str, Collection[str]] | None = None) -> Iterator[Window]:
     """Return the log at ``path`` as an iterator of consecutive windows of ``window_ns``.
 
     Windows start at the log's first message time and follow each other without gaps
     (empty ones included) up to the last one holding a row of ``tables`` (default: all).
-    Concatenated, the windows' tables are ``read_log``'s. A log without its summary
+    ``columns`` names, for some of the tables, the columns to decode (t_ns always); the
+    others are not parsed and are not in the windows' tables (a reader of a few columns
+    skips the cost of the rest). Concatenated, the windows' tables are ``read_log``'s. A log without its summary
     (cut) is walked once to index it, with read_log's warning; a damaged chunk of an
     indexed log raises LogFormatError. The arguments and the file's index are checked
     at the call, before the first window is asked for.
@@ -123,30 +127,51 @@ def iter_windows(path: str | Path, window_ns: int, *,
     if isinstance(window_ns, bool) or not isinstance(window_ns, int | np.integer) \
             or window_ns <= 0:
         raise LogFormatError(f"window_ns must be a positive integer of ns, got {window_ns!r}")
+    names = _column_names(wanted, columns)
     path = Path(path)
     chunks, topics = _chunk_index(path)
-    return _windows(path, chunks, topics, int(window_ns), wanted)
+    return _windows(path, chunks, topics, int(window_ns), names)
+
+
+#: Each wanted table's columns to decode (None: all).
+_Names = dict[str, frozenset[str] | None]
+
+
+def _column_names(wanted: set[str], columns: Mapping[str, Collection[str]] | None) -> _Names:
+    """Return each wanted table's column selection, checked (LogFormatError otherwise)."""
+    columns = {} if columns is None else columns
+    unwanted = set(columns) - wanted
+    if unwanted:
+        raise LogFormatError(f"columns given for table(s) {sorted(unwanted)} not requested; "
+                             f"the tables requested are {', '.join(sorted(wanted))}")
+    if any(isinstance(c, str) for c in columns.values()):
+        raise LogFormatError("columns: each table's value is a collection of column names, "
+                             "not one string")
+    names: _Names = {t: frozenset(columns[t]) if t in columns else None for t in wanted}
+    for table, selected in names.items():
+        table_specs(table, selected)  # raises for a column the table lacks
+    return names
 
 
 def _windows(path: Path, chunks: list[_ChunkAt], topics: dict[int, str], window_ns: int,
-             wanted: set[str]) -> Iterator[Window]:
+             names: _Names) -> Iterator[Window]:
     """Yield the windows, reading each chunk once the window it can reach is next."""
     if not chunks:
         return
-    reader = _ChunkReader(path, topics, wanted)
+    reader = _ChunkReader(path, topics, names)
     try:
-        yield from _assemble(chunks, reader, window_ns, wanted)
+        yield from _assemble(chunks, reader, window_ns, names)
     finally:
         reader.close()
 
 
 def _assemble(chunks: list[_ChunkAt], reader: _ChunkReader, window_ns: int,
-              wanted: set[str]) -> Iterator[Window]:
+              names: _Names) -> Iterator[Window]:
     first_ns = min(c.start_ns for c in chunks)
     todo = deque(_jobs([c for c in chunks if reader.holds_wanted(c)]))
-    pending: dict[str, list[tuple[int, _Piece]]] = {t: [] for t in wanted}
+    pending: dict[str, list[tuple[int, _Piece]]] = {t: [] for t in names}
     queued: deque[tuple[_Job, Future[dict[str, _Piece]]]] = deque()
-    empty = {t: empty_table(t) for t in wanted}
+    empty = {t: empty_table(t, selected) for t, selected in names.items()}
     k = 0  # the index of the window being assembled
     while todo or queued or any(pending.values()):
         end = first_ns + (k + 1) * window_ns
@@ -162,7 +187,7 @@ def _assemble(chunks: list[_ChunkAt], reader: _ChunkReader, window_ns: int,
                 nxt = todo.popleft()
                 queued.append((nxt, reader.submit(nxt)))
         yield Window(end - window_ns, end,
-                     {t: _cut(t, pending[t], end, empty[t]) for t in sorted(wanted)})
+                     {t: _cut(t, pending[t], end, empty[t], names[t]) for t in sorted(names)})
         k += 1
 
 
@@ -196,7 +221,7 @@ def _check_start(path: Path, table: str, piece: _Piece, chunk: _ChunkAt) -> None
 
 
 def _cut(table: str, pieces: list[tuple[int, _Piece]], end_ns: int,
-         empty: pd.DataFrame) -> pd.DataFrame:
+         empty: pd.DataFrame, names: frozenset[str] | None) -> pd.DataFrame:
     """Return the rows of ``pieces`` before ``end_ns``, leaving the rest in ``pieces``."""
     heads: list[tuple[int, _Piece]] = []
     rest: list[tuple[int, _Piece]] = []
@@ -213,8 +238,8 @@ def _cut(table: str, pieces: list[tuple[int, _Piece]], end_ns: int,
     if not heads:
         return empty.copy(deep=False)
     heads.sort(key=lambda item: item[0])  # file order, which rows of equal time keep
-    cols = columns_of_groups(table, [dict(p) for _, p in heads])
-    for name, ctype in TABLES[table]:
+    cols = columns_of_groups(table, [dict(p) for _, p in heads], names=names)
+    for name, ctype in table_specs(table, names):
         if ctype is ColumnType.STR:  # a chunk's categories may be of rows cut away
             cols[name] = used_codes(cols[name])
     return table_frame(table, cols)
@@ -228,14 +253,16 @@ def _rows(col: Any, rows: slice) -> Any:
 class _ChunkReader:
     """Reads chunks by offset (os.pread, so the worker threads share one descriptor)."""
 
-    def __init__(self, path: Path, topics: dict[int, str], wanted: set[str]) -> None:
+    def __init__(self, path: Path, topics: dict[int, str], names: _Names) -> None:
         self.path = path
         self._fd = os.open(path, os.O_RDONLY)
         self._topics = topics
-        self._wanted = wanted
-        self._skip = {cid for cid, topic in topics.items() if topic not in wanted}
+        self._wanted = set(names)
+        self._names = names
+        self._skip = {cid for cid, topic in topics.items() if topic not in self._wanted}
         self._wanted_ids = set(topics) - self._skip
-        self._decoders = {t: TableDecoder(t, path) for t in wanted}  # stateless: shared
+        self._decoders = {t: TableDecoder(t, path, names=selected)  # stateless: shared
+                          for t, selected in names.items()}
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="uwb-windows")
         self._futures: list[Future[Any]] = []
 
@@ -262,7 +289,8 @@ class _ChunkReader:
                     topic = self._topics.get(record.channel_id)
                     if topic in self._wanted:
                         payloads.setdefault(topic, []).append(record.data)
-        return {table: columns_of_groups(table, [self._decoders[table].decode(group)])
+        return {table: columns_of_groups(table, [self._decoders[table].decode(group)],
+                                         names=self._names[table])
                 for table, group in payloads.items()}
 
     def _records(self, at: _ChunkAt) -> list[Any]:

@@ -40,6 +40,22 @@ from workbench.logformat.schema import (
 from workbench.model.errors import LogFormatError
 
 
+@functools.cache
+def table_specs(table: str, names: frozenset[str] | None = None
+                ) -> tuple[tuple[str, ColumnType], ...]:
+    """Return the table's columns (name, type) in order: all, or those in ``names`` and t_ns.
+
+    LogFormatError for a name that is not one of the table's columns."""
+    specs = TABLES[table]
+    if names is None:
+        return specs
+    unknown = names - {name for name, _ in specs}
+    if unknown:
+        raise LogFormatError(f"table {table!r} has no column(s) {sorted(unknown)}; its columns "
+                             f"are {', '.join(name for name, _ in specs)}")
+    return tuple(s for s in specs if s[0] in names or s[0] == "t_ns")
+
+
 def arrow_type(ctype: ColumnType) -> pa.DataType:
     return {_S: pa.string(), _I: pa.int64(), _F: pa.float64(), _B: pa.bool_(),
             _Y: pa.string()}[ctype]
@@ -56,19 +72,23 @@ class TableDecoder:
 
     With a pool, each full group is decoded on a worker while reading goes on; its
     future joins ``submitted``, the pass's list of groups in the order they filled up.
+    With ``names``, only those columns (and t_ns) are decoded: the others are not parsed.
     """
 
     _GROUP_BYTES = 16 << 20
 
     def __init__(self, table: str, path: Path, pool: ThreadPoolExecutor | None = None,
-                 submitted: list[Future[Any]] | None = None) -> None:
+                 submitted: list[Future[Any]] | None = None, *,
+                 names: frozenset[str] | None = None) -> None:
         self.table = table
         self._path = path
         self._schema = arrow_schema(table)
-        names = {name for name, _ in _message_columns(table)}
+        self._specs = table_specs(table, names)
+        arrays = {name for name, _ in _message_columns(table)}
         layout = Layout(_message_columns(table), table in _PER_GATEWAY,
-                        frozenset(_OPTIONAL & names))
-        self.compact = CompactDecoder(layout) if layout.supported else None
+                        frozenset(_OPTIONAL & arrays))
+        skip = frozenset(name for name, _ in TABLES[table]) - {n for n, _ in self._specs}
+        self.compact = CompactDecoder(layout, skip) if layout.supported else None
         self._pool = pool
         self._submitted = [] if submitted is None else submitted
         self._payloads: list[bytes] = []
@@ -131,7 +151,7 @@ class TableDecoder:
             raise LogFormatError(f"{self._path}: a {self.table} batch has no t_ns array")
         lengths = pc.list_value_length(t_col).to_numpy().astype(np.int64)
         cols: dict[str, Any] = {}
-        for name, ctype in TABLES[self.table]:
+        for name, ctype in self._specs:
             if name == "gateway" and self.table in _PER_GATEWAY:
                 enc = tab.column(name).combine_chunks().dictionary_encode()
                 codes = np.repeat(enc.indices.to_numpy(zero_copy_only=False).astype(np.int32),
@@ -175,9 +195,10 @@ def frame_of_groups(table: str, groups: list[dict[str, Any]],
 
 
 def columns_of_groups(table: str, groups: list[dict[str, Any]],
-                      pool: ThreadPoolExecutor | None = None) -> dict[str, Any]:
+                      pool: ThreadPoolExecutor | None = None, *,
+                      names: frozenset[str] | None = None) -> dict[str, Any]:
     """Return the columns of ``groups`` joined and sorted stably by t_ns: numpy arrays, and
-    _Codes for strings. The groups are emptied on the way."""
+    _Codes for strings (all, or ``names`` and t_ns). The groups are emptied on the way."""
     t = np.concatenate([g.pop("t_ns") for g in groups])
     order = np.argsort(t, kind="stable") if len(t) > 1 and np.any(t[1:] < t[:-1]) else None
 
@@ -188,24 +209,27 @@ def columns_of_groups(table: str, groups: list[dict[str, Any]],
         # Each group's column is freed once merged, so the groups shrink as columns are made.
         return sorted_values([g.pop(name) for g in groups], ctype, order)
 
-    specs = TABLES[table]
+    specs = table_specs(table, names)
     cols = list(map(column, specs) if pool is None else pool.map(column, specs))
     return dict(zip([name for name, _ in specs], cols))
 
 
 def table_frame(table: str, cols: dict[str, Any]) -> pd.DataFrame:
-    """Return the DataFrame of a table's columns (strings as _Codes become categoricals)."""
+    """Return the DataFrame of a table's columns (strings as _Codes become categoricals):
+    those of ``cols``, in the table's order."""
+    names = None if len(cols) == len(TABLES[table]) else frozenset(cols)
+    specs = table_specs(table, names)
     # Integer keys, then the table's own column index: pandas builds a string index of the
     # keys otherwise, which costs more than the rest of a small window's frame.
     frame = pd.DataFrame({i: categorical(cols[name]) if ctype is ColumnType.STR else cols[name]
-                          for i, (name, ctype) in enumerate(TABLES[table])}, copy=False)
-    frame.columns = _column_index(table)
+                          for i, (name, ctype) in enumerate(specs)}, copy=False)
+    frame.columns = _column_index(table, names)
     return frame
 
 
 @functools.cache
-def _column_index(table: str) -> pd.Index:
-    return pd.Index([name for name, _ in TABLES[table]])
+def _column_index(table: str, names: frozenset[str] | None) -> pd.Index:
+    return pd.Index([name for name, _ in table_specs(table, names)])
 
 
 def categorical(col: _Codes) -> pd.Categorical:
@@ -250,7 +274,8 @@ def sorted_values(parts: list[Any], ctype: ColumnType, order: np.ndarray | None)
         merged = merge_codes(parts)
         del parts[:]  # the caller's list too: each part is freed before the sorted copy
         return merged if order is None else _Codes(merged.codes[order], merged.categories)
-    col = np.concatenate(parts)
+    # A lone part that owns its memory (a decoded group's) is handed over, not copied.
+    col = parts[0] if len(parts) == 1 and parts[0].base is None else np.concatenate(parts)
     del parts[:]
     return col if order is None else col[order]
 
@@ -290,12 +315,13 @@ def merge_codes(parts: list[_Codes | Runs]) -> _Codes:
 
 
 
-def empty_table(table: str) -> pd.DataFrame:
-    """Return a table with no rows and the columns and dtypes of a decoded one."""
+def empty_table(table: str, names: frozenset[str] | None = None) -> pd.DataFrame:
+    """Return a table with no rows and the columns and dtypes of a decoded one (all, or
+    ``names`` and t_ns)."""
     cols = {name: sorted_column([_Codes(np.empty(0, dtype=np.int32), [])], c, None)
             if c is ColumnType.STR else
             np.empty(0, dtype={_I: np.int64, _F: np.float64, _B: bool, _Y: object}[c])
-            for name, c in TABLES[table]}
+            for name, c in table_specs(table, names)}
     return pd.DataFrame(cols, copy=False)
 
 

@@ -56,6 +56,14 @@ logger = logging.getLogger(__name__)
 #: stream's lag), to interpolate its fix between the truth samples around it, ns.
 _TRUTH_KEEP_NS = 10_000_000_000
 _TABLES = frozenset({"rx", "tx", "boot"})
+#: The columns of those tables that epoch assembly reads: the others (the gateway, line
+#: counters, CFO, the two-way timestamps) are not decoded, which spares a third of the
+#: decoding of each pass over the log.
+_COLUMNS = {"rx": ("node", "frame", "src", "seq", "ts", "rxp_dbm", "fpp_dbm", "sync_tx_ts"),
+            "tx": ("node", "frame", "seq", "ts"),
+            "boot": ("node",)}
+#: The estimates' string columns, written to Parquet as plain strings.
+_STR_COLUMNS = ("tag", "method", "status")
 #: A streamed solve on worker processes goes in chunks of at most this many frames, so that
 #: each wave of a window's tracked start (workbench/pipelines/solve.py) is split among them.
 _STREAM_CHUNK = 2048
@@ -99,8 +107,8 @@ class _ParquetOut:
     def write(self, table: pd.DataFrame) -> None:
         if not len(table):
             return
-        plain = table.astype({c: str for c in ("tag", "method", "status")})
         if self.kind == "csv":
+            plain = table.astype(dict.fromkeys(_STR_COLUMNS, str))
             plain.to_csv(self.path, mode="w" if self._header else "a", header=self._header,
                          index=False)
             self._header = False
@@ -108,16 +116,31 @@ class _ParquetOut:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        if self._writer is None:
-            schema = pa.Table.from_pandas(plain, preserve_index=False).schema
-            self._schema = schema.remove_metadata()
+        if self._writer is None:  # the types of the frame's plain form (one row of it)
+            first = table.iloc[:1].astype(dict.fromkeys(_STR_COLUMNS, str))
+            self._schema = pa.Table.from_pandas(first, preserve_index=False).schema
+            self._schema = self._schema.remove_metadata()
             self._writer = pq.ParquetWriter(self.path, self._schema)
-        self._writer.write_table(
-            pa.Table.from_pandas(plain, schema=self._schema, preserve_index=False))
+        self._writer.write_table(_arrow_table(table, self._schema))
 
     def close(self) -> None:
         if self._writer is not None:
             self._writer.close()
+
+
+def _arrow_table(table: pd.DataFrame, schema: Any) -> Any:
+    """Return the estimates as an Arrow table of ``schema``: the string columns as plain
+    strings, the values of ``table.astype(str)``'s."""
+    import pyarrow as pa
+
+    coded = all(isinstance(table[c].dtype, pd.CategoricalDtype)
+                and not (table[c].cat.codes.to_numpy() < 0).any() for c in _STR_COLUMNS)
+    if not coded:  # a missing value: astype(str) spells it "nan"
+        plain = table.astype(dict.fromkeys(_STR_COLUMNS, str))
+        return pa.Table.from_pandas(plain, schema=schema, preserve_index=False)
+    # The categoricals go to Arrow as codes and categories, decoded there: astype(str) would
+    # build a Python string per row first.
+    return pa.Table.from_pandas(table, preserve_index=False).cast(schema)
 
 
 def streamable(method: Method) -> None:
@@ -141,7 +164,7 @@ def identify_columns(path: Path, survey: Survey, config: MethodConfig,
     stream = EpochStream(survey, config.epochs, None, config.gating.nlos_gap_db,
                          ranges=False)
     parts = []
-    for w in iter_windows(path, window_ns, tables=_TABLES):
+    for w in iter_windows(path, window_ns, tables=_TABLES, columns=_COLUMNS):
         parts += stream.push(w.table("rx"), w.table("tx"), w.table("boot"), w.end_ns)
     parts += stream.close()
     return [column_params(ep.syncs, config.clock) for ep in time_bases(parts)]
@@ -260,7 +283,7 @@ def replay_stream(
                     out.write(est)
 
     try:
-        for w in iter_windows(path, window_ns, tables=_TABLES | {"truth"}):
+        for w in iter_windows(path, window_ns, tables=_TABLES | {"truth"}, columns=_COLUMNS):
             rx, tx = w.table("rx"), w.table("tx")
             result.events += len(rx) + len(tx)
             truth = _keep_truth(truth, w.table("truth"), w.start_ns - stream.lag_ns)
