@@ -30,6 +30,7 @@ from workbench.logformat.schema import (
     _message_columns,
     json_schema,
 )
+from workbench.logformat.tables import TableDecoder, columns_of_groups, table_frame
 from workbench.logformat.writer import LogWriter
 from workbench.model.errors import LogFormatError
 
@@ -179,6 +180,20 @@ def test_other_writers_json_reads_as_the_general_path_reads_it(
     assert (set(spy.taken), set(spy.declined)) == (({"rx"}, set()) if compact else (set(), {"rx"}))
     assert_same_tables(fast, general)
     assert len(fast.rx) == (0 if case == "only empty batches" else 120)
+
+
+@pytest.mark.parametrize("case", list(_variants()))
+def test_a_column_selection_decodes_those_columns_as_a_whole_decode_does(
+        case: str, tmp_path: Path) -> None:
+    bodies, compact = _variants()[case]
+    names = frozenset({"gateway", "src", "ts", "cfo_ppm", "sync_tx_ts"})
+    whole = TableDecoder("rx", tmp_path / "x.mcap").decode(list(bodies))
+    some = TableDecoder("rx", tmp_path / "x.mcap", names=names).decode(list(bodies))
+    assert set(some) == names | {"t_ns"}
+    a = table_frame("rx", columns_of_groups("rx", [whole]))
+    b = table_frame("rx", columns_of_groups("rx", [some], names=names))
+    assert list(b.columns) == [c for c, _ in TABLES["rx"] if c in names | {"t_ns"}]
+    pd.testing.assert_frame_equal(b, a[list(b.columns)], check_exact=True)
 
 
 def _errors_of(path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[str, str]:

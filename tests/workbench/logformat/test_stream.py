@@ -16,7 +16,7 @@ from mcap.writer import CompressionType, Writer
 
 from tests.support.logfiles import damaged_copy
 from tests.support.paths import SAMPLES
-from workbench.logformat import stream
+from workbench.logformat import _batchjson, stream
 from workbench.logformat.reader import _Stream, read_log
 from workbench.logformat.recover import _copy_records, recover
 from workbench.logformat.schema import TABLES
@@ -106,6 +106,52 @@ def test_only_the_requested_tables_are_decoded(tmp_path: Path) -> None:
     _assert_windows_make(windows, {"rx": lg.rx, "truth": lg.truth})
     with pytest.raises(LogFormatError, match="table 'tx' was not requested"):
         windows[0].table("tx")
+
+
+def test_only_the_requested_columns_are_parsed_and_they_are_read_logs(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    lg = read_log(DRONE, tables={"rx", "tx", "truth"})
+    parsed: dict[int, int] = {}  # per decoding thread
+    groups: list[tuple[str, int, set[str]]] = []
+    column, decode = _batchjson._column, _batchjson.CompactDecoder.decode
+
+    def counted(*args: object) -> object:
+        parsed[threading.get_ident()] += 1
+        return column(*args)  # type: ignore[arg-type]
+
+    def noted(self: _batchjson.CompactDecoder, payloads: list[bytes]) -> object:
+        parsed[threading.get_ident()] = 0
+        cols = decode(self, payloads)
+        assert cols is not None  # the samples are in the writer's compact layout
+        arrays = {name for name, _ in self._layout.columns}
+        table = next(t for t in ("rx", "tx", "truth") if arrays <= {n for n, _ in TABLES[t]})
+        groups.append((table, parsed[threading.get_ident()], set(cols)))
+        return cols
+
+    monkeypatch.setattr(_batchjson, "_column", counted)
+    monkeypatch.setattr(_batchjson.CompactDecoder, "decode", noted)
+    columns = {"rx": ("ts", "src", "rxp_dbm"), "tx": ()}
+    windows = _windows(DRONE, 5 * S, tables={"rx", "tx", "truth"}, columns=columns)
+    monkeypatch.undo()
+    _assert_windows_make(windows, {"rx": lg.rx[["t_ns", "src", "ts", "rxp_dbm"]],
+                                   "tx": lg.tx[["t_ns"]], "truth": lg.truth})
+    want = {"rx": {"t_ns", "src", "ts", "rxp_dbm"}, "tx": {"t_ns"},
+            "truth": {name for name, _ in TABLES["truth"]}}
+    for table, n_parsed, names in groups:
+        assert names == want[table]
+        assert n_parsed == len(names)  # the columns left out were never parsed
+    assert {table for table, _, _ in groups} == set(want)
+    assert list(_windows(DRONE, 5 * S, tables={"rx"})[0].table("rx").columns) == \
+        list(lg.rx.columns)
+
+
+def test_a_column_selection_is_checked_at_the_call() -> None:
+    with pytest.raises(LogFormatError, match=r"table 'rx' has no column\(s\) \['nope'\]"):
+        iter_windows(DRONE, S, tables={"rx"}, columns={"rx": ("ts", "nope")})
+    with pytest.raises(LogFormatError, match=r"columns given for table\(s\) \['tx'\] not requested"):
+        iter_windows(DRONE, S, tables={"rx"}, columns={"tx": ("ts",)})
+    with pytest.raises(LogFormatError, match="a collection of column names, not one string"):
+        iter_windows(DRONE, S, tables={"rx"}, columns={"rx": "ts"})
 
 
 def test_a_truncated_file_is_walked_once_with_a_warning_and_reads_as_read_log(
