@@ -120,7 +120,11 @@ class _ParquetOut:
             first = table.iloc[:1].astype(dict.fromkeys(_STR_COLUMNS, str))
             self._schema = pa.Table.from_pandas(first, preserve_index=False).schema
             self._schema = self._schema.remove_metadata()
-            self._writer = pq.ParquetWriter(self.path, self._schema)
+            # Dictionary pages only for the strings: on the float columns, whose values
+            # hardly repeat, Arrow tries one per row group and falls back, which took more
+            # than half of the writing (and made the file 20 % larger).
+            self._writer = pq.ParquetWriter(self.path, self._schema,
+                                            use_dictionary=list(_STR_COLUMNS))
         self._writer.write_table(_arrow_table(table, self._schema))
 
     def close(self) -> None:
