@@ -74,8 +74,8 @@ class Window:
     """The rows of each requested table whose t_ns is in [start_ns, end_ns).
 
     Each table has the columns and dtypes of ``read_log``'s (those requested), sorted
-    stably by t_ns (rows of equal time in file order); a string column's categories are the sorted values
-    present in this window, so they differ from window to window.
+    stably by t_ns (rows of equal time in file order); a string column's categories are
+    the sorted values present in this window, so they differ from window to window.
     """
 
     start_ns: int
@@ -115,10 +115,10 @@ def iter_windows(path: str | Path, window_ns: int, *,
     (empty ones included) up to the last one holding a row of ``tables`` (default: all).
     ``columns`` names, for some of the tables, the columns to decode (t_ns always); the
     others are not parsed and are not in the windows' tables (a reader of a few columns
-    skips the cost of the rest). Concatenated, the windows' tables are ``read_log``'s. A log without its summary
-    (cut) is walked once to index it, with read_log's warning; a damaged chunk of an
-    indexed log raises LogFormatError. The arguments and the file's index are checked
-    at the call, before the first window is asked for.
+    skips the cost of the rest). Concatenated, the windows' tables are ``read_log``'s.
+    A log without its summary (cut) is walked once to index it, with read_log's warning;
+    a damaged chunk of an indexed log raises LogFormatError. The arguments and the
+    file's index are checked at the call, before the first window is asked for.
     """
     wanted = set(TABLES) if tables is None else set(tables)
     unknown = wanted - set(TABLES)

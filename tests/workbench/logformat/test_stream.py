@@ -148,7 +148,8 @@ def test_only_the_requested_columns_are_parsed_and_they_are_read_logs(
 def test_a_column_selection_is_checked_at_the_call() -> None:
     with pytest.raises(LogFormatError, match=r"table 'rx' has no column\(s\) \['nope'\]"):
         iter_windows(DRONE, S, tables={"rx"}, columns={"rx": ("ts", "nope")})
-    with pytest.raises(LogFormatError, match=r"columns given for table\(s\) \['tx'\] not requested"):
+    with pytest.raises(LogFormatError,
+                       match=r"columns given for table\(s\) \['tx'\] not requested"):
         iter_windows(DRONE, S, tables={"rx"}, columns={"tx": ("ts",)})
     with pytest.raises(LogFormatError, match="a collection of column names, not one string"):
         iter_windows(DRONE, S, tables={"rx"}, columns={"rx": "ts"})
