@@ -14,7 +14,7 @@ from workbench.cli.replay import main as replay_main
 from workbench.logformat.reader import read_log
 from workbench.model.errors import MethodError
 from workbench.replay.run import replay
-from workbench.replay.stream import replay_stream
+from workbench.replay.stream import _ParquetOut, replay_stream
 
 SAMPLES = Path(__file__).resolve().parents[3] / "data_samples"
 
@@ -123,3 +123,25 @@ def test_the_track_smoother_streams_as_a_fixed_lag_smoother(
     d = np.nan_to_num(got[["x_m", "y_m", "z_m"]].to_numpy() -
                       want.estimates[["x_m", "y_m", "z_m"]].to_numpy())
     assert 0 < np.abs(d).max() < bound_m  # 0 would mean it smoothed the whole track
+
+
+def test_estimates_parquet_holds_the_plain_strings_of_each_row_group(tmp_path: Path) -> None:
+    def frame(tags: list[str | None], status: list[str]) -> pd.DataFrame:
+        n = len(tags)
+        return pd.DataFrame({"t_ns": np.arange(n, dtype=np.int64),
+                             "tag": pd.Categorical(tags), "method": pd.Categorical(["m"] * n),
+                             "x_m": np.linspace(0.0, 1.0, n), "status": pd.Categorical(status)})
+
+    # A missing tag takes the astype(str) path, whatever pandas makes of it there; the
+    # other row groups go to Arrow as codes and categories.
+    frames = [frame(["T2", "T1", "T2"], ["ok", "ok", "few"]), frame(["T1", None], ["ok", "ok"]),
+              frame(["T3"], ["far"])]
+    out = _ParquetOut(tmp_path / "e.parquet")
+    for f in frames:
+        out.write(f)
+    out.close()
+    want = pd.concat([f.astype(dict.fromkeys(("tag", "method", "status"), str)) for f in frames],
+                     ignore_index=True)
+    got = pd.read_parquet(tmp_path / "e.parquet")
+    assert got["tag"].tolist()[:4] == ["T2", "T1", "T2", "T1"] and got["tag"].iloc[5] == "T3"
+    pd.testing.assert_frame_equal(got, want, check_dtype=False, check_exact=True)
