@@ -9,7 +9,7 @@ a radius (as in the paper's "percentage of points out of 1000").
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -119,3 +119,58 @@ def summarize(err_m: np.ndarray) -> ErrorSummary:
         pct_within_10cm=pct_within(err, 0.10),
         pct_within_20cm=pct_within(err, 0.20),
     )
+
+
+#: The running tally's bins: log-spaced from ``_TALLY_LO_M`` to ``_TALLY_HI_M``, each
+#: ``_TALLY_STEP`` wide in ln(error), so a percentile read from them is within 0.05 % of
+#: the exact one (errors outside the span fall in the end bins, clamped to the extremes).
+_TALLY_LO_M, _TALLY_HI_M, _TALLY_STEP = 1e-6, 1e4, 1e-3
+_TALLY_BINS = int(np.ceil(np.log(_TALLY_HI_M / _TALLY_LO_M) / _TALLY_STEP))
+
+
+@dataclass
+class ErrorTally:
+    """The summary of errors seen a batch at a time, in bounded memory (a streamed replay of
+    any length): the count, the sum of squares and the extremes exactly, the percentiles
+    from a histogram of ln(error) in bins 0.1 % wide (within 0.05 % of the exact ones,
+    about 180 kB whatever the count)."""
+
+    n: int = 0
+    sum_sq: float = 0.0
+    smallest: float = float("inf")
+    largest: float = float("-inf")
+    counts: np.ndarray = field(default_factory=lambda: np.zeros(_TALLY_BINS, np.int64))
+
+    def add(self, err_m: np.ndarray) -> None:
+        """Count the existing errors of ``err_m`` (metres; NaN: a missing fix, skipped)."""
+        e = _valid(err_m)
+        if not e.size:
+            return
+        self.n += int(e.size)
+        self.sum_sq += float(np.dot(e, e))
+        self.smallest = min(self.smallest, float(e.min()))
+        self.largest = max(self.largest, float(e.max()))
+        with np.errstate(divide="ignore"):
+            k = np.floor(np.log(e / _TALLY_LO_M) / _TALLY_STEP)
+        self.counts += np.bincount(np.clip(k, 0, _TALLY_BINS - 1).astype(np.intp),
+                                   minlength=_TALLY_BINS)
+
+    def rmse_m(self) -> float:
+        """Return the root mean square error, metres (NaN if none)."""
+        return float(np.sqrt(self.sum_sq / self.n)) if self.n else float("nan")
+
+    def cep_m(self, pct: float) -> float:
+        """Return the radius holding ``pct`` % of the errors, as :func:`cep_m` interpolates
+        between the two errors of its rank, each read as the geometric middle of its bin
+        clamped to the smallest and largest error, which are exact (NaN if none)."""
+        if not 0 <= pct <= 100:
+            raise MetricsError(f"pct must be in 0..100, got {pct!r}")
+        if not self.n:
+            return float("nan")
+        rank = pct / 100.0 * (self.n - 1)  # np.percentile's linear rank, 0-based
+        lo = np.floor(rank)
+        order = np.array([lo, min(lo + 1, self.n - 1)])
+        k = np.searchsorted(np.cumsum(self.counts), order, side="right")
+        mid = np.clip(_TALLY_LO_M * np.exp((k + 0.5) * _TALLY_STEP), self.smallest, self.largest)
+        mid = np.where(order == 0, self.smallest, np.where(order == self.n - 1, self.largest, mid))
+        return float(mid[0] + (rank - lo) * (mid[1] - mid[0]))

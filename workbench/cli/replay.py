@@ -279,7 +279,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
     """Replay each method over the log in windows (``--stream``) and print its summary."""
-    from analyses.metrics.accuracy import summarize
     from workbench.model.survey import load_survey
     from workbench.replay.run import estimates_format, resolve
     from workbench.replay.stream import replay_stream
@@ -309,10 +308,10 @@ def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
                  f"peak RSS {r.peak_rss_mb:.0f} MB"
                  + (f" (workers: {r.worker_peak_rss_mb:.0f} MB each at most)"
                     if r.worker_peak_rss_mb else "")]
-        if len(r.errors_m):
-            e = summarize(r.errors_m)
-            lines += [f"RMSE          {e.rmse_m:.3f} m", f"CEP50         {e.cep50_m:.3f} m",
-                      f"CEP95         {e.cep95_m:.3f} m"]
+        if r.errors.n:
+            e = r.errors
+            lines += [f"RMSE          {e.rmse_m():.3f} m", f"CEP50         {e.cep_m(50):.3f} m",
+                      f"CEP95         {e.cep_m(95):.3f} m"]
         late = r.counts.get("sync_receptions_late", 0)
         if late:
             lines.append(f"late          {late} SYNC receptions after the stream's lag")

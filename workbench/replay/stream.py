@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from analyses.metrics.accuracy import ErrorTally
 from workbench.clocks.base import ClockParams, NoiseSource
 from workbench.clocks.noise import column_params
 from workbench.clocks.registry import ClockModel
@@ -80,7 +81,8 @@ class StreamedReplay:
     method: str
     fixes: int = 0
     ok: int = 0
-    err_m: list[np.ndarray] = field(default_factory=list)
+    #: The errors of the ok fixes that have truth, tallied window by window.
+    errors: ErrorTally = field(default_factory=ErrorTally)
     counts: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     events: int = 0
@@ -89,10 +91,6 @@ class StreamedReplay:
     #: The largest peak resident memory of a worker process (0: none ran), MB.
     worker_peak_rss_mb: float = 0.0
 
-    @property
-    def errors_m(self) -> np.ndarray:
-        """Return the error of every ok fix that has truth."""
-        return np.concatenate(self.err_m) if self.err_m else np.empty(0)
 
 
 class _ParquetOut:
@@ -344,4 +342,4 @@ def _tally(result: StreamedReplay, est: pd.DataFrame) -> None:
     result.ok += int(ok.sum())
     if "err_m" in est.columns:
         err = est["err_m"].to_numpy()[ok]
-        result.err_m.append(err[np.isfinite(err)])
+        result.errors.add(err)

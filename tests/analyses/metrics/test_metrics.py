@@ -9,6 +9,7 @@ import pytest
 
 from analyses.metrics.accuracy import (
     ErrorSummary,
+    ErrorTally,
     MetricsError,
     availability,
     cep_m,
@@ -93,3 +94,35 @@ def test_empty_and_all_missing_give_nan_not_errors() -> None:
 def test_bad_inputs_raise(call, match: str) -> None:
     with pytest.raises(MetricsError, match=match):
         call()
+
+
+def test_the_running_tally_gives_the_summary_in_batches() -> None:
+    rng = np.random.default_rng(7)
+    err = np.linalg.norm(rng.normal(0.0, 0.15, (50_000, 3)), axis=1)  # Maxwell errors, m
+    err[::97] = np.nan  # missing fixes
+    err[5] = 0.0  # below the bins' span
+    err[6] = 3e4  # above it
+    tally = ErrorTally()
+    for piece in np.array_split(err, 37):
+        tally.add(piece)
+    tally.add(np.array([]))
+    want = summarize(err)
+    assert tally.n == want.n_valid
+    assert tally.rmse_m() == pytest.approx(want.rmse_m, rel=1e-12)
+    assert (tally.smallest, tally.largest) == (0.0, want.max_m)
+    for pct in (1, 50, 95, 99.9):  # bins 0.1 % wide: within 0.05 %, or a neighbouring value
+        assert tally.cep_m(pct) == pytest.approx(cep_m(err, pct), rel=1e-3)
+    assert tally.cep_m(100) == want.max_m and tally.cep_m(0) == 0.0
+    whole = ErrorTally()
+    whole.add(err)
+    np.testing.assert_array_equal(whole.counts, tally.counts)
+
+
+def test_an_empty_tally_and_a_bad_percentile() -> None:
+    tally = ErrorTally()
+    tally.add(np.array([np.nan]))
+    assert tally.n == 0 and np.isnan(tally.rmse_m()) and np.isnan(tally.cep_m(50))
+    with pytest.raises(MetricsError, match="pct must be in 0..100"):
+        tally.cep_m(101)
+    with pytest.raises(MetricsError, match="errors must be >= 0"):
+        tally.add(np.array([-1.0]))

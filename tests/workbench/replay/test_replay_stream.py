@@ -41,8 +41,12 @@ def test_a_streamed_replay_writes_the_whole_log_estimates(
             np.testing.assert_array_equal(a.astype(str), b.astype(str))
         else:
             np.testing.assert_array_equal(a, b)
-    ok = want["status"] == "ok"
-    np.testing.assert_array_equal(np.sort(got.errors_m), np.sort(want["err_m"][ok].to_numpy()))
+    err = want["err_m"][want["status"] == "ok"].to_numpy()
+    err = err[np.isfinite(err)]
+    assert got.errors.n == err.size and got.errors.largest == err.max()
+    assert got.errors.rmse_m() == pytest.approx(np.sqrt(np.mean(err * err)), rel=1e-12)
+    for pct in (50, 95):  # the tally's bins are 0.1 % wide: within 0.05 % and a neighbour
+        assert got.errors.cep_m(pct) == pytest.approx(np.percentile(err, pct), rel=1e-3)
 
 
 def test_a_streamed_csv_matches_the_parquet(tmp_path: Path) -> None:
