@@ -9,6 +9,7 @@ and map each window's receptions against what has arrived. :class:`Rows` is a gr
 
 from __future__ import annotations
 
+from contextvars import ContextVar
 from typing import Protocol
 
 import numpy as np
@@ -16,42 +17,54 @@ import pandas as pd
 
 from workbench.clocks.base import ClockParams, SyncTable
 
+#: Whether the clock streams opened now keep every SYNC's history for their clock trace
+#: (``ClockStream.trace``); a replay that writes no trace sets it False, and the Kalman
+#: streams then keep only the SYNCs later receptions can need (kf.KfStream).
+KEEP_TRACE: ContextVar[bool] = ContextVar("KEEP_TRACE", default=True)
+
 
 class Rows:
-    """A growable array of rows of shape ``tail`` and ``dtype``; :attr:`view` the rows so far."""
+    """A growable array of rows of shape ``tail`` and ``dtype``; :attr:`view` the rows so far
+    (after the first ones :meth:`drop` let go)."""
 
     def __init__(self, tail: tuple[int, ...], dtype: type | np.dtype = float) -> None:
         self._data = np.empty((16, *tail), dtype=dtype)
-        self._n = 0
+        self._lo = self._n = 0
 
     def __len__(self) -> int:
-        return self._n
+        return self._n - self._lo
 
     def append(self, rows: np.ndarray) -> None:
         """Append ``rows`` (m, *tail)."""
         need = self._n + len(rows)
-        if need > len(self._data):
-            grown = np.empty((max(need, 2 * len(self._data)), *self._data.shape[1:]),
+        if need > len(self._data):  # move the rows kept to a new array twice their size
+            live = len(self)
+            grown = np.empty((max(live + len(rows), 2 * live, 16), *self._data.shape[1:]),
                              dtype=self._data.dtype)
-            grown[: self._n] = self._data[: self._n]
-            self._data = grown
+            grown[:live] = self.view
+            self._data, self._lo, self._n = grown, 0, live
+            need = live + len(rows)
         self._data[self._n : need] = rows
         self._n = need
+
+    def drop(self, m: int) -> None:
+        """Let go of the first ``m`` rows (their memory is reused at the next growth)."""
+        self._lo = min(self._lo + m, self._n)
 
     @property
     def view(self) -> np.ndarray:
         """Return the rows so far (a view: valid until the next append)."""
-        return self._data[: self._n]
+        return self._data[self._lo : self._n]
 
     def widen(self, columns: np.ndarray) -> None:
         """Append columns along the first axis of the tail: ``columns`` (n, m, ...) holds
         their values for the rows so far (a clock column that appeared later)."""
-        tail = self._data.shape[1:]
+        tail, live = self._data.shape[1:], len(self)
         grown = np.empty((len(self._data), tail[0] + columns.shape[1], *tail[1:]),
                          dtype=self._data.dtype)
-        grown[: self._n, : tail[0]] = self._data[: self._n]
-        grown[: self._n, tail[0] :] = columns
-        self._data = grown
+        grown[:live, : tail[0]] = self.view
+        grown[:live, tail[0] :] = columns
+        self._data, self._lo, self._n = grown, 0, live
 
 
 def sync_rows(syncs: SyncTable, lo: int, hi: int) -> SyncTable:
@@ -83,6 +96,11 @@ class SyncBuffer:
         self._t_tx.append(chunk.t_tx_ticks)
         self._rx.append(chunk.rx_ticks)
         self._t_ns.append(chunk.t_ns)
+
+    def drop(self, m: int) -> None:
+        """Let go of the first ``m`` rows so far."""
+        for rows in (self._t_tx, self._rx, self._t_ns):
+            rows.drop(m)
 
     def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray) -> None:
         """Take the columns appended to the table since (``anchors`` and ``zeta_ticks`` are

@@ -41,7 +41,7 @@ from workbench.clocks.base import (
     process_noise_ticks,
     trace_frame,
 )
-from workbench.clocks.history import Rows, SyncBuffer
+from workbench.clocks.history import KEEP_TRACE, Rows, SyncBuffer
 from workbench.clocks.noise import column_params, fixed_params
 from workbench.model.constants import TICK_S
 from workbench.model.errors import MethodError
@@ -200,6 +200,12 @@ class KfFilter:
         self._innov_var.widen(innov_var)
         self._n_meas.widen(np.zeros((n, len(cols)), dtype=np.int64))
 
+    def drop(self, m: int) -> None:
+        """Let go of the history of the first ``m`` rows so far (the state is unchanged)."""
+        for rows in (self._x_prior, self._p_prior, self._x_post, self._p_post, self._innov,
+                     self._innov_var, self._n_meas):
+            rows.drop(m)
+
     def history(self) -> KfHistory:
         """Return the history of every SYNC row so far (views: valid until the next chunk)."""
         return KfHistory(
@@ -220,6 +226,10 @@ class KfStream:
 
     ``cols`` (K,): each column's parameters, given up front: a stream cannot identify the
     oscillators from a log it has not seen (``noise = "auto"`` needs them from elsewhere).
+    Opened where :data:`~workbench.clocks.history.KEEP_TRACE` is False, it keeps only the
+    SYNC rows later receptions can need: from ``_KEEP_BEHIND_S`` of SYNC time before the row
+    each window's earliest reception maps from (receptions come in time order); one older
+    than that is a MethodError, and so is asking for the trace.
     """
 
     def __init__(
@@ -232,6 +242,8 @@ class KfStream:
         self.params = params
         self.buffer = SyncBuffer(anchors, zeta_ticks)
         self.filter = KfFilter(cols)
+        self.keep_trace = KEEP_TRACE.get()
+        self.dropped = 0  # SYNC rows let go so far
 
     def advance(self, chunk: SyncTable) -> None:
         """Take the next rows of the SYNC table."""
@@ -240,17 +252,43 @@ class KfStream:
 
     def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return (t_sync, var, status) (n, K) of receptions against the SYNCs so far."""
-        hist = self.filter.history()
-        return causal_map(
-            self.buffer.table,
-            hist.x_post,
-            hist.p_post,
-            hist.n_meas,
-            hist.shift_ticks,
-            query_ticks,
-            self.params,
-            hist.params,
-        )
+        syncs, hist = self.buffer.table, self.filter.history()
+        first = self._earliest(syncs, hist, query_ticks)
+        out = self._map(syncs, hist, query_ticks, first)
+        if not self.keep_trace and first is not None:
+            self._prune(syncs, first)
+        return out
+
+    def _map(self, syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray, first: int | None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return :meth:`estimate`'s mapping; ``first`` the earliest row the queries need."""
+        return causal_map(syncs, hist.x_post, hist.p_post, hist.n_meas, hist.shift_ticks,
+                          query_ticks, self.params, hist.params)
+
+    def _earliest(self, syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray
+                  ) -> int | None:
+        """Return the first SYNC row the queries map from (None: no query); MethodError for
+        a query that would map from a row let go."""
+        rows = earliest_rows(syncs, hist, query_ticks)
+        asked = rows < len(syncs.t_tx_ticks)
+        if not asked.any():
+            return None
+        if self.dropped and (asked & (rows < 0) & (hist.n_meas[0] > 0)).any():
+            raise MethodError(f"a reception older than the {_KEEP_BEHIND_S:g} s of SYNCs kept "
+                              "before the last window's earliest one; receptions must come "
+                              "in time order")
+        return int(np.maximum(rows[asked], 0).min())
+
+    def _prune(self, syncs: SyncTable, first: int) -> None:
+        """Let go of the rows before ``_KEEP_BEHIND_S`` of SYNC time (and ``_KEEP_ROWS``
+        rows) before row ``first``."""
+        t = syncs.t_tx_ticks
+        m = int(np.searchsorted(t, t[first] - _KEEP_BEHIND_S / TICK_S, side="left"))
+        m = min(m, first - _KEEP_ROWS)
+        if m > 0:
+            self.buffer.drop(m)
+            self.filter.drop(m)
+            self.dropped += m
 
     def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
               cols: tuple[ClockParams, ...] | None) -> None:
@@ -267,8 +305,38 @@ class KfStream:
 
     def trace(self) -> pd.DataFrame:
         """Return the clock trace of the SYNCs so far."""
-        hist = self.filter.history()
+        hist = self._whole()
         return kf_trace(self.buffer.table, hist, hist.x_post, hist.p_post)
+
+    def _whole(self) -> KfHistory:
+        """Return the history of every SYNC so far; MethodError once rows were let go."""
+        if self.dropped:
+            raise MethodError("no clock trace: this stream kept only the SYNCs its receptions "
+                              "needed (clocks.history.KEEP_TRACE was False)")
+        return self.filter.history()
+
+
+#: Kept before the row a window's earliest reception maps from, in a stream that lets the
+#: older SYNC rows go: SYNC time (s) and rows (the fixed-lag smoother's margin, rts.py).
+_KEEP_BEHIND_S = 60.0
+_KEEP_ROWS = 16
+
+
+def earliest_rows(syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray) -> np.ndarray:
+    """Return (K,) per column the SYNC row its earliest query ``query_ticks`` (n, K) maps
+    from: the last started one before it by the filtered local times (-1: none; the row
+    count where the column has no query)."""
+    rows = np.full(query_ticks.shape[1], len(syncs.t_tx_ticks), dtype=np.int64)
+    if not len(query_ticks) or not len(syncs.t_tx_ticks):
+        return rows
+    local = local_times_ticks(syncs, hist.x_post, hist.shift_ticks)
+    for k in range(query_ticks.shape[1]):
+        q = query_ticks[:, k]
+        q = q[np.isfinite(q)]
+        if len(q):
+            rows[k] = last_started_before(local[:, k], hist.n_meas[:, k],
+                                          q.min(keepdims=True))[0]
+    return rows
 
 
 def _filter_column(

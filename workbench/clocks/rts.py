@@ -152,36 +152,20 @@ class FixedLagRtsStream(KfStream):
     StreamSolver`) gets the whole-log result but for the SYNCs later than that.
     """
 
-    def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Return (t_sync, var, status) (n, K) of receptions, smoothed over the SYNCs so far."""
-        syncs, hist = self.buffer.table, self.filter.history()
-        lo = self._first_row(syncs, hist, query_ticks)
+    def _map(self, syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray, first: int | None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return the receptions smoothed over the SYNCs so far: the backward pass down to
+        ``_BACK_ROWS`` before ``first``, the first row the queries need."""
+        lo = max((len(syncs.t_tx_ticks) if first is None else first) - _BACK_ROWS, 0)
         part, h = sync_rows(syncs, lo, len(syncs.t_tx_ticks)), _rows_of(hist, lo)
         x_s, p_s = smooth(part, h, self.params)
         return smoothed_map(part, h, x_s, p_s, query_ticks, self.params)
 
     def trace(self) -> pd.DataFrame:
         """Return the clock trace of every SYNC so far, smoothed over all of them."""
-        syncs, hist = self.buffer.table, self.filter.history()
+        syncs, hist = self.buffer.table, self._whole()
         x_s, p_s = smooth(syncs, hist, self.params)
         return kf_trace(syncs, hist, x_s, p_s)
-
-    @staticmethod
-    def _first_row(syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray) -> int:
-        """Return the first SYNC row the queries can need: ``_BACK_ROWS`` before the last
-        one preceding the earliest query of any column (by the filtered local times)."""
-        if not len(query_ticks) or not len(syncs.t_tx_ticks):
-            return 0
-        local = local_times_ticks(syncs, hist.x_post, hist.shift_ticks)
-        first = len(syncs.t_tx_ticks)
-        for k in range(query_ticks.shape[1]):
-            q = query_ticks[:, k]
-            q = q[np.isfinite(q)]
-            if not len(q):
-                continue
-            j = last_started_before(local[:, k], hist.n_meas[:, k], q.min(keepdims=True))[0]
-            first = min(first, max(int(j), 0))
-        return max(first - _BACK_ROWS, 0)
 
 
 #: SYNC rows smoothed before the last one preceding a window's earliest reception.

@@ -63,6 +63,7 @@ from workbench.pipelines.tdoa_track import (
 from workbench.pipelines.track_params import Smoother, TrackMode
 from workbench.solvers.fixes import FixBatch
 from workbench.tracks.motion import order
+from workbench.tracks.resident import release_compiler_code
 from workbench.tracks.tdoa_ekf import FrameEpochs, Snapshots, TrackCarry, TrackResult, run_track
 
 #: Per epoch pair slots (n, M) and clock columns (n, K), and what pads those of a narrower
@@ -407,6 +408,7 @@ class TrackStream:
         if run is None:
             run = self.runs[segment] = _TimeBaseTrack(self.survey, self.config, self.t0_ns)
         out = run.step(frames, fixes, est, batch, anchors_m, names)
+        release_compiler_code()  # the loops are loaded: LLVM's code is idle (resident.py)
         return outs + ([out] if out is not None else [])
 
     def close(self, before: int | None = None) -> list[PipelineOutput]:

@@ -36,6 +36,7 @@ import numpy as np
 import pandas as pd
 
 from workbench.clocks.base import ClockParams, NoiseSource
+from workbench.clocks.history import KEEP_TRACE
 from workbench.clocks.noise import column_params
 from workbench.clocks.registry import ClockModel
 from workbench.epochs.assembly import EpochStream, StreamPart, time_bases
@@ -259,6 +260,7 @@ def replay_stream(
                 if out is not None:
                     out.write(est)
 
+    no_trace = KEEP_TRACE.set(False)  # no clock trace: the clocks keep what they need
     try:
         for w in iter_windows(path, window_ns, tables=_TABLES | {"truth"}):
             rx, tx = w.table("rx"), w.table("tx")
@@ -287,6 +289,7 @@ def replay_stream(
             emit(solver.take(waiting, timer), at)
         emit(solver.flush(timer), truth)
     finally:
+        KEEP_TRACE.reset(no_trace)
         if out is not None:
             out.close()
     result.counts = dict(stream.counts, **solver.counts)
