@@ -191,6 +191,7 @@ class _TimeBaseTrack:
         carry = self.carry.rows(idx)
         res = run_track(anchors_m, epochs, snaps, dims=self.dims, cfg=self.cfg,
                         bounds_m=self.bounds, carry=carry)
+        release_compiler_code()  # the loops are loaded: LLVM's code is idle (resident.py)
         self.carry.put(idx, carry)
         self.rejected += int(res.rejected.sum())
         self.lost += int(res.lost.sum())
@@ -209,7 +210,9 @@ class _TimeBaseTrack:
                 "pa": flat(res.pair_a), "pb": flat(res.pair_b), "innov": flat(res.innovation_m),
                 "sig": flat(res.sigma_m), "rej": flat(res.rejected),
                 "ddiff": flat(frame_ddiff(res, layout, toa))}
-        cols.update(xs=cols["x"].copy(), ps=cols["p"].copy(), done=np.zeros(len(t_s), bool))
+        # the final states: the filter's, which only the smoother writes over
+        xs, ps = (cols["x"].copy(), cols["p"].copy()) if self.smooth else (cols["x"], cols["p"])
+        cols.update(xs=xs, ps=ps, done=np.zeros(len(t_s), bool))
         if self.two_filter:
             ok, xyz, var = snapshot_rows(fixes, self.dims)
             cols.update(toa=flat(epochs.toa_m), var=flat(epochs.var_m2), snap_ok=ok,
@@ -267,6 +270,7 @@ class _TimeBaseTrack:
                                  rows.snap_var)
             back = backward_track(self.anchors_m, epochs, snaps, self.dims, self.params,
                                   self.bounds)
+            release_compiler_code()
             assert back is not None  # the params ask for the two-filter smoother
             x, p = fused(res, back, self.cfg)
         else:
@@ -408,7 +412,6 @@ class TrackStream:
         if run is None:
             run = self.runs[segment] = _TimeBaseTrack(self.survey, self.config, self.t0_ns)
         out = run.step(frames, fixes, est, batch, anchors_m, names)
-        release_compiler_code()  # the loops are loaded: LLVM's code is idle (resident.py)
         return outs + ([out] if out is not None else [])
 
     def close(self, before: int | None = None) -> list[PipelineOutput]:
