@@ -253,36 +253,38 @@ class KfStream:
     def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return (t_sync, var, status) (n, K) of receptions against the SYNCs so far."""
         syncs, hist = self.buffer.table, self.filter.history()
-        first = self._earliest(syncs, hist, query_ticks)
-        out = self._map(syncs, hist, query_ticks, first)
-        if not self.keep_trace and first is not None:
-            self._prune(syncs, first)
+        rows = self._earliest(syncs, hist, query_ticks)
+        out = self._map(syncs, hist, query_ticks, rows)
+        if not self.keep_trace:
+            self._prune(syncs, rows)
         return out
 
-    def _map(self, syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray, first: int | None
+    def _map(self, syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray, rows: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Return :meth:`estimate`'s mapping; ``first`` the earliest row the queries need."""
+        """Return :meth:`estimate`'s mapping; ``rows`` (K,) :func:`earliest_rows`."""
         return causal_map(syncs, hist.x_post, hist.p_post, hist.n_meas, hist.shift_ticks,
                           query_ticks, self.params, hist.params)
 
     def _earliest(self, syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray
-                  ) -> int | None:
-        """Return the first SYNC row the queries map from (None: no query); MethodError for
-        a query that would map from a row let go."""
+                  ) -> np.ndarray:
+        """Return :func:`earliest_rows`; MethodError for a query that would map from a row
+        let go."""
         rows = earliest_rows(syncs, hist, query_ticks)
-        asked = rows < len(syncs.t_tx_ticks)
-        if not asked.any():
-            return None
-        if self.dropped and (asked & (rows < 0) & (hist.n_meas[0] > 0)).any():
+        if self.dropped and ((rows < 0) & (hist.n_meas[0] > 0)).any():
             raise MethodError(f"a reception older than the {_KEEP_BEHIND_S:g} s of SYNCs kept "
                               "before the last window's earliest one; receptions must come "
                               "in time order")
-        return int(np.maximum(rows[asked], 0).min())
+        return rows
 
-    def _prune(self, syncs: SyncTable, first: int) -> None:
+    def _prune(self, syncs: SyncTable, rows: np.ndarray) -> None:
         """Let go of the rows before ``_KEEP_BEHIND_S`` of SYNC time (and ``_KEEP_ROWS``
-        rows) before row ``first``."""
+        rows) before the first one the queries mapped from (``rows`` (K,): a column's -1
+        mapped from none, needs none; later receptions are later)."""
         t = syncs.t_tx_ticks
+        need = rows[(rows >= 0) & (rows < len(t))]
+        if not len(need):
+            return
+        first = int(need.min())
         m = int(np.searchsorted(t, t[first] - _KEEP_BEHIND_S / TICK_S, side="left"))
         m = min(m, first - _KEEP_ROWS)
         if m > 0:

@@ -152,11 +152,14 @@ class FixedLagRtsStream(KfStream):
     StreamSolver`) gets the whole-log result but for the SYNCs later than that.
     """
 
-    def _map(self, syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray, first: int | None
+    def _map(self, syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray, rows: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return the receptions smoothed over the SYNCs so far: the backward pass down to
-        ``_BACK_ROWS`` before ``first``, the first row the queries need."""
-        lo = max((len(syncs.t_tx_ticks) if first is None else first) - _BACK_ROWS, 0)
+        ``_BACK_ROWS`` before the first row the queries map from (``rows`` (K,):
+        :func:`~workbench.clocks.kf.earliest_rows`)."""
+        n = len(syncs.t_tx_ticks)
+        first = int(np.maximum(rows, 0).min()) if len(query_ticks) and n and rows.size else 0
+        lo = max(first - _BACK_ROWS, 0)
         part, h = sync_rows(syncs, lo, len(syncs.t_tx_ticks)), _rows_of(hist, lo)
         x_s, p_s = smooth(part, h, self.params)
         return smoothed_map(part, h, x_s, p_s, query_ticks, self.params)
