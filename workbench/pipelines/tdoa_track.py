@@ -158,19 +158,28 @@ def fused(res: TrackResult, backward: Backward, cfg: TrackConfig
                       backward)
 
 
+def newest_s(epochs: PairEpochs | FrameEpochs, snaps: Snapshots) -> float:
+    """Return the newest time of the epochs and fixes (0 at least): the two-filter
+    smoother's backward run starts there."""
+    return float(np.nanmax(np.concatenate([epochs.t_s.ravel(), snaps.t_s.ravel(), [0.0]])))
+
+
 def backward_track(anchors_m: np.ndarray, epochs: PairEpochs | FrameEpochs, snaps: Snapshots,
                    dims: int, params: TrackParams,
-                   bounds_m: tuple[np.ndarray, np.ndarray]) -> Backward | None:
+                   bounds_m: tuple[np.ndarray, np.ndarray], t_end_s: float | None = None
+                   ) -> Backward | None:
     """Return the time-reversed track of the two-filter smoother (None unless it is asked for).
 
     ``snaps``: the snapshot fixes, each stamped at the time of its *oldest* measurement (a
     frame's fix at its frame; a window's at its first sample), so that the backward filter
-    starts past every measurement of the fix (two_filter.reversed_snapshots).
+    starts past every measurement of the fix (two_filter.reversed_snapshots). Times are
+    reversed about ``t_end_s`` (default: the newest epoch or fix; a part of the tags run
+    alone passes the whole run's, so that its reversed times are the same floats).
     """
     if params.mode is not TrackMode.SMOOTH or params.smoother is not Smoother.TWO_FILTER:
         return None
     cfg = params.filter_config()
-    t_end = float(np.nanmax(np.concatenate([epochs.t_s.ravel(), snaps.t_s.ravel(), [0.0]])))
+    t_end = newest_s(epochs, snaps) if t_end_s is None else t_end_s
     res = run_track(anchors_m, reversed_epochs(epochs, t_end), reversed_snapshots(snaps, t_end),
                     dims=dims, cfg=cfg, bounds_m=bounds_m)
     return backward_in_forward_order(res.x, res.p, res.x_pred, res.p_pred, res.live,

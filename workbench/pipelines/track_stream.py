@@ -261,23 +261,37 @@ class _TimeBaseTrack:
 
     def _smooth(self, rows: _Rows) -> None:
         """Smooth the rows not yet out: RTS backward from the newest epoch, or the fusion
-        with the backward filter run from the newest epoch over the rows (two-filter)."""
-        layout, res, t_s = _result(rows)
+        with the backward filter run from the newest epoch over the rows (two-filter), one
+        tag at a time (each tag's run is its own; one tag's (E, ...) arrays at a time)."""
+        if not self.two_filter:
+            self._smooth_part(rows, np.arange(len(rows)), None)
+            return
+        # the start of one run over every tag (tdoa_track.newest_s: the snapshot fixes are
+        # at their rows' times)
+        t_end = max(float(np.nanmax(rows.t_s)), 0.0)
+        tags = rows.tag.astype(str)
+        for name in np.unique(tags).tolist():
+            self._smooth_part(rows, np.flatnonzero(tags == name), t_end)
+
+    def _smooth_part(self, rows: _Rows, idx: np.ndarray, t_end: float | None) -> None:
+        """Smooth rows ``idx`` (a tag's, or all of them)."""
+        part = rows.take(idx) if len(idx) < len(rows) else rows
+        layout, res, t_s = _result(part)
         if self.two_filter:
-            epochs = FrameEpochs(t_s, layout.take(rows.toa, np.nan),
-                                 layout.take(rows.var, np.nan))
-            snaps = snapshots_of(layout, rows.t_s, rows.tag, rows.snap_ok, rows.snap_xyz,
-                                 rows.snap_var)
+            epochs = FrameEpochs(t_s, layout.take(part.toa, np.nan),
+                                 layout.take(part.var, np.nan))
+            snaps = snapshots_of(layout, part.t_s, part.tag, part.snap_ok, part.snap_xyz,
+                                 part.snap_var)
             back = backward_track(self.anchors_m, epochs, snaps, self.dims, self.params,
-                                  self.bounds)
+                                  self.bounds, t_end)
             release_compiler_code()
             assert back is not None  # the params ask for the two-filter smoother
             x, p = fused(res, back, self.cfg)
         else:
             x, p = smoothed(res, self.dims, self.cfg)
         present = layout.present
-        todo = ~rows.done[layout.idx[present]]
-        at = layout.idx[present][todo]
+        todo = ~part.done[layout.idx[present]]
+        at = idx[layout.idx[present][todo]]
         rows.xs[at], rows.ps[at] = x[present][todo], p[present][todo]
 
     def _keep(self, rows: _Rows) -> np.ndarray:
