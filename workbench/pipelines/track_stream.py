@@ -172,8 +172,10 @@ class _TimeBaseTrack:
         new = self._filter(frames, fixes, est, batch, anchors_m)
         self.newest_s = max(self.newest_s, float(new.t_s.max()))
         rows = _Rows.concat(self.held, new)
+        self.held = None  # in rows now
         if self.rate_hz > 0:
             self.details = _Rows.concat(self.details, new)
+        del new  # in rows (a copy where rows were held): not kept beside it
         return self._emit(rows, closing=False)
 
     def close(self) -> PipelineOutput | None:
@@ -253,7 +255,7 @@ class _TimeBaseTrack:
             ready &= rows.t_s <= self.newest_s - self.params.smooth_lag_s
         if self.rate_hz <= 0:
             self.held = rows.take(np.flatnonzero(~ready & ~rows.done))
-            return self._per_frame(rows.take(np.flatnonzero(ready)))
+            return self._per_frame(rows if ready.all() else rows.take(np.flatnonzero(ready)))
         rows.done[ready] = True
         out = self._at_rate(rows, closing)
         self.held = rows.take(np.flatnonzero(self._keep(rows)))
