@@ -63,6 +63,7 @@ from workbench.pipelines.tdoa_track import (
 from workbench.pipelines.track_params import Smoother, TrackMode
 from workbench.solvers.fixes import FixBatch
 from workbench.tracks.motion import order
+from workbench.tracks.resident import release_compiler_code
 from workbench.tracks.tdoa_ekf import FrameEpochs, Snapshots, TrackCarry, TrackResult, run_track
 
 #: Per epoch pair slots (n, M) and clock columns (n, K), and what pads those of a narrower
@@ -171,8 +172,10 @@ class _TimeBaseTrack:
         new = self._filter(frames, fixes, est, batch, anchors_m)
         self.newest_s = max(self.newest_s, float(new.t_s.max()))
         rows = _Rows.concat(self.held, new)
+        self.held = None  # in rows now
         if self.rate_hz > 0:
             self.details = _Rows.concat(self.details, new)
+        del new  # in rows (a copy where rows were held): not kept beside it
         return self._emit(rows, closing=False)
 
     def close(self) -> PipelineOutput | None:
@@ -190,6 +193,7 @@ class _TimeBaseTrack:
         carry = self.carry.rows(idx)
         res = run_track(anchors_m, epochs, snaps, dims=self.dims, cfg=self.cfg,
                         bounds_m=self.bounds, carry=carry)
+        release_compiler_code()  # the loops are loaded: LLVM's code is idle (resident.py)
         self.carry.put(idx, carry)
         self.rejected += int(res.rejected.sum())
         self.lost += int(res.lost.sum())
@@ -208,7 +212,9 @@ class _TimeBaseTrack:
                 "pa": flat(res.pair_a), "pb": flat(res.pair_b), "innov": flat(res.innovation_m),
                 "sig": flat(res.sigma_m), "rej": flat(res.rejected),
                 "ddiff": flat(frame_ddiff(res, layout, toa))}
-        cols.update(xs=cols["x"].copy(), ps=cols["p"].copy(), done=np.zeros(len(t_s), bool))
+        # the final states: the filter's, which only the smoother writes over
+        xs, ps = (cols["x"].copy(), cols["p"].copy()) if self.smooth else (cols["x"], cols["p"])
+        cols.update(xs=xs, ps=ps, done=np.zeros(len(t_s), bool))
         if self.two_filter:
             ok, xyz, var = snapshot_rows(fixes, self.dims)
             cols.update(toa=flat(epochs.toa_m), var=flat(epochs.var_m2), snap_ok=ok,
@@ -249,7 +255,7 @@ class _TimeBaseTrack:
             ready &= rows.t_s <= self.newest_s - self.params.smooth_lag_s
         if self.rate_hz <= 0:
             self.held = rows.take(np.flatnonzero(~ready & ~rows.done))
-            return self._per_frame(rows.take(np.flatnonzero(ready)))
+            return self._per_frame(rows if ready.all() else rows.take(np.flatnonzero(ready)))
         rows.done[ready] = True
         out = self._at_rate(rows, closing)
         self.held = rows.take(np.flatnonzero(self._keep(rows)))
@@ -257,22 +263,37 @@ class _TimeBaseTrack:
 
     def _smooth(self, rows: _Rows) -> None:
         """Smooth the rows not yet out: RTS backward from the newest epoch, or the fusion
-        with the backward filter run from the newest epoch over the rows (two-filter)."""
-        layout, res, t_s = _result(rows)
+        with the backward filter run from the newest epoch over the rows (two-filter), one
+        tag at a time (each tag's run is its own; one tag's (E, ...) arrays at a time)."""
+        if not self.two_filter:
+            self._smooth_part(rows, np.arange(len(rows)), None)
+            return
+        # the start of one run over every tag (tdoa_track.newest_s: the snapshot fixes are
+        # at their rows' times)
+        t_end = max(float(np.nanmax(rows.t_s)), 0.0)
+        tags = rows.tag.astype(str)
+        for name in np.unique(tags).tolist():
+            self._smooth_part(rows, np.flatnonzero(tags == name), t_end)
+
+    def _smooth_part(self, rows: _Rows, idx: np.ndarray, t_end: float | None) -> None:
+        """Smooth rows ``idx`` (a tag's, or all of them)."""
+        part = rows.take(idx) if len(idx) < len(rows) else rows
+        layout, res, t_s = _result(part)
         if self.two_filter:
-            epochs = FrameEpochs(t_s, layout.take(rows.toa, np.nan),
-                                 layout.take(rows.var, np.nan))
-            snaps = snapshots_of(layout, rows.t_s, rows.tag, rows.snap_ok, rows.snap_xyz,
-                                 rows.snap_var)
+            epochs = FrameEpochs(t_s, layout.take(part.toa, np.nan),
+                                 layout.take(part.var, np.nan))
+            snaps = snapshots_of(layout, part.t_s, part.tag, part.snap_ok, part.snap_xyz,
+                                 part.snap_var)
             back = backward_track(self.anchors_m, epochs, snaps, self.dims, self.params,
-                                  self.bounds)
+                                  self.bounds, t_end)
+            release_compiler_code()
             assert back is not None  # the params ask for the two-filter smoother
             x, p = fused(res, back, self.cfg)
         else:
             x, p = smoothed(res, self.dims, self.cfg)
         present = layout.present
-        todo = ~rows.done[layout.idx[present]]
-        at = layout.idx[present][todo]
+        todo = ~part.done[layout.idx[present]]
+        at = idx[layout.idx[present][todo]]
         rows.xs[at], rows.ps[at] = x[present][todo], p[present][todo]
 
     def _keep(self, rows: _Rows) -> np.ndarray:
