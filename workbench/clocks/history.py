@@ -9,6 +9,8 @@ and map each window's receptions against what has arrived. :class:`Rows` is a gr
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from contextvars import ContextVar
 from typing import Protocol
 
@@ -21,6 +23,17 @@ from workbench.clocks.base import ClockParams, SyncTable
 #: (``ClockStream.trace``); a replay that writes no trace sets it False, and the Kalman
 #: streams then keep only the SYNCs later receptions can need (kf.KfStream).
 KEEP_TRACE: ContextVar[bool] = ContextVar("KEEP_TRACE", default=True)
+
+
+@contextmanager
+def traceless() -> Iterator[None]:
+    """Open the clock streams of this block, on this thread, without their clock trace
+    (:data:`KEEP_TRACE` False): a streamed or live replay, which writes none."""
+    token = KEEP_TRACE.set(False)
+    try:
+        yield
+    finally:
+        KEEP_TRACE.reset(token)
 
 
 class Rows:

@@ -36,6 +36,7 @@ import numpy as np
 import pandas as pd
 
 from workbench.clocks.base import NoiseSource
+from workbench.clocks.history import traceless
 from workbench.clocks.registry import ClockModel
 from workbench.epochs.assembly import EpochStream
 from workbench.gateway.ingest import TABLE_OF_KIND, Batch
@@ -130,8 +131,10 @@ class LivePipeline:
 
     def _publish(self, run: _Run, parts: list[Any], last: bool = False) -> int:
         n = 0
-        outs = run.solver.take(parts, run.timer)
-        for out in outs + (run.solver.flush(run.timer) if last else []):
+        with traceless():  # no live output shows a clock trace: keep only what is needed
+            outs = run.solver.take(parts, run.timer)
+            outs += run.solver.flush(run.timer) if last else []
+        for out in outs:
             with run.timer.stage("publish"):
                 est = estimates_frame(out, run.label, None)
                 if len(est):

@@ -37,7 +37,7 @@ import pandas as pd
 
 from analyses.metrics.accuracy import ErrorTally
 from workbench.clocks.base import ClockParams, NoiseSource
-from workbench.clocks.history import KEEP_TRACE
+from workbench.clocks.history import traceless
 from workbench.clocks.noise import column_params
 from workbench.clocks.registry import ClockModel
 from workbench.epochs.assembly import EpochStream, StreamPart, time_bases
@@ -287,36 +287,35 @@ def replay_stream(
                 if out is not None:
                     out.write(est)
 
-    no_trace = KEEP_TRACE.set(False)  # no clock trace: the clocks keep what they need
     try:
-        for w in iter_windows(path, window_ns, tables=_TABLES | {"truth"}, columns=_COLUMNS):
-            rx, tx = w.table("rx"), w.table("tx")
-            result.events += len(rx) + len(tx)
-            truth = _keep_truth(truth, w.table("truth"), w.start_ns - stream.lag_ns)
+        with traceless():  # no clock trace: the clock streams keep what they need
+            for w in iter_windows(path, window_ns, tables=_TABLES | {"truth"}, columns=_COLUMNS):
+                rx, tx = w.table("rx"), w.table("tx")
+                result.events += len(rx) + len(tx)
+                truth = _keep_truth(truth, w.table("truth"), w.start_ns - stream.lag_ns)
+                with timer.stage("epochs"):
+                    parts = stream.push(rx, tx, w.table("boot"), w.end_ns)
+                held.append((parts, truth))
+                held_events += len(rx) + len(tx)
+                if solver is None and (identification is None or identification.ready(held_events)):
+                    solver = StreamSolver(site, cfg, None if identification is None
+                                          else identification.columns())
+                if solver is not None:
+                    for waiting, at in held:
+                        emit(solver.take(waiting, timer), at)
+                    held, held_events = [], 0
+                start = w.start_ns if start is None else start
+                if progress is not None:
+                    progress((w.end_ns - start) * 1e-9)
             with timer.stage("epochs"):
-                parts = stream.push(rx, tx, w.table("boot"), w.end_ns)
-            held.append((parts, truth))
-            held_events += len(rx) + len(tx)
-            if solver is None and (identification is None or identification.ready(held_events)):
+                held.append((stream.close(), truth))
+            if solver is None:
                 solver = StreamSolver(site, cfg, None if identification is None
                                       else identification.columns())
-            if solver is not None:
-                for waiting, at in held:
-                    emit(solver.take(waiting, timer), at)
-                held, held_events = [], 0
-            start = w.start_ns if start is None else start
-            if progress is not None:
-                progress((w.end_ns - start) * 1e-9)
-        with timer.stage("epochs"):
-            held.append((stream.close(), truth))
-        if solver is None:
-            solver = StreamSolver(site, cfg, None if identification is None
-                                  else identification.columns())
-        for waiting, at in held:
-            emit(solver.take(waiting, timer), at)
-        emit(solver.flush(timer), truth)
+            for waiting, at in held:
+                emit(solver.take(waiting, timer), at)
+            emit(solver.flush(timer), truth)
     finally:
-        KEEP_TRACE.reset(no_trace)
         if out is not None:
             out.close()
     result.counts = dict(stream.counts, **solver.counts)
