@@ -2,6 +2,7 @@
 
     uwb-sim scenario.toml --out session.mcap
     uwb-sim scenario.toml --serve-pty [--speed 10] [--link-dir DIR]
+    uwb-sim scenario.toml --survey-out site.toml   (with either, or alone)
 
 Thin: parse arguments, call the library, map known errors to ``error: ...``
 and a non-zero exit status.
@@ -33,6 +34,9 @@ def _parser() -> argparse.ArgumentParser:
         help="playback speed for --serve-pty (session seconds per second)",
     )
     p.add_argument("--link-dir", type=Path, help="directory for the per-gateway pty symlinks")
+    p.add_argument("--survey-out", type=Path, metavar="SITE.toml",
+                   help="write the scenario's site survey here (for uwb-record --survey, "
+                        "--live and uwb-replay --survey)")
     return p
 
 
@@ -43,8 +47,8 @@ def _print_ports(urls: dict[str, str]) -> None:
 
 def run_cli(args: argparse.Namespace) -> int:
     """Return the exit status after doing what the parsed arguments ask."""
-    if args.out is None and not args.serve_pty:
-        raise WorkbenchError("nothing to do: give --out FILE and/or --serve-pty")
+    if args.out is None and not args.serve_pty and args.survey_out is None:
+        raise WorkbenchError("nothing to do: give --out FILE, --serve-pty and/or --survey-out")
     if not args.speed > 0:
         raise WorkbenchError(f"--speed {args.speed} must be > 0")
     from workbench.sim.scenario import load_scenario
@@ -52,6 +56,15 @@ def run_cli(args: argparse.Namespace) -> int:
     from workbench.sim.world import simulate
 
     scenario = load_scenario(args.scenario)
+    if args.survey_out is not None:
+        try:
+            args.survey_out.write_text(scenario.survey.to_toml(), encoding="utf-8")
+        except OSError as err:
+            raise WorkbenchError(f"cannot write {args.survey_out}: {err.strerror}") from None
+        print(f"wrote {args.survey_out}: the site survey of {len(scenario.survey.anchors)} "
+              "anchors", flush=True)
+        if args.out is None and not args.serve_pty:
+            return 0
     world = simulate(scenario)
     streams = deliver_world(world)
     if args.out is not None:

@@ -80,6 +80,7 @@ def test_cli_writes_the_log_the_recorder_would(
         (["{sc}"], "nothing to do"),
         (["{bad}", "--out", "x.mcap"], "radio.timestamp_noise_ps"),
         (["{sc}", "--serve-pty", "--speed", "0"], "--speed 0.0 must be > 0"),
+        (["{sc}", "--survey-out", "/nonexistent-dir/site.toml"], "cannot write"),
     ],
 )
 def test_cli_errors_are_one_line(
@@ -91,6 +92,15 @@ def test_cli_errors_are_one_line(
     assert main([str(tmp_path / a) if a == "missing.toml" else a for a in args]) == 1
     err = capsys.readouterr().err
     assert err.startswith("error: ") and match in err and err.count("\n") == 1
+
+
+def test_cli_writes_the_scenarios_survey_for_the_recorder(tmp_path: Path) -> None:
+    from workbench.model.survey import load_survey
+
+    scenario = SAMPLES / "drone-flight.toml"
+    site = tmp_path / "site.toml"
+    assert main([str(scenario), "--survey-out", str(site)]) == 0
+    assert load_survey(site) == load_scenario(scenario).survey
 
 
 def test_bundled_samples_are_small_and_complete() -> None:
