@@ -13,13 +13,20 @@ where the kernel refuses, :func:`release_compiler_code` does nothing.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import os
 import sys
 
 _LIBRARY = "libllvmlite.so"
 _MADV_DONTNEED = 4
-#: The mappings found by the first call (a library's mappings stay where they are).
-_found: list[tuple[int, int]] | None = None
+#: A release reads /proc/self/smaps (about 20 ms), so it is tried only once the resident
+#: set has grown by this much above its lowest since the last one: LLVM's code faults in
+#: again only when something compiles or loads (tens of MB), and a live run's few-row
+#: windows never pay for the look.
+_GROWTH_BYTES = 16 * 2**20
+_floor: int | None = None  # the lowest resident set since the last release (None: none yet)
+_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
 
 def _code_ranges() -> list[tuple[int, int]]:
@@ -41,24 +48,36 @@ def _code_ranges() -> list[tuple[int, int]]:
     return ranges
 
 
-def release_compiler_code() -> int:
+def _resident_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * _PAGE
+
+
+def release_compiler_code(*, growth_bytes: int = _GROWTH_BYTES) -> int:
     """Return how many bytes of LLVM's code mappings were dropped from the resident set
-    (0 where numba is not loaded, off Linux, or where madvise refuses)."""
+    (0 where numba is not loaded, off Linux, where madvise refuses, or while the resident
+    set has grown by less than ``growth_bytes`` since the last release). The mappings and
+    their clean state are read afresh each time."""
     if not sys.platform.startswith("linux") or "llvmlite.binding" not in sys.modules:
         return 0
-    global _found
+    global _floor
     try:
-        if _found is None:
-            _found = _code_ranges()
+        if _floor is not None:
+            rss = _resident_bytes()
+            _floor = min(_floor, rss)
+            if rss - _floor < growth_bytes:
+                return 0
+        ranges = _code_ranges()
         libc = ctypes.CDLL(None, use_errno=True)
     except OSError:
         return 0
-    ranges = _found
     libc.madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
     done = 0
     for lo, hi in ranges:
         if libc.madvise(lo, hi - lo, _MADV_DONTNEED) == 0:
             done += hi - lo
+    with contextlib.suppress(OSError):
+        _floor = _resident_bytes()
     return done
 
 

@@ -1,19 +1,21 @@
 """LLVM's code handed back after the compiled loops are loaded: its pages leave the
-process's resident set, and compiled code (and a compile after it) still runs."""
+process's resident set, and compiled code (and a compile after it) still runs. Checked in a
+fresh interpreter, whose mappings no earlier test has touched."""
 
 from __future__ import annotations
 
+import subprocess
 import sys
 
-import numpy as np
 import pytest
 
+_CHECK = """
+import numpy as np
+from numba import njit
 from workbench.tracks import kernel
 from workbench.tracks.resident import release_compiler_code
 
-
-def _llvm_code_kb() -> int:
-    """Return the resident kB of LLVM's executable mapping."""
+def llvm_code_kb():
     total, mine = 0, False
     with open("/proc/self/smaps") as f:
         for line in f:
@@ -24,26 +26,33 @@ def _llvm_code_kb() -> int:
                 total += int(head[1])
     return total
 
+@njit
+def twice(a):
+    return 2.0 * a
+
+loaded = kernel._g3(0.5)  # a compiled loop loaded (from numba's cache or compiled)
+assert (twice(np.arange(3.0)) == [0.0, 2.0, 4.0]).all()  # LLVM ran
+before = llvm_code_kb()
+assert before > 1024, before  # a compile faults in megabytes of LLVM's code
+released = release_compiler_code()
+assert released > 10 * 2**20, released  # the mapping is tens of MB
+assert llvm_code_kb() < before // 4, (llvm_code_kb(), before)
+assert release_compiler_code() == 0  # the resident set has not grown since: not looked at
+assert release_compiler_code(growth_bytes=0) > 0  # read afresh: still clean, released again
+assert kernel._g3(0.5) == loaded
+assert (twice(np.arange(3.0)) == [0.0, 2.0, 4.0]).all()
+
+@njit
+def thrice(a):  # a compile after the release: LLVM runs again
+    return 3.0 * a
+
+assert (thrice(np.arange(3.0)) == [0.0, 3.0, 6.0]).all()
+print("ok")
+"""
+
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="madvise on /proc/self/smaps")
 def test_llvm_code_leaves_the_resident_set_and_compiled_code_still_runs() -> None:
-    from numba import njit
-
-    @njit
-    def twice(a: np.ndarray) -> np.ndarray:
-        return 2.0 * a
-
-    loaded = kernel._g3(0.5)  # a compiled loop loaded (from numba's cache or compiled)
-    np.testing.assert_array_equal(twice(np.arange(3.0)), [0.0, 2.0, 4.0])  # LLVM ran
-    before = _llvm_code_kb()
-    assert before > 1024  # a compile faults in megabytes of LLVM's code
-    assert release_compiler_code() > 10 * 2**20  # the mapping is tens of MB
-    assert _llvm_code_kb() < before // 4
-    assert kernel._g3(0.5) == loaded
-    np.testing.assert_array_equal(twice(np.arange(3.0)), [0.0, 2.0, 4.0])
-
-    @njit
-    def thrice(a: np.ndarray) -> np.ndarray:  # a compile after the release: LLVM runs again
-        return 3.0 * a
-
-    np.testing.assert_array_equal(thrice(np.arange(3.0)), [0.0, 3.0, 6.0])
+    run = subprocess.run([sys.executable, "-c", _CHECK], capture_output=True, text=True,
+                         timeout=300, check=False)
+    assert run.returncode == 0 and run.stdout.strip() == "ok", run.stderr[-2000:]
