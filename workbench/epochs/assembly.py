@@ -34,7 +34,7 @@ complete (:mod:`workbench.epochs.delivery`: every gateway that carries one of it
 has reported it from all of them or delivered a later row), after every SYNC epoch and
 frame before it; the waits above remain for a gateway that has gone quiet, and for SYNC
 epochs while RX SYNC lines wait for their TX SYNC. A report of a frame already handed out
-(a duplicate line) is dropped and counted (:attr:`EpochStream.reports_late`).
+(a duplicate line) is dropped and counted (``counts["range_reports_late"]``).
 """
 
 from __future__ import annotations
@@ -177,15 +177,13 @@ class EpochStream:
         self._sync_sources: set[str] = set()
         self.counts = dict.fromkeys(
             ("range_reports", "range_reports_unsurveyed", "range_reports_duplicate",
-             "range_reports_nlos", "sync_receptions_nlos", "frames", "syncs",
+             "range_reports_late", "range_reports_nlos", "sync_receptions_nlos", "frames", "syncs",
              "sync_receptions", "sync_receptions_unmatched", "sync_receptions_late"), 0)
         self._end = np.iinfo(np.int64).min
         self._deliveries = Deliveries(self.anchors)
         self._deliveries.expect(gateways)  # a live recorder's ports, awaited from the start
         #: frames handed out lately, (tag code, seq, latest report host time) rows
         self._handed = np.empty((0, 3), dtype=np.int64)
-        #: RANGE reports of frames already handed out (a live stream's), left out
-        self.reports_late = 0
 
     # -- the column layout -------------------------------------------------------------
 
@@ -537,7 +535,7 @@ class EpochStream:
 
     def _without_handed(self, new: _Reports) -> _Reports:
         """Return the reports that belong to no frame handed out (within a frame gap of its
-        latest report), counting the others in :attr:`reports_late`."""
+        latest report), counting the others in ``counts["range_reports_late"]``."""
         h = self._handed[self._handed[:, 2] >= self._end - 2 * self.gap_ns]
         self._handed = h
         if not len(h) or not len(new.tag):
@@ -547,7 +545,7 @@ class EpochStream:
         order = np.argsort(hkey, kind="stable")
         at = order[np.minimum(np.searchsorted(hkey[order], key), len(h) - 1)]
         late = (hkey[at] == key) & (new.t_ns - h[at, 2] <= self.gap_ns)
-        self.reports_late += int(late.sum())
+        self.counts["range_reports_late"] += int(late.sum())
         return new.rows(np.flatnonzero(~late)) if late.any() else new
 
     def _ready_frames(self, closing: bool) -> FrameTable:

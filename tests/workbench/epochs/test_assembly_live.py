@@ -53,7 +53,7 @@ def _same_as_whole_log(survey, rx, tx, boot):  # type: ignore[no-untyped-def]
                      (a.syncs.t_tx_ticks, b.syncs.t_tx_ticks),
                      (a.syncs.rx_ticks, b.syncs.rx_ticks), (a.syncs.t_ns, b.syncs.t_ns)):
             np.testing.assert_array_equal(x, y)
-    assert stream.counts["frames"] == counts["frames"] and stream.reports_late == 0
+    assert stream.counts["frames"] == counts["frames"] and stream.counts["range_reports_late"] == 0
     return got, delay_ns
 
 
@@ -131,3 +131,15 @@ def test_an_awaited_gateway_that_has_not_delivered_yet_keeps_items_open() -> Non
     assert not d.complete(heard, last)[0]
     d.note(pd.DataFrame({"t_ns": [20], "gateway": ["g2"], "node": ["A2"]}), tx, None, None)
     assert d.complete(heard, last)[0]
+
+
+def test_a_report_of_a_frame_already_handed_out_is_counted_late(head) -> None:  # type: ignore[no-untyped-def]
+    survey, rx, tx, boot = head
+    ranges = np.flatnonzero((rx["frame"] == "RANGE").to_numpy())
+    again = rx.iloc[[ranges[len(ranges) // 2]]].copy()  # a gateway repeats one report
+    again["t_ns"] += 100_000_000  # 0.1 s on: its frame is out (within a frame gap, 0.5 s)
+    late_rx = pd.concat([rx, again]).sort_values("t_ns", kind="stable").reset_index(drop=True)
+    _, _, stream = _live(survey, late_rx, tx, boot, complete=True)
+    _, _, clean = _live(survey, rx, tx, boot, complete=True)
+    assert stream.counts["range_reports_late"] == 1
+    assert stream.counts["frames"] == clean.counts["frames"]
