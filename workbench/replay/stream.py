@@ -277,6 +277,11 @@ def replay_stream(
     held: list[tuple[list[StreamPart], pd.DataFrame]] = []
     held_events = 0
 
+    def open_solver() -> StreamSolver:
+        """Return the solver, with the identified columns (waiting for them) if any."""
+        return StreamSolver(site, cfg, None if identification is None
+                            else identification.columns())
+
     def emit(pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
         for piece in pieces:
             with timer.stage("estimates"):
@@ -298,8 +303,7 @@ def replay_stream(
                 held.append((parts, truth))
                 held_events += len(rx) + len(tx)
                 if solver is None and (identification is None or identification.ready(held_events)):
-                    solver = StreamSolver(site, cfg, None if identification is None
-                                          else identification.columns())
+                    solver = open_solver()
                 if solver is not None:
                     for waiting, at in held:
                         emit(solver.take(waiting, timer), at)
@@ -310,8 +314,7 @@ def replay_stream(
             with timer.stage("epochs"):
                 held.append((stream.close(), truth))
             if solver is None:
-                solver = StreamSolver(site, cfg, None if identification is None
-                                      else identification.columns())
+                solver = open_solver()
             for waiting, at in held:
                 emit(solver.take(waiting, timer), at)
             emit(solver.flush(timer), truth)
