@@ -64,6 +64,7 @@ class TrackParams:
     lost_sigma_m: float = _EKF.lost_sigma_m
     reacquire_age_s: float = _EKF.reacquire_age_s
     init_vel_sigma_m_s: float = _EKF.init_vel_sigma_m_s
+    init_acc_sigma_m_s2: float = _EKF.init_acc_sigma_m_s2
     reopen_pos_sigma_m: float = _EKF.reopen_pos_sigma_m
     max_dt_s: float = _EKF.max_dt_s
     imm_psd_low: float = _EKF.imm_psd_low

@@ -107,3 +107,17 @@ def test_a_variant_selects_the_constrained_chan_solver() -> None:
     assert cfg.solver.chan_variant is ChanVariant.CONSTRAINED
     with pytest.raises(MethodError, match="solver.chan_variant = 'magic': choose one of"):
         configure(chan, {"solver": {"chan_variant": "magic"}})
+
+
+def test_every_ekf_tuning_key_is_a_track_key() -> None:
+    """A [track] variant reaches each of the EKF's tuning fields, and a value set there
+    arrives in the filter's configuration."""
+    from dataclasses import fields
+
+    from workbench.pipelines.track_params import TrackParams
+    from workbench.tracks.tdoa_ekf import TrackConfig
+
+    assert {f.name for f in fields(TrackConfig)} <= {f.name for f in fields(TrackParams)}
+    cfg = configure(get_method("tdoa-track"),
+                    {"track": {"model": "ca", "init_acc_sigma_m_s2": 5.0}})
+    assert cfg.track.filter_config().init_acc_sigma_m_s2 == 5.0
