@@ -131,15 +131,20 @@ _TALLY_BINS = int(np.ceil(np.log(_TALLY_HI_M / _TALLY_LO_M) / _TALLY_STEP))
 @dataclass
 class ErrorTally:
     """The summary of errors seen a batch at a time, in bounded memory (a streamed replay of
-    any length): the count, the sum of squares and the extremes exactly, the percentiles
-    from a histogram of ln(error) in bins 0.1 % wide (within 0.05 % of the exact ones,
-    about 180 kB whatever the count)."""
+    any length): the count, the sum of squares and the extremes exactly; up to
+    ``exact_max`` errors also the errors themselves, so the RMSE and percentiles are those
+    of :func:`rmse_m` and :func:`cep_m` over all of them; past that, the percentiles from
+    a histogram of ln(error) in bins 0.1 % wide (within 0.05 % of the exact ones, about
+    180 kB whatever the count)."""
 
     n: int = 0
     sum_sq: float = 0.0
     smallest: float = float("inf")
     largest: float = float("-inf")
     counts: np.ndarray = field(default_factory=lambda: np.zeros(_TALLY_BINS, np.int64))
+    #: Errors kept exactly at most (8 MB); past them only the histogram is read.
+    exact_max: int = 1 << 20
+    _kept: list[np.ndarray] | None = field(default_factory=list, repr=False)
 
     def add(self, err_m: np.ndarray) -> None:
         """Count the existing errors of ``err_m`` (metres; NaN: a missing fix, skipped)."""
@@ -148,6 +153,10 @@ class ErrorTally:
             return
         self.n += int(e.size)
         self.sum_sq += float(np.dot(e, e))
+        if self._kept is not None and self.n <= self.exact_max:
+            self._kept.append(e)
+        else:
+            self._kept = None
         self.smallest = min(self.smallest, float(e.min()))
         self.largest = max(self.largest, float(e.max()))
         with np.errstate(divide="ignore"):
@@ -157,16 +166,19 @@ class ErrorTally:
 
     def rmse_m(self) -> float:
         """Return the root mean square error, metres (NaN if none)."""
+        if self._kept is not None:
+            return rmse_m(self._exact())
         return float(np.sqrt(self.sum_sq / self.n)) if self.n else float("nan")
 
     def cep_m(self, pct: float) -> float:
         """Return the radius holding ``pct`` % of the errors, as :func:`cep_m` interpolates
         between the two errors of its rank, each read as the geometric middle of its bin
-        clamped to the smallest and largest error, which are exact (NaN if none)."""
+        clamped to the smallest and largest error, which are exact (NaN if none); while the
+        errors are kept, :func:`cep_m` of them."""
         if not 0 <= pct <= 100:
             raise MetricsError(f"pct must be in 0..100, got {pct!r}")
-        if not self.n:
-            return float("nan")
+        if self._kept is not None:
+            return cep_m(self._exact(), pct)
         rank = pct / 100.0 * (self.n - 1)  # np.percentile's linear rank, 0-based
         lo = np.floor(rank)
         order = np.array([lo, min(lo + 1, self.n - 1)])
@@ -174,3 +186,10 @@ class ErrorTally:
         mid = np.clip(_TALLY_LO_M * np.exp((k + 0.5) * _TALLY_STEP), self.smallest, self.largest)
         mid = np.where(order == 0, self.smallest, np.where(order == self.n - 1, self.largest, mid))
         return float(mid[0] + (rank - lo) * (mid[1] - mid[0]))
+
+    def _exact(self) -> np.ndarray:
+        """Return the errors kept, as one array (joining them once)."""
+        kept = self._kept or []
+        if len(kept) > 1:
+            self._kept = kept = [np.concatenate(kept)]
+        return kept[0] if kept else np.empty(0)

@@ -26,9 +26,6 @@ from workbench.pipelines.catalog import SUMMARIES, listing
 from workbench.viewer.options import add_rerun_arguments, default_rrd_path, run_sinks
 
 if TYPE_CHECKING:  # the pipelines, pandas and rerun load when a replay runs, not for --help
-    import numpy as np
-    import pandas as pd
-
     from workbench.pipelines.config import MethodConfig
     from workbench.replay.run import ReplayResult
 
@@ -107,35 +104,11 @@ def list_methods() -> str:
 
 def summary_text(result: ReplayResult) -> str:
     """Return the replay summary: fixes, update rate, and accuracy where the log has truth."""
-    import numpy as np
+    from workbench.replay.summary import FixTally
 
-    from analyses.metrics.accuracy import summarize
-
-    est = result.estimates
-    ok = (est["status"] == "ok").to_numpy()
-    t = est["t_ns"].to_numpy()
-    span_s = (t.max() - t.min()) * 1e-9 if len(t) > 1 else float("nan")
-    tags = est["tag"].nunique()
-    rate = ok.sum() / span_s / max(tags, 1) if span_s > 0 else float("nan")
-    lines = [
-        f"method        {result.method}",
-        f"fixes         {ok.sum()} ok of {len(est)}{_rejections(est)}",
-        f"update rate   {rate:.1f} Hz per tag ({tags} tag{'s' if tags != 1 else ''})",
-    ]
-    gated = _gated(result.counts)
-    if gated:
-        lines.append(f"gated         {gated}")
-    if result.has_truth:
-        s = summarize(np.where(ok, est["err_m"].to_numpy(), np.nan))
-        lines += [
-            f"RMSE          {s.rmse_m:.3f} m",
-            f"CEP50         {s.cep50_m:.3f} m",
-            f"CEP95         {s.cep95_m:.3f} m",
-            f"within 10 cm  {s.pct_within_10cm:.1f} %",
-            f"within 20 cm  {s.pct_within_20cm:.1f} %",
-        ]
-        lines += _split_3d(est, ok)
-    return "\n".join(lines)
+    tally = FixTally()
+    tally.add(result.estimates)
+    return "\n".join(tally.lines(result.method, result.counts))
 
 
 def _clock_lines(lg: Any, result: ReplayResult) -> list[str]:
@@ -145,39 +118,6 @@ def _clock_lines(lg: Any, result: ReplayResult) -> list[str]:
     if lg.rx is None or not len(lg.rx):
         return []
     return noise_lines(lg.rx, lg.tx, result.survey, result.config, getattr(lg, "boot", None))
-
-
-def _split_3d(est: pd.DataFrame, ok: np.ndarray) -> list[str]:
-    """Return horizontal and vertical RMSE lines for a 3-D log (none in 2-D)."""
-    import numpy as np
-
-    if "cov_zz_m2" not in est.columns or not ok.any():
-        return []
-    d = est.loc[ok, ["x_m", "y_m", "z_m"]].to_numpy() - est.loc[
-        ok, ["truth_x_m", "truth_y_m", "truth_z_m"]].to_numpy()
-    horizontal = float(np.sqrt(np.nanmean(d[:, 0] ** 2 + d[:, 1] ** 2)))
-    vertical = float(np.sqrt(np.nanmean(d[:, 2] ** 2)))
-    return [f"RMSE x-y      {horizontal:.3f} m", f"RMSE z        {vertical:.3f} m"]
-
-
-#: Rejection counters of the pipelines and how the summary names them.
-_GATED = (
-    ("samples_gated_physical", "samples by the physical gate"),
-    ("samples_gated_residual", "samples by the residual gate"),
-    ("measurements_gated_physical", "TDoAs by the physical gate"),
-    ("range_reports_nlos", "NLOS RANGE receptions"),
-    ("sync_receptions_nlos", "NLOS SYNC receptions"),
-)
-
-
-def _gated(counts: dict[str, int]) -> str:
-    return ", ".join(f"{counts[k]} {what}" for k, what in _GATED if counts.get(k))
-
-
-def _rejections(est: pd.DataFrame) -> str:
-    counts = est["status"].value_counts()
-    bad = {str(k): int(v) for k, v in counts.items() if k != "ok" and v}
-    return f" (rejected: {', '.join(f'{k} {v}' for k, v in bad.items())})" if bad else ""
 
 
 @contextmanager
@@ -301,17 +241,12 @@ def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
     for method, config in resolved:
         r = replay_stream(args.log, method, config=config, survey=survey, tag=args.tag,
                           estimates=args.estimates, window_s=args.stream)
-        lines = [f"method        {r.method}",
-                 f"fixes         {r.ok} ok of {r.fixes}",
-                 f"streamed      {r.events} radio events in {r.wall_s:.1f} s "
-                 f"({r.events / max(r.wall_s, 1e-9) / 1e3:.0f}k events/s), "
-                 f"peak RSS {r.peak_rss_mb:.0f} MB"
-                 + (f" (workers: {r.worker_peak_rss_mb:.0f} MB each at most)"
-                    if r.worker_peak_rss_mb else "")]
-        if r.errors.n:
-            e = r.errors
-            lines += [f"RMSE          {e.rmse_m():.3f} m", f"CEP50         {e.cep_m(50):.3f} m",
-                      f"CEP95         {e.cep_m(95):.3f} m"]
+        lines = r.summary.lines(r.method, r.counts)
+        lines.insert(3, f"streamed      {r.events} radio events in {r.wall_s:.1f} s "
+                        f"({r.events / max(r.wall_s, 1e-9) / 1e3:.0f}k events/s), "
+                        f"peak RSS {r.peak_rss_mb:.0f} MB"
+                        + (f" (workers: {r.worker_peak_rss_mb:.0f} MB each at most)"
+                           if r.worker_peak_rss_mb else ""))
         late = r.counts.get("sync_receptions_late", 0)
         if late:
             lines.append(f"late          {late} SYNC receptions after the stream's lag")

@@ -50,12 +50,15 @@ from workbench.pipelines.incremental import StreamSolver
 from workbench.pipelines.output import TRUTH_COLUMNS, PipelineOutput, StageTimer
 from workbench.pipelines.pool import processes, submit, warm, worker_peak_rss_mb
 from workbench.pipelines.registry import Layer, Method, method_label
+from workbench.pipelines.track_params import TrackMode
 from workbench.replay.run import estimates_format, estimates_frame, resolve
+from workbench.replay.summary import FixTally
 
 logger = logging.getLogger(__name__)
 
-#: Truth rows kept behind the oldest frame still to come (the window start less the
-#: stream's lag), to interpolate its fix between the truth samples around it, ns.
+#: Truth rows kept behind the oldest fix still to come (the window start less the
+#: stream's and the smoothers' lags, :func:`_output_lag_ns`), to interpolate its fix
+#: between the truth samples around it, ns.
 _TRUTH_KEEP_NS = 10_000_000_000
 _TABLES = frozenset({"rx", "tx", "boot"})
 #: The columns of those tables that epoch assembly reads: the others (the gateway, line
@@ -80,10 +83,8 @@ class StreamedReplay:
     with truth), counts, stage seconds, peak resident memory and the events read."""
 
     method: str
-    fixes: int = 0
-    ok: int = 0
-    #: The errors of the ok fixes that have truth, tallied window by window.
-    errors: ErrorTally = field(default_factory=ErrorTally)
+    #: The summary's figures, tallied window by window.
+    summary: FixTally = field(default_factory=FixTally)
     counts: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     events: int = 0
@@ -91,6 +92,21 @@ class StreamedReplay:
     peak_rss_mb: float = 0.0
     #: The largest peak resident memory of a worker process (0: none ran), MB.
     worker_peak_rss_mb: float = 0.0
+
+    @property
+    def fixes(self) -> int:
+        """Return the number of fixes (rows of the estimates)."""
+        return self.summary.fixes
+
+    @property
+    def ok(self) -> int:
+        """Return the number of ok fixes."""
+        return self.summary.ok
+
+    @property
+    def errors(self) -> ErrorTally:
+        """Return the errors of the ok fixes that have truth."""
+        return self.summary.errors
 
 
 
@@ -288,7 +304,7 @@ def replay_stream(
                 est = estimates_frame(piece, label, truth)
                 if with_truth and "err_m" not in est.columns:  # no truth in reach yet
                     est = est.assign(**dict.fromkeys(TRUTH_COLUMNS, np.nan))
-                _tally(result, est)
+                result.summary.add(est)
                 if out is not None:
                     out.write(est)
 
@@ -297,7 +313,8 @@ def replay_stream(
             for w in iter_windows(path, window_ns, tables=_TABLES | {"truth"}, columns=_COLUMNS):
                 rx, tx = w.table("rx"), w.table("tx")
                 result.events += len(rx) + len(tx)
-                truth = _keep_truth(truth, w.table("truth"), w.start_ns - stream.lag_ns)
+                truth = _keep_truth(truth, w.table("truth"),
+                                    w.start_ns - stream.lag_ns - _output_lag_ns(cfg))
                 with timer.stage("epochs"):
                     parts = stream.push(rx, tx, w.table("boot"), w.end_ns)
                 held.append((parts, truth))
@@ -330,6 +347,15 @@ def replay_stream(
     return result
 
 
+def _output_lag_ns(cfg: MethodConfig) -> int:
+    """Return how far behind its frames' epochs a method hands out fixes, past the epoch
+    stream's lag: the smoothing clock's lag, and the track smoother's on top, ns."""
+    lag_s = cfg.clock.smooth_lag_s if cfg.clock_model is ClockModel.RTS else 0.0
+    if cfg.track.mode is TrackMode.SMOOTH:
+        lag_s += cfg.track.smooth_lag_s
+    return int(lag_s * 1e9)
+
+
 def _keep_truth(kept: pd.DataFrame, new: pd.DataFrame, oldest_ns: int) -> pd.DataFrame:
     """Return the truth rows to interpolate from: the new ones and the kept ones down to
     ``_TRUTH_KEEP_NS`` before ``oldest_ns`` (no frame handed out later is older)."""
@@ -339,12 +365,3 @@ def _keep_truth(kept: pd.DataFrame, new: pd.DataFrame, oldest_ns: int) -> pd.Dat
     t = both["t_ns"].to_numpy()
     cut = oldest_ns - _TRUTH_KEEP_NS
     return both if t[0] >= cut else both[t >= cut]
-
-
-def _tally(result: StreamedReplay, est: pd.DataFrame) -> None:
-    ok = (est["status"] == "ok").to_numpy()
-    result.fixes += len(est)
-    result.ok += int(ok.sum())
-    if "err_m" in est.columns:
-        err = est["err_m"].to_numpy()[ok]
-        result.errors.add(err)

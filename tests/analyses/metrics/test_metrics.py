@@ -102,7 +102,7 @@ def test_the_running_tally_gives_the_summary_in_batches() -> None:
     err[::97] = np.nan  # missing fixes
     err[5] = 0.0  # below the bins' span
     err[6] = 3e4  # above it
-    tally = ErrorTally()
+    tally = ErrorTally(exact_max=20_000)  # kept exactly for the first batches, then binned
     for piece in np.array_split(err, 37):
         tally.add(piece)
     tally.add(np.array([]))
@@ -113,9 +113,21 @@ def test_the_running_tally_gives_the_summary_in_batches() -> None:
     for pct in (1, 50, 95, 99.9):  # bins 0.1 % wide: within 0.05 %, or a neighbouring value
         assert tally.cep_m(pct) == pytest.approx(cep_m(err, pct), rel=1e-3)
     assert tally.cep_m(100) == want.max_m and tally.cep_m(0) == 0.0
-    whole = ErrorTally()
+    whole = ErrorTally(exact_max=0)
     whole.add(err)
     np.testing.assert_array_equal(whole.counts, tally.counts)
+
+
+def test_the_tally_is_exact_while_it_keeps_the_errors() -> None:
+    rng = np.random.default_rng(8)
+    err = np.linalg.norm(rng.normal(0.0, 0.15, (30_000, 3)), axis=1)
+    err[::89] = np.nan
+    tally = ErrorTally(exact_max=err.size)
+    for piece in np.array_split(err, 23):
+        tally.add(piece)
+    want = summarize(err)
+    assert tally.rmse_m() == want.rmse_m
+    assert [tally.cep_m(p) for p in (50, 95)] == [want.cep50_m, want.cep95_m]
 
 
 def test_an_empty_tally_and_a_bad_percentile() -> None:

@@ -78,6 +78,20 @@ def test_the_command_streams_and_refuses_a_rerun_output(
     assert not (tmp_path / "x.rrd").exists()
 
 
+def test_the_streamed_summary_is_the_whole_replays(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # every line of the whole-log summary (rejections, update rate, gating, errors, the
+    # within and x-y / z lines), with the stream's own line beside them
+    log = str(SAMPLES / "drone-flight.mcap")
+    for method in ("tdoa-kf", "tdoa-smooth"):
+        assert replay_main([log, "--method", method, "--rrd", str(tmp_path / "w.rrd")]) == 0
+        whole = capsys.readouterr().out.split("\n\nclocks")[0].splitlines()
+        assert replay_main([log, "--method", method, "--stream", "10"]) == 0
+        streamed = capsys.readouterr().out.splitlines()
+        assert [ln for ln in streamed if not ln.startswith("streamed")] == whole
+        assert any(ln.startswith("within 10 cm") for ln in whole)
+
+
 def test_the_smoothing_clock_streams_as_a_fixed_lag_smoother(tmp_path: Path) -> None:
     path = SAMPLES / "drone-flight.mcap"  # noise = "auto": identified in the first pass
     replay_stream(path, "tdoa-rts", estimates=tmp_path / "r.parquet", window_s=10.0)
@@ -86,6 +100,15 @@ def test_the_smoothing_clock_streams_as_a_fixed_lag_smoother(tmp_path: Path) -> 
     d = np.nan_to_num(got[["x_m", "y_m", "z_m"]].to_numpy() -
                       want.estimates[["x_m", "y_m", "z_m"]].to_numpy())
     assert np.abs(d).max() < 1e-6
+    _same_truth(got, want.estimates)
+
+
+def _same_truth(got: pd.DataFrame, want: pd.DataFrame) -> None:
+    """The streamed fixes have the whole-log replay's truth: a fixed-lag fix handed out
+    long after its frame still finds the truth samples around it."""
+    truth = ["truth_x_m", "truth_y_m", "truth_z_m"]
+    np.testing.assert_array_equal(got[truth].to_numpy(), want[truth].to_numpy())
+    assert want["err_m"].notna().sum() > 0.9 * len(want)
 
 
 def test_a_stream_on_worker_processes_gives_the_same_estimates(
@@ -127,6 +150,7 @@ def test_the_track_smoother_streams_as_a_fixed_lag_smoother(
     d = np.nan_to_num(got[["x_m", "y_m", "z_m"]].to_numpy() -
                       want.estimates[["x_m", "y_m", "z_m"]].to_numpy())
     assert 0 < np.abs(d).max() < bound_m  # 0 would mean it smoothed the whole track
+    _same_truth(got, want.estimates)
 
 
 def test_estimates_parquet_holds_the_plain_strings_of_each_row_group(tmp_path: Path) -> None:
