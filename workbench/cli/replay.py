@@ -89,8 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replay in bounded memory: read and solve in windows of WINDOW_S "
                         "(default 30 s), estimates written as they come; the forward-TDoA "
                         "methods on radio events (tdoa, tdoa-kf, tdoa-lps, tdoa-chan, "
-                        "tdoa-track; tdoa-rts and tdoa-smooth as fixed-lag smoothers), no "
-                        "Rerun recording")
+                        "tdoa-track; tdoa-rts and tdoa-smooth as fixed-lag smoothers); with "
+                        "--rrd, --connect or --spawn each window's fixes go to Rerun too")
     for sink in SINKS:
         sink.add_arguments(p)
     add_rerun_arguments(p)
@@ -223,9 +223,6 @@ def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
     from workbench.replay.run import estimates_format, resolve
     from workbench.replay.stream import replay_stream
 
-    if args.rrd is not None or args.connect is not None or args.spawn:
-        raise WorkbenchError("--stream writes estimates and a summary, not a Rerun recording; "
-                             "replay the log whole for --rrd, --connect or --spawn")
     if args.stream <= 0:
         raise WorkbenchError(f"--stream window must be positive, got {args.stream} s")
     if args.estimates is not None:
@@ -237,10 +234,12 @@ def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
     workers = args.workers if args.workers is not None or \
         args.log.stat().st_size >= WARM_LOG_BYTES else 1
     resolved = [_with_workers(resolve(name, args.config), workers) for name in names]
+    viewer = _stream_viewer(args, survey, resolved)
     blocks = []
     for method, config in resolved:
         r = replay_stream(args.log, method, config=config, survey=survey, tag=args.tag,
-                          estimates=args.estimates, window_s=args.stream)
+                          estimates=args.estimates, window_s=args.stream,
+                          on_estimates=None if viewer is None else viewer.send)
         lines = r.summary.lines(r.method, r.counts)
         lines.insert(3, f"streamed      {r.events} radio events in {r.wall_s:.1f} s "
                         f"({r.events / max(r.wall_s, 1e-9) / 1e3:.0f}k events/s), "
@@ -254,7 +253,30 @@ def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
     print("\n\n".join(blocks))
     if args.estimates is not None:
         print(f"estimates -> {args.estimates}")
+    if viewer is not None:
+        viewer.close(timeout_s=30.0)
+        if args.rrd is not None:
+            print(f"rerun -> {args.rrd}  (open it with: rerun {args.rrd})")
     return 0
+
+
+def _stream_viewer(args: argparse.Namespace, survey: Any,
+                   resolved: list[tuple[Any, MethodConfig]]) -> Any:
+    """Return the Rerun sink a streamed replay sends each window's fixes to (None without
+    --rrd, --connect or --spawn): the fixes, tracks, ellipses and errors of a replay, with
+    its blueprint; the clock traces and hyperbolae need the whole log (no --stream)."""
+    if args.no_rerun or not (args.rrd is not None or args.connect is not None or args.spawn):
+        return None
+    from workbench.logformat.reader import read_survey
+    from workbench.pipelines.registry import method_label
+    from workbench.viewer.live import LiveRerunSink
+
+    site = survey if survey is not None else read_survey(args.log)
+    if site is None:
+        raise WorkbenchError("the log has no survey attached; pass one (--survey site.toml)")
+    labels = [method_label(m, cfg) for m, cfg in resolved]
+    return LiveRerunSink(site, labels, spawn=args.spawn, connect_url=args.connect,
+                         rrd_path=args.rrd, recording_name=f"{args.log.stem} {', '.join(labels)}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -252,9 +252,11 @@ def replay_stream(
     estimates: str | Path | None = None,
     window_s: float = 30.0,
     progress: Callable[[float], None] | None = None,
+    on_estimates: Callable[[pd.DataFrame], None] | None = None,
 ) -> StreamedReplay:
     """Return the figures of ``method`` replayed over the log at ``path`` in windows of
-    ``window_s``, its estimates written to ``estimates`` (.parquet by row group, or .csv).
+    ``window_s``, its estimates written to ``estimates`` (.parquet by row group, or .csv)
+    and given to ``on_estimates`` a batch at a time (a Rerun sink's ``send``).
 
     ``[solver] workers`` other than 1 solves each window on worker processes (in chunks of
     at most ``_STREAM_CHUNK`` frames, so that a window's waves are split among them) and
@@ -307,6 +309,8 @@ def replay_stream(
                 result.summary.add(est)
                 if out is not None:
                     out.write(est)
+                if on_estimates is not None and len(est):
+                    on_estimates(est)
 
     try:
         with traceless():  # no clock trace: the clock streams keep what they need

@@ -4,11 +4,13 @@ is refused with one line."""
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from rerun.chunk import RrdReader
 
 from workbench.cli.replay import main as replay_main
 from workbench.logformat.reader import read_log
@@ -64,18 +66,30 @@ def test_methods_that_need_the_whole_log_are_refused(method: str) -> None:
         replay_stream(SAMPLES / "paper-tdoa-300ms.mcap", method)
 
 
-def test_the_command_streams_and_refuses_a_rerun_output(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    log = str(SAMPLES / "paper-tdoa-300ms.mcap")
-    assert replay_main([log, "--method", "tdoa-kf", "--stream", "5",
-                        "--estimates", str(tmp_path / "f.parquet")]) == 0
+def test_the_command_streams_to_a_rerun_file(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    log = SAMPLES / "paper-tdoa-300ms.mcap"
+    rrd = tmp_path / "s.rrd"
+    assert replay_main([str(log), "--method", "tdoa-kf,tdoa-track", "--stream", "5",
+                        "--rrd", str(rrd)]) == 0
     out = capsys.readouterr().out
-    assert "streamed" in out and "peak RSS" in out and "RMSE" in out
-    assert replay_main([log, "--method", "tdoa-kf", "--stream", "--rrd",
-                        str(tmp_path / "x.rrd")]) == 1
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "not a Rerun recording" in err
-    assert not (tmp_path / "x.rrd").exists()
+    assert "streamed" in out and "peak RSS" in out and "RMSE" in out and f"rerun -> {rrd}" in out
+    rows: dict[str, int] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = RrdReader(rrd)
+        for chunk in reader.stream():
+            n = chunk.to_record_batch().num_rows
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + n
+        # the second method's entities came after the first blueprint: it was sent again
+        assert len(reader.blueprints()) >= 2
+    for method in ("tdoa-kf", "tdoa-track"):
+        est = replay(read_log(log), method).estimates
+        # the log's 5 s windows, and what its end hands out
+        windows = int(np.ptp(est["t_ns"].to_numpy()) // 5e9) + 3
+        for tag, n in est.groupby("tag", observed=True).size().items():
+            # one row per fix, and at most one more per window (each batch's first row)
+            assert n <= rows[f"/{method}/plan/{tag}/fix"] <= n + windows
 
 
 def test_the_streamed_summary_is_the_whole_replays(
