@@ -29,6 +29,8 @@ if TYPE_CHECKING:  # the pipelines, pandas and rerun load when a replay runs, no
     from workbench.pipelines.config import MethodConfig
     from workbench.replay.run import ReplayResult
 
+#: The heading of the summary's table of identified clocks.
+CLOCKS_HEADING = "clocks (own noise identified from the SYNCs; < an upper bound)"
 #: Show a progress bar once a log has at least this many fixes to solve.
 PROGRESS_MIN_FIXES = 5000
 
@@ -205,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     print("\n\n".join(summary_text(r) for r in results))
     clocks = _clock_lines(lg, results[0])
     if clocks:
-        print("\nclocks (own noise identified from the SYNCs; < an upper bound)")
+        print(f"\n{CLOCKS_HEADING}")
         print("\n".join(clocks))
     for sink in SINKS:
         if sink.wanted(args):
@@ -235,11 +237,12 @@ def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
         args.log.stat().st_size >= WARM_LOG_BYTES else 1
     resolved = [_with_workers(resolve(name, args.config), workers) for name in names]
     viewer = _stream_viewer(args, survey, resolved)
-    blocks = []
+    blocks, results = [], []
     for method, config in resolved:
         r = replay_stream(args.log, method, config=config, survey=survey, tag=args.tag,
                           estimates=args.estimates, window_s=args.stream,
                           on_estimates=None if viewer is None else viewer.send)
+        results.append(r)
         lines = r.summary.lines(r.method, r.counts)
         lines.insert(3, f"streamed      {r.events} radio events in {r.wall_s:.1f} s "
                         f"({r.events / max(r.wall_s, 1e-9) / 1e3:.0f}k events/s), "
@@ -251,6 +254,12 @@ def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
             lines.append(f"late          {late} SYNC receptions after the stream's lag")
         blocks.append("\n".join(lines))
     print("\n\n".join(blocks))
+    clocks = next((r.clocks for r in results if r.clocks is not None and len(r.clocks)), None)
+    if clocks is not None:
+        from workbench.pipelines.clock_noise import format_noise
+
+        print(f"\n{CLOCKS_HEADING}")
+        print("\n".join(format_noise(clocks)))
     if args.estimates is not None:
         print(f"estimates -> {args.estimates}")
     if viewer is not None:

@@ -38,6 +38,7 @@ import pandas as pd
 from analyses.metrics.accuracy import ErrorTally
 from workbench.clocks.base import ClockParams, NoiseSource
 from workbench.clocks.history import traceless
+from workbench.clocks.identify import identify_clocks
 from workbench.clocks.noise import column_params
 from workbench.clocks.registry import ClockModel
 from workbench.epochs.assembly import EpochStream, StreamPart, time_bases
@@ -45,6 +46,7 @@ from workbench.logformat.reader import read_survey, tables_present
 from workbench.logformat.stream import iter_windows
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey, load_survey
+from workbench.pipelines.clock_noise import noise_frame
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import StreamSolver
 from workbench.pipelines.output import TRUTH_COLUMNS, PipelineOutput, StageTimer
@@ -92,6 +94,9 @@ class StreamedReplay:
     peak_rss_mb: float = 0.0
     #: The largest peak resident memory of a worker process (0: none ran), MB.
     worker_peak_rss_mb: float = 0.0
+    #: What the identification pass found of each clock column (``noise = "auto"``;
+    #: :func:`workbench.pipelines.clock_noise.noise_frame`), None without one.
+    clocks: pd.DataFrame | None = None
 
     @property
     def fixes(self) -> int:
@@ -176,10 +181,16 @@ def streamable(method: Method) -> None:
             "variants); replay it whole")
 
 
+#: Per time base, the Kalman clock's per-column parameters; and the identified noise of
+#: every clock column (:func:`workbench.pipelines.clock_noise.noise_frame`).
+Identified = tuple[list[tuple[ClockParams, ...]], pd.DataFrame]
+
+
 def identify_columns(path: Path, survey: Survey, config: MethodConfig,
-                     window_ns: int) -> list[tuple[ClockParams, ...]]:
+                     window_ns: int) -> Identified:
     """Return each time base's per-column Kalman parameters, identified from the SYNCs of
-    the whole log (the first pass of a streamed ``noise = "auto"`` replay)."""
+    the whole log (the first pass of a streamed ``noise = "auto"`` replay), and the table
+    of what was identified (the summary's clock lines)."""
     stream = EpochStream(survey, config.epochs, None, config.gating.nlos_gap_db,
                          ranges=False)
     parts = []
@@ -188,11 +199,13 @@ def identify_columns(path: Path, survey: Survey, config: MethodConfig,
     parts += stream.close()
     bases = time_bases(parts)
     del parts  # the joined time bases hold the SYNCs now
-    return [column_params(ep.syncs, config.clock) for ep in bases]
+    idents = [identify_clocks(ep.syncs, config.clock.noise_min_syncs) for ep in bases]
+    cols = [column_params(ep.syncs, config.clock, ident) for ep, ident in zip(bases, idents)]
+    return cols, noise_frame(idents)
 
 
 def _identify_logged(path: Path, survey: Survey, config: MethodConfig, window_ns: int
-                     ) -> tuple[list[tuple[ClockParams, ...]], list[tuple[str, int, str]]]:
+                     ) -> tuple[Identified, list[tuple[str, int, str]]]:
     """Return :func:`identify_columns` and the warnings it logged, for a worker process
     (whose log records would not reach the command's own lines)."""
     records: list[tuple[str, int, str]] = []
@@ -219,27 +232,28 @@ class _Identification:
                  timer: StageTimer) -> None:
         self.timer = timer
         self._future: Future[Any] | None = None
-        self._cols: list[tuple[ClockParams, ...]] | None = None
+        self._done: Identified | None = None
         if processes(config.solver.workers) > 1:
             self._future = submit(_identify_logged, path, survey, config, window_ns,
                                   requested=config.solver.workers)
         else:
             with timer.stage("identify"):
-                self._cols = identify_columns(path, survey, config, window_ns)
+                self._done = identify_columns(path, survey, config, window_ns)
 
     def ready(self, held_events: int) -> bool:
         """Return whether the columns are known, or the parts held are enough to wait."""
         return self._future is None or self._future.done() or held_events >= _HOLD_EVENTS
 
-    def columns(self) -> list[tuple[ClockParams, ...]]:
-        """Return the identified columns (waiting for the worker: the ``identify`` stage)."""
-        if self._cols is None:
+    def result(self) -> Identified:
+        """Return the identified columns and noise table (waiting for the worker: the
+        ``identify`` stage)."""
+        if self._done is None:
             assert self._future is not None
             with self.timer.stage("identify"):
-                self._cols, records = self._future.result()
+                self._done, records = self._future.result()
             for name, level, message in records:
                 logging.getLogger(name).log(level, "%s", message)
-        return self._cols
+        return self._done
 
 
 def replay_stream(
@@ -298,7 +312,7 @@ def replay_stream(
     def open_solver() -> StreamSolver:
         """Return the solver, with the identified columns (waiting for them) if any."""
         return StreamSolver(site, cfg, None if identification is None
-                            else identification.columns())
+                            else identification.result()[0])
 
     def emit(pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
         for piece in pieces:
@@ -343,6 +357,8 @@ def replay_stream(
         if out is not None:
             out.close()
     result.counts = dict(stream.counts, **solver.counts)
+    if identification is not None:
+        result.clocks = identification.result()[1]
     result.timings_s = timer.seconds
     result.wall_s = time.perf_counter() - t0
     result.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

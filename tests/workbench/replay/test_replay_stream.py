@@ -95,15 +95,17 @@ def test_the_command_streams_to_a_rerun_file(tmp_path: Path,
 def test_the_streamed_summary_is_the_whole_replays(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # every line of the whole-log summary (rejections, update rate, gating, errors, the
-    # within and x-y / z lines), with the stream's own line beside them
+    # within and x-y / z lines, the identified clocks), with the stream's own line beside
     log = str(SAMPLES / "drone-flight.mcap")
     for method in ("tdoa-kf", "tdoa-smooth"):
         assert replay_main([log, "--method", method, "--rrd", str(tmp_path / "w.rrd")]) == 0
-        whole = capsys.readouterr().out.split("\n\nclocks")[0].splitlines()
+        whole = [ln for ln in capsys.readouterr().out.splitlines()
+                 if not ln.startswith("rerun ->")]
         assert replay_main([log, "--method", method, "--stream", "10"]) == 0
         streamed = capsys.readouterr().out.splitlines()
         assert [ln for ln in streamed if not ln.startswith("streamed")] == whole
         assert any(ln.startswith("within 10 cm") for ln in whole)
+        assert any(ln.startswith("A4 #2") for ln in whole)  # the identified clocks too
 
 
 def test_the_smoothing_clock_streams_as_a_fixed_lag_smoother(tmp_path: Path) -> None:
