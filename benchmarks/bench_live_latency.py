@@ -1,23 +1,28 @@
 """Benchmark: live localisation latency, from a RANGE line's arrival at the recorder to its fix
-arriving at an MQTT subscriber, with 8 gateways and 10 tags at 50 Hz.
+being published, and to its arrival at an MQTT subscriber, with 8 gateways and 10 tags at 50 Hz.
 
 The scenario of bench_record.py (7 anchors + 1 sync node, one gateway each) with 10 tags
 at 50 Hz is played in real time (--speed 1: the recorder's host clock must run with the
 devices' clocks) on ptys, serial reads every 10 ms. ``uwb-record --live tdoa-kf --mqtt``
 records it and publishes each fix to an amqtt broker started here; a subscriber stamps
-each message on arrival. Latency = arrival at the subscriber - the host time of the
-frame's first report (the read that brought its first RANGE line in). Also printed: the
-recorder's own latency line (first report -> published), its CPU use and that of its
-child processes (the live process; psutil, sampled once a second) and whether every byte
-sent is in the log.
+each message on arrival. The headline is the issue's measure, from the recorder's summary:
+arrival -> published = the live process's ``publish()`` of a fix - the host time of the
+frame's first report (the read that brought its first RANGE line in); beside it the
+subscriber's (arrival at the subscriber - the same first report). Also printed: where a
+fix's time goes (the recorder's stage line, workbench/replay/live_stages.py), the CPU of
+the recorder and of its child process (the live process; psutil, sampled once a second),
+the load average, and whether every byte sent is in the log. ``--code DIR`` runs the
+recorder of another checkout (e.g. a worktree of an older commit) on the same session.
 
 Run: python benchmarks/bench_live_latency.py [--seconds 30] [--tags 10] [--rate 50]
-     [--config VARIANT.toml]
+     [--config VARIANT.toml] [--code DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -48,7 +53,12 @@ def main() -> None:
     ap.add_argument("--method", default="tdoa-kf")
     ap.add_argument("--config", type=Path, help="a variant for the live method (e.g. a shorter "
                     "[epochs] frame_gap_ms)")
+    ap.add_argument("--code", type=Path, help="run the recorder of this checkout instead")
     args = ap.parse_args()
+    env = dict(os.environ)
+    if args.code is not None:
+        env["PYTHONPATH"] = str(args.code.resolve())
+    load0 = os.getloadavg()[0]
     text = scenario_text(args.seconds, args.tags, args.rate).replace(
         "read_interval_ms = 100", "read_interval_ms = 10")
     sc = parse_scenario(text)
@@ -83,7 +93,7 @@ def main() -> None:
             for gw, url in urls.items():
                 cmd += ["--port", f"{gw}={url}"]
             procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                          text=True))
+                                          text=True, env=env))
 
         def played(_report: object) -> None:
             procs[0].send_signal(2)
@@ -111,18 +121,26 @@ def main() -> None:
         lost = {gw: len(s.payload()) - sum(len(c.data) for c in iter_raw(out, gw))
                 for gw, s in streams.items()}
     lat = np.array([(a - t) * 1e-6 for a, t in arrivals])
+    print(f"recorder {args.code or 'of this checkout'}; load average {load0:.1f} -> "
+          f"{os.getloadavg()[0]:.1f}")
     print(f"recorder exit status {procs[0].returncode}; bytes missing from the log per gateway: "
           f"{sum(lost.values())} ({'none lost' if not any(lost.values()) else lost})")
+    published = re.search(r"first report -> published\): p50 (\d+) ms, p99 (\d+) ms, "
+                          r"max (\d+) ms", stdout)
+    sub_text = (f"p50 {np.percentile(lat, 50):.0f}, p99 {np.percentile(lat, 99):.0f}, "
+                f"max {lat.max():.0f} ms ({len(lat)} fixes)" if len(lat) else "no fix received")
+    if published:
+        p50, p99, top = published.groups()
+        print(f"arrival -> published: p50 {p50} ms, p99 {p99} ms, max {top} ms "
+              f"(goal: p99 <= 20 ms); -> subscriber: {sub_text}")
+    else:
+        print(f"arrival -> published: not in the recorder's summary; -> subscriber: {sub_text}")
+    if cpu:
+        print(f"CPU, % of one core (mean / max): recorder {np.mean(cpu):.0f} / "
+              f"{np.max(cpu):.0f}, live process {np.mean(child_cpu[1:] or [0.0]):.0f} / "
+              f"{np.max(child_cpu[1:] or [0.0]):.0f}")
     print("recorder summary:", *[ln for ln in stdout.splitlines() if ln.startswith("live")],
           sep="\n  ")
-    if len(lat):
-        print(f"fixes received {len(lat)}; latency first report -> subscriber: p50 "
-              f"{np.percentile(lat, 50):.0f} ms, p99 {np.percentile(lat, 99):.0f} ms, "
-              f"max {lat.max():.0f} ms")
-    if cpu:
-        print(f"recorder CPU: mean {np.mean(cpu):.0f} %, max {np.max(cpu):.0f} % of one core; "
-              f"its child processes: mean {np.mean(child_cpu[1:] or [0.0]):.0f} %, "
-              f"max {np.max(child_cpu[1:] or [0.0]):.0f} %")
     if stderr.strip():
         print("recorder stderr:", stderr.strip().splitlines()[-1])
 

@@ -30,6 +30,7 @@ import workbench.pipelines.output as output  # noqa: E402
 import workbench.replay.live as live  # noqa: E402
 from workbench.gateway.ingest import Batch, GatewayIngest  # noqa: E402
 from workbench.live.outputs import LiveOutputs  # noqa: E402
+from workbench.replay.live_stages import stages_line  # noqa: E402
 from workbench.sim.scenario import parse_scenario  # noqa: E402
 from workbench.sim.session import deliver_world  # noqa: E402
 from workbench.sim.world import simulate  # noqa: E402
@@ -66,6 +67,7 @@ def main() -> None:
             c0 = clock()
             tables, end = feed.window()
             c1 = clock()
+            pipe.stages.note_window(tables["rx"], feed.stamps, due, due - period)
             before = dict(run.timer.seconds)
             pipe.push(tables["rx"], tables["tx"], tables["boot"], end)
             cost["window"].append(c1 - c0)
@@ -94,6 +96,7 @@ def main() -> None:
         for k, v in per_stage.items()))
     print(f"  latency of the pipeline's logic (session time): p50 {np.percentile(lat, 50):.0f} "
           f"ms, p99 {np.percentile(lat, 99):.0f} ms, max {lat.max():.0f} ms")
+    print("  " + stages_line(pipe.stages.ms()).replace("live stages", "stages (session time)"))
 
 
 if __name__ == "__main__":

@@ -281,6 +281,8 @@ class LiveSession:
     def summary(self) -> str:
         import numpy as np
 
+        from workbench.replay.live_stages import stages_line
+
         proc = self.process
         text = [self.status_line()]
         rep = proc.report
@@ -290,6 +292,8 @@ class LiveSession:
                         f"{np.percentile(lat, 50):.0f} ms, p99 {np.percentile(lat, 99):.0f} ms, "
                         f"max {lat.max():.0f} ms")
             text.append(rep.cost_line)
+            if line := stages_line(rep.stages_ms):
+                text.append(line)
             if len(rep.input_lag_ms):
                 lag = rep.input_lag_ms
                 text.append(f"live input (read -> pipeline feed): p50 {np.percentile(lag, 50):.1f}"

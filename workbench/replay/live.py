@@ -48,6 +48,7 @@ from workbench.pipelines.incremental import StreamSolver
 from workbench.pipelines.output import StageTimer
 from workbench.pipelines.registry import method_label
 from workbench.pipelines.track_params import TrackMode
+from workbench.replay.live_stages import STAMPS, FixStages
 from workbench.replay.run import estimates_frame, resolve
 from workbench.replay.stream import streamable
 
@@ -92,7 +93,8 @@ class LivePipeline:
     :meth:`push` takes the next window's RX, TX and BOOT rows (each sorted by host time)
     ending at ``end_ns``; :meth:`close` publishes what the stream still holds. Counters:
     :attr:`published` fixes, per-fix latency (publish time - host time of the frame's
-    first report) in :attr:`latency_ns`.
+    first report) in :attr:`latency_ns`; where each fix of the first method spent it in
+    :attr:`stages` (:mod:`workbench.replay.live_stages`).
     """
 
     def __init__(self, survey: Survey, methods: Sequence[str], outputs: LiveOutputs,
@@ -114,34 +116,42 @@ class LivePipeline:
         self.latency_ns: list[np.ndarray] = []
         self.estimates: list[pd.DataFrame] = []
         self.keep = False  # keep every estimate (tests, uwb-live --estimates)
+        self.stages = FixStages()
 
     def push(self, rx: pd.DataFrame, tx: pd.DataFrame, boot: pd.DataFrame | None,
              end_ns: int) -> int:
         """Return the fixes published after the window ending at ``end_ns``."""
         n = 0
         for run in self.runs:
+            run_ns = time.time_ns()
             with run.timer.stage("epochs"):
                 parts = run.stream.push(rx, tx, boot, end_ns)
-            n += self._publish(run, parts)
+            n += self._publish(run, parts, run_ns)
         return n
 
     def close(self) -> int:
         """Return the fixes published when the stream ends (every frame still held)."""
-        return sum(self._publish(run, run.stream.close(), last=True) for run in self.runs)
+        return sum(self._publish(run, run.stream.close(), time.time_ns(), last=True)
+                   for run in self.runs)
 
-    def _publish(self, run: _Run, parts: list[Any], last: bool = False) -> int:
+    def _publish(self, run: _Run, parts: list[Any], run_ns: int, last: bool = False) -> int:
         n = 0
+        handed_ns = time.time_ns()
         with traceless():  # no live output shows a clock trace: keep only what is needed
             outs = run.solver.take(parts, run.timer)
             outs += run.solver.flush(run.timer) if last else []
         for out in outs:
+            fix_ns = time.time_ns()
             with run.timer.stage("publish"):
                 est = estimates_frame(out, run.label, None)
                 if len(est):
                     self.outputs.publish(est)
             if not len(est):
                 continue
-            self.latency_ns.append(time.time_ns() - est["t_ns"].to_numpy())
+            published_ns = time.time_ns()
+            self.latency_ns.append(published_ns - est["t_ns"].to_numpy())
+            if run is self.runs[0]:
+                self.stages.note_fixes(est, run_ns, handed_ns, fix_ns, published_ns)
             if self.keep:
                 self.estimates.append(est)
             n += len(est)
@@ -153,13 +163,19 @@ class LivePipeline:
         return np.concatenate(self.latency_ns) * 1e-6 if self.latency_ns else np.empty(0)
 
 
-def _columns_by_table(batches: Sequence[Batch]) -> dict[str, list[dict[str, np.ndarray]]]:
-    """Return the RX, TX and BOOT column parts of parsed batches, in batch order."""
+def _columns_by_table(batches: Sequence[tuple[Batch, tuple[int, ...]]],
+                      ) -> dict[str, list[dict[str, np.ndarray]]]:
+    """Return the RX, TX and BOOT column parts of parsed batches, in batch order; the RX
+    parts with their batch's stamps (STAMPS) as columns."""
     cols: dict[str, list[dict[str, np.ndarray]]] = {t: [] for t in _TABLES}
-    for b in batches:
+    for b, stamps in batches:
         for kind, c in b.events.items():
             table = TABLE_OF_KIND[kind]
-            if table in cols:
+            if table == "rx":
+                n = len(c["t_ns"])
+                cols[table].append({**c, **{k: np.full(n, v, dtype=np.int64)
+                                            for k, v in zip(STAMPS, stamps, strict=True)}})
+            elif table in cols:
                 cols[table].append(dict(c))
     return cols
 
@@ -198,11 +214,12 @@ class LiveFeed:
     heard within ``silent_s`` of the latest one (a gateway that went quiet does not hold the
     others back). A row older than a window already handed on (its gateway was quiet and
     came back with older rows) is left out and counted. :attr:`arrived` is set by every
-    :meth:`put`.
+    :meth:`put`. :attr:`stamps` holds the last window's RX rows' stamps (STAMPS, ns:
+    handed on and sent by the recorder, put here), for :class:`FixStages`.
     """
 
     def __init__(self, capacity: int = 2000, silent_s: float = 1.0) -> None:
-        self._items: deque[Batch] = deque()
+        self._items: deque[tuple[Batch, tuple[int, ...]]] = deque()
         self._capacity = capacity
         self._lock = threading.Lock()
         self.silent_ns = int(silent_s * 1e9)
@@ -215,19 +232,21 @@ class LiveFeed:
         self.arrived = threading.Event()
         #: per batch with rows: ns from its first row's read to its arrival here
         self.input_lag_ns: list[int] = []
+        self.stamps: dict[str, np.ndarray] = {}
 
-    def put(self, batch: Batch) -> None:
+    def put(self, batch: Batch, sent: tuple[int, int] | None = None) -> None:
         """Take a parsed batch, or an empty one that only says its gateway was read up to
-        ``batch.t_ns`` (as the recorder's writer thread handed it on); drop the oldest when
-        full."""
+        ``batch.t_ns`` (as the recorder's writer thread handed it on; ``sent``: when it
+        handed it on and when it was sent here, ns); drop the oldest when full."""
+        now = time.time_ns()
         with self._lock:
             if len(self._items) >= self._capacity:
-                old = self._items.popleft()
+                old, _ = self._items.popleft()
                 self.dropped_batches += 1
                 self.dropped_lines += old.n_events
-            self._items.append(batch)
+            self._items.append((batch, (*(sent or (now, now)), now)))
             if batch.events:
-                self.input_lag_ns.append(time.time_ns() - batch.t_ns)
+                self.input_lag_ns.append(now - batch.t_ns)
         self.arrived.set()
 
     def window(self, closing: bool = False) -> tuple[dict[str, pd.DataFrame], int]:
@@ -236,7 +255,7 @@ class LiveFeed:
         with self._lock:
             batches = list(self._items)
             self._items.clear()
-        for b in batches:
+        for b, _ in batches:
             last = max((int(c["t_ns"].max()) for c in b.events.values()), default=b.t_ns)
             self._latest[b.gateway] = max(self._latest.get(b.gateway, last), last)
         new = _columns_by_table(batches)
@@ -251,6 +270,7 @@ class LiveFeed:
             end = self._end
         end = max(end, self._end)
         ready = {}
+        self.stamps = {}
         for name in _TABLES:
             parts = [*self._held.get(name, []), *new[name]]
             if not parts:
@@ -263,6 +283,8 @@ class LiveFeed:
             cut = int(np.searchsorted(t, end, side="left"))
             ready[name] = _table(name, {k: v[first:cut] for k, v in rows.items()})
             self._held[name] = [{k: v[cut:] for k, v in rows.items()}] if cut < len(t) else []
+            if name == "rx":
+                self.stamps = {k: rows[k][first:cut] for k in STAMPS}
         self._end = end
         return ready, end
 
@@ -279,23 +301,31 @@ class LiveThread(threading.Thread):
         #: per run: seconds taking the feed's window, and running the pipeline on it
         self.window_s: list[float] = []
         self.push_s: list[float] = []
+        self.skipped_s: list[float] = []  # windows taken with nothing to run on
 
     def run(self) -> None:
         try:
             last = time.perf_counter()
+            idle_ns = time.time_ns()
             while not self.stop_event.is_set():
                 self.feed.arrived.wait(self.period_s)
                 self.feed.arrived.clear()
                 t0 = time.perf_counter()
                 tables, end = self.feed.window()
                 t1 = time.perf_counter()
+                self.pipeline.stages.note_window(tables["rx"], self.feed.stamps, time.time_ns(),
+                                                 idle_ns)
                 if t1 - last < self.period_s and not any(len(t) for t in tables.values()):
+                    self.skipped_s.append(t1 - t0)
                     continue  # only quiet reads: nothing can complete, a later run takes the end
                 last = t1
                 self.pipeline.push(tables["rx"], tables["tx"], tables["boot"], end)
                 self.window_s.append(t1 - t0)
                 self.push_s.append(time.perf_counter() - t1)
+                idle_ns = time.time_ns()
             tables, end = self.feed.window(closing=True)
+            self.pipeline.stages.note_window(tables["rx"], self.feed.stamps, time.time_ns(),
+                                             idle_ns)
             self.pipeline.push(tables["rx"], tables["tx"], tables["boot"], end)
             self.pipeline.close()
         except Exception as err:  # the recorder goes on: say why the live output stopped
@@ -311,7 +341,9 @@ class LiveThread(threading.Thread):
         for run in self.pipeline.runs:
             for k, v in run.timer.seconds.items():
                 stages[k] = stages.get(k, 0.0) + v
-        return (f"live pipeline: {len(per_run)} runs, p50 {np.percentile(per_run, 50):.1f} ms, "
+        return (f"live pipeline: {len(per_run)} runs (and {len(self.skipped_s)} windows "
+                f"without one, {sum(self.skipped_s):.2f} s), "
+                f"p50 {np.percentile(per_run, 50):.1f} ms, "
                 f"p99 {np.percentile(per_run, 99):.1f} ms per run; seconds: "
                 + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
 

@@ -90,12 +90,14 @@ class LiveStatus:
 @dataclass(frozen=True)
 class LiveReport:
     """The live process's final status, every fix's latency (first report -> published,
-    ms), every batch's input lag (read -> the process's feed, ms) and its cost line."""
+    ms), every batch's input lag (read -> the process's feed, ms), its cost line, and per
+    stage of a fix (:data:`~workbench.replay.live_stages.STAGES`) each traced fix's ms."""
 
     status: LiveStatus
     latency_ms: np.ndarray = field(default_factory=lambda: np.empty(0))
     input_lag_ms: np.ndarray = field(default_factory=lambda: np.empty(0))
     cost_line: str = ""
+    stages_ms: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 # --- the live process -----------------------------------------------------------------
@@ -162,7 +164,7 @@ def _serve(spec: LiveSpec, inbox: Connection, back: _Back) -> None:
     final = pipeline.outputs.close()
     lag = np.array(feed.input_lag_ns, dtype=np.int64) * 1e-6
     back.send("final", LiveReport(_status(thread, final), pipeline.latency_ms(), lag,
-                                  thread.cost_line()))
+                                  thread.cost_line(), pipeline.stages.ms()))
 
 
 def _open(spec: LiveSpec) -> LivePipeline:
@@ -196,8 +198,9 @@ def _receive(inbox: Connection, feed: LiveFeed, thread: LiveThread, back: _Back)
                 return
             if items is None:
                 return
-            for gateway, t_ns, events in items:
-                feed.put(Batch(gateway, t_ns, events))
+            sent_ns, batches = items
+            for gateway, t_ns, events, put_ns in batches:
+                feed.put(Batch(gateway, t_ns, events), (put_ns, sent_ns))
         if time.monotonic() >= next_status:
             back.send("status", _status(thread, thread.pipeline.outputs.counts()))
             next_status = time.monotonic() + STATUS_S
@@ -241,7 +244,7 @@ class LiveProcess:
         self.error: str | None = None
         self.dropped_batches = 0
         self.dropped_lines = 0
-        self._pending: deque[Batch] = deque()
+        self._pending: deque[tuple[Batch, int]] = deque()  # with the time it was put
         self._cond = threading.Condition()
         self._closing = False
         self._gone = False
@@ -296,12 +299,13 @@ class LiveProcess:
         waits: when the queue is full the oldest batch is dropped and counted."""
         if self._gone:
             return
+        now = time.time_ns()
         with self._cond:
             if len(self._pending) >= self.capacity:
-                old = self._pending.popleft()
+                old, _ = self._pending.popleft()
                 self.dropped_batches += 1
                 self.dropped_lines += old.n_events
-            self._pending.append(batch)
+            self._pending.append((batch, now))
             self._cond.notify()
 
     def _send_loop(self) -> None:
@@ -314,7 +318,8 @@ class LiveProcess:
                 closing = self._closing
             try:
                 if items:
-                    self._inbox.send([(b.gateway, b.t_ns, dict(b.events)) for b in items])
+                    self._inbox.send((time.time_ns(), [(b.gateway, b.t_ns, dict(b.events), put)
+                                                       for b, put in items]))
                 if closing and not self._pending:
                     self._inbox.send(None)
                     return
