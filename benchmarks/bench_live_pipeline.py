@@ -9,7 +9,11 @@ the clock, measurement, solve and output stages (mean, and median / p99 over the
 the latency the pipeline's own logic gives (session time of the run that publishes a fix -
 host time of its first report).
 
+``--encode`` adds the MQTT sink's encoding (``encode_fixes``, the messages' JSON) to the
+publish stage, as the recorder's live process does it before queueing the messages.
+
 Run: python benchmarks/bench_live_pipeline.py [--seconds 10] [--period-ms 10] [--config X] [--cpu]
+     [--encode]
 """
 
 from __future__ import annotations
@@ -29,7 +33,9 @@ from bench_record import scenario_text  # noqa: E402
 import workbench.pipelines.output as output  # noqa: E402
 import workbench.replay.live as live  # noqa: E402
 from workbench.gateway.ingest import Batch, GatewayIngest  # noqa: E402
+from workbench.live.fixes import encode_fixes  # noqa: E402
 from workbench.live.outputs import LiveOutputs  # noqa: E402
+from workbench.model.sinks import SinkCounts  # noqa: E402
 from workbench.replay.live_stages import stages_line  # noqa: E402
 from workbench.sim.scenario import parse_scenario  # noqa: E402
 from workbench.sim.session import deliver_world  # noqa: E402
@@ -43,6 +49,8 @@ def main() -> None:
     ap.add_argument("--config", type=Path)
     ap.add_argument("--cpu", action="store_true",
                     help="time in this thread's CPU time, steadier than wall time under load")
+    ap.add_argument("--encode", action="store_true",
+                    help="encode each fix's MQTT message in the publish stage")
     args = ap.parse_args()
     clock = time.thread_time if args.cpu else time.perf_counter
     if args.cpu:  # the stages' timer too
@@ -53,7 +61,8 @@ def main() -> None:
     reads = sorted((t, gw, data) for gw, s in streams.items() for t, data in s.chunks)
     ingest = {gw: GatewayIngest(gw, gw) for gw in streams}
     feed = live.LiveFeed()
-    pipe = live.LivePipeline(sc.survey, ["tdoa-kf"], LiveOutputs([]), args.config)
+    sinks = [_EncodingSink()] if args.encode else []
+    pipe = live.LivePipeline(sc.survey, ["tdoa-kf"], LiveOutputs(sinks), args.config)
     run = pipe.runs[0]
     session_ns = [0]
     live.time.time_ns = lambda: session_ns[0]  # type: ignore[attr-defined]  # publish: session time
@@ -97,6 +106,24 @@ def main() -> None:
     print(f"  latency of the pipeline's logic (session time): p50 {np.percentile(lat, 50):.0f} "
           f"ms, p99 {np.percentile(lat, 99):.0f} ms, max {lat.max():.0f} ms")
     print("  " + stages_line(pipe.stages.ms()).replace("live stages", "stages (session time)"))
+
+
+class _EncodingSink:
+    """A sink that encodes each fix's MQTT message (the JSON) and sends it nowhere."""
+
+    name = "encode only"
+
+    def __init__(self) -> None:
+        self.sent = 0
+
+    def offer(self, estimates: object) -> None:
+        self.sent += len(encode_fixes(estimates))  # type: ignore[arg-type]
+
+    def counts(self) -> SinkCounts:
+        return SinkCounts(self.name, self.sent, 0, 0, True)
+
+    def close(self, timeout_s: float) -> SinkCounts:
+        return self.counts()
 
 
 if __name__ == "__main__":

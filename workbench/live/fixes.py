@@ -82,13 +82,10 @@ def _check_columns(estimates: pd.DataFrame) -> None:
         )
 
 
-def _strings(column: pd.Series) -> list[str]:
-    """Return a string (or categorical) column as a list of str, decoding categories once."""
-    values = column.array
-    if isinstance(values, pd.Categorical):
-        names = np.array([str(c) for c in values.categories] + ["nan"], dtype=object)
-        return names[values.codes].tolist()  # type: ignore[no-any-return]  # code -1: "nan"
-    return [str(v) for v in values]
+def _strings(values: np.ndarray) -> list[str]:
+    """Return a column of the table read as objects as a list of str (a missing category:
+    "nan")."""
+    return [str(v) for v in values.tolist()]
 
 
 def _nullable(values: np.ndarray, nulls: bool) -> list[Any]:
@@ -104,44 +101,53 @@ def _nullable(values: np.ndarray, nulls: bool) -> list[Any]:
     return out.tolist()  # type: ignore[no-any-return]
 
 
-def _floats(estimates: pd.DataFrame, names: tuple[str, ...]) -> np.ndarray:
-    """Return the columns ``names`` as an (n, len(names)) float array, NaN for absent ones.
-
-    One column at a time: selecting a list of columns costs pandas far more per batch.
-    """
-    out = np.full((len(estimates), len(names)), np.nan)
+def _floats(cols: dict[str, np.ndarray], n: int, names: tuple[str, ...]) -> np.ndarray:
+    """Return the columns ``names`` as an (n, len(names)) float array, NaN for absent ones."""
+    out = np.full((n, len(names)), np.nan)
     for j, name in enumerate(names):
-        if name in estimates.columns:
-            out[:, j] = estimates[name].to_numpy(dtype=float)
+        if name in cols:
+            out[:, j] = cols[name].astype(float)
     return out
 
 
-def _covariances(estimates: pd.DataFrame) -> np.ndarray:
+def _covariances(cols: dict[str, np.ndarray], n: int) -> np.ndarray:
     """Return the (n, 3, 3) covariance matrices in m^2, NaN where the table has no term."""
-    terms = _floats(estimates, tuple(_COV_TERMS.values()))
-    cov = np.empty((len(estimates), 3, 3))
+    terms = _floats(cols, n, tuple(_COV_TERMS.values()))
+    cov = np.empty((n, 3, 3))
     for k, (i, j) in enumerate(_COV_TERMS):
         cov[:, i, j] = cov[:, j, i] = terms[:, k]
     return cov
 
 
+def _table_columns(estimates: pd.DataFrame) -> dict[str, np.ndarray]:
+    """Return every column of ``estimates`` as an object array (numbers as Python int and
+    float, strings as str: exact).
+
+    The whole table at once: taking a column from a DataFrame costs pandas 50-100 us, and a
+    message needs 17 of them, which was most of the cost of a live run's few fixes.
+    """
+    values = estimates.to_numpy(dtype=object)
+    return {str(name): values[:, i] for i, name in enumerate(estimates.columns)}
+
+
 def _columns(estimates: pd.DataFrame, nulls: bool) -> dict[str, list[Any]]:
     """Return each message key's values for every row, as Python lists."""
-    t_ns = estimates["t_ns"].to_numpy(dtype=np.int64)
+    table, n = _table_columns(estimates), len(estimates)
+    t_ns = table["t_ns"].astype(np.int64)
     cols: dict[str, list[Any]] = {
-        "tag": _strings(estimates["tag"]),
-        "method": _strings(estimates["method"]),
+        "tag": _strings(table["tag"]),
+        "method": _strings(table["method"]),
         "t_ns": t_ns.tolist(),
         "t_s": (t_ns / 1e9).tolist(),
-        "seq": estimates["seq"].to_numpy(dtype=np.int64).tolist(),
-        "status": _strings(estimates["status"]),
-        "position_m": _nullable(_floats(estimates, ("x_m", "y_m", "z_m")), nulls),
-        "cov_m2": _nullable(_covariances(estimates), nulls),
-        "n_anchors": estimates["n_anchors"].to_numpy(dtype=np.int64).tolist(),
-        "residual_rms_m": _nullable(estimates["residual_rms_m"].to_numpy(dtype=float), nulls),
+        "seq": table["seq"].astype(np.int64).tolist(),
+        "status": _strings(table["status"]),
+        "position_m": _nullable(_floats(table, n, ("x_m", "y_m", "z_m")), nulls),
+        "cov_m2": _nullable(_covariances(table, n), nulls),
+        "n_anchors": table["n_anchors"].astype(np.int64).tolist(),
+        "residual_rms_m": _nullable(table["residual_rms_m"].astype(float), nulls),
     }
-    if VELOCITY_COLUMNS[0] in estimates.columns:
-        cols["velocity_mps"] = _nullable(_floats(estimates, VELOCITY_COLUMNS), nulls)
+    if VELOCITY_COLUMNS[0] in table:
+        cols["velocity_mps"] = _nullable(_floats(table, n, VELOCITY_COLUMNS), nulls)
     return cols
 
 
