@@ -55,9 +55,10 @@ def main() -> None:
                     "[epochs] frame_gap_ms)")
     ap.add_argument("--code", type=Path, help="run the recorder of this checkout instead")
     args = ap.parse_args()
-    env = dict(os.environ)
-    if args.code is not None:
-        env["PYTHONPATH"] = str(args.code.resolve())
+    env, cwd = dict(os.environ), None
+    if args.code is not None:  # python -m puts the working directory first on the path
+        cwd = str(args.code.resolve())
+        env["PYTHONPATH"] = cwd
     load0 = os.getloadavg()[0]
     text = scenario_text(args.seconds, args.tags, args.rate).replace(
         "read_interval_ms = 100", "read_interval_ms = 10")
@@ -82,6 +83,7 @@ def main() -> None:
         procs: list[subprocess.Popen[str]] = []
         cpu: list[float] = []
         child_cpu: list[float] = []
+        own_cpu: list[float] = []  # this process: the ptys' server, the broker, the subscriber
         children: dict[int, psutil.Process] = {}
         hold, stop = threading.Event(), threading.Event()
 
@@ -89,11 +91,11 @@ def main() -> None:
             cmd = [sys.executable, "-m", "workbench.cli.record", "--out", str(out),
                    "--survey", str(survey), "--live", args.method, "--mqtt", broker.url]
             if args.config is not None:
-                cmd += ["--config", str(args.config)]
+                cmd += ["--config", str(args.config.resolve())]
             for gw, url in urls.items():
                 cmd += ["--port", f"{gw}={url}"]
             procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                          text=True, env=env))
+                                          text=True, env=env, cwd=cwd))
 
         def played(_report: object) -> None:
             procs[0].send_signal(2)
@@ -105,11 +107,13 @@ def main() -> None:
         server.start()
         while not procs:
             time.sleep(0.01)
-        ps = psutil.Process(procs[0].pid)
+        ps, me = psutil.Process(procs[0].pid), psutil.Process()
         ps.cpu_percent(None)
+        me.cpu_percent(None)
         while server.is_alive():
             time.sleep(1.0)
             try:
+                own_cpu.append(me.cpu_percent(None))
                 cpu.append(ps.cpu_percent(None))
                 child_cpu.append(_children_cpu(ps, children))
             except psutil.NoSuchProcess:
@@ -138,7 +142,8 @@ def main() -> None:
     if cpu:
         print(f"CPU, % of one core (mean / max): recorder {np.mean(cpu):.0f} / "
               f"{np.max(cpu):.0f}, live process {np.mean(child_cpu[1:] or [0.0]):.0f} / "
-              f"{np.max(child_cpu[1:] or [0.0]):.0f}")
+              f"{np.max(child_cpu[1:] or [0.0]):.0f}; this benchmark (simulated gateways, "
+              f"broker, subscriber) {np.mean(own_cpu):.0f} / {np.max(own_cpu):.0f}")
     print("recorder summary:", *[ln for ln in stdout.splitlines() if ln.startswith("live")],
           sep="\n  ")
     if stderr.strip():

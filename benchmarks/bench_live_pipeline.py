@@ -4,7 +4,8 @@ The session of bench_live_latency.py (8 gateways, 10 tags at 50 Hz, serial reads
 is simulated, and its reads are parsed and put into a :class:`LiveFeed` in host-time order
 (with the quiet gateways' empty reads a live recorder reports); the :class:`LivePipeline`
 runs once per ``--period-ms`` of session time, on one thread, with nothing else running.
-Printed: per run, milliseconds to take the feed's window, to assemble the epochs, and for
+Printed: per run, milliseconds to take the feed's window, to note its rows' stamps (the
+stage trace, live_stages.py), to assemble the epochs, and for
 the clock, measurement, solve and output stages (mean, and median / p99 over the runs); and
 the latency the pipeline's own logic gives (session time of the run that publishes a fix -
 host time of its first report).
@@ -68,7 +69,7 @@ def main() -> None:
     live.time.time_ns = lambda: session_ns[0]  # type: ignore[attr-defined]  # publish: session time
     period = int(args.period_ms * 1e6)
     due = reads[0][0] + period
-    cost: dict[str, list[float]] = {"window": [], "run": []}
+    cost: dict[str, list[float]] = {"window": [], "trace": [], "run": []}
     per_stage: dict[str, list[float]] = {}
     for t, gw, data in reads:
         while t >= due:
@@ -77,10 +78,12 @@ def main() -> None:
             tables, end = feed.window()
             c1 = clock()
             pipe.stages.note_window(tables["rx"], feed.stamps, due, due - period)
+            c2 = clock()
             before = dict(run.timer.seconds)
             pipe.push(tables["rx"], tables["tx"], tables["boot"], end)
             cost["window"].append(c1 - c0)
-            cost["run"].append(clock() - c1)
+            cost["trace"].append(c2 - c1)
+            cost["run"].append(clock() - c2)
             for stage, total in run.timer.seconds.items():
                 per_stage.setdefault(stage, [0.0] * (len(cost["run"]) - 1)).append(
                     total - before.get(stage, 0.0))

@@ -206,13 +206,14 @@ class EpochStream:
 
     # -- one window --------------------------------------------------------------------
 
-    def push(self, rx: pd.DataFrame, tx: pd.DataFrame, boot: pd.DataFrame | None,
-             end_ns: int) -> list[StreamPart]:
+    def push(self, rx: pd.DataFrame | Columns, tx: pd.DataFrame | Columns,
+             boot: pd.DataFrame | Columns | None, end_ns: int) -> list[StreamPart]:
         """Take the rows of the window ending at ``end_ns`` and return what is ready."""
         if end_ns < self._end:
             raise MethodError("stream windows must come in time order")
         self._end = end_ns
-        return self._push(Columns(rx), Columns(tx), None if boot is None else Columns(boot))
+        return self._push(Columns.of(rx), Columns.of(tx),
+                          None if boot is None else Columns.of(boot))
 
     def _push(self, rx: Columns, tx: Columns, boot: Columns | None) -> list[StreamPart]:
         frames = rx.codes_of("frame", [Frame.RANGE.value, Frame.SYNC.value])

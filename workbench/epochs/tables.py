@@ -4,6 +4,8 @@ and :class:`Columns`, a table's columns taken once each.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pandas as pd
 
@@ -41,15 +43,40 @@ class Columns:
     and categories as much again: on a window of a few rows that overhead is the whole
     cost, so a stream step reads every column through this. ``table[name]`` is the column
     as a numpy array (read-only: shared with the DataFrame); :meth:`codes_of` and
-    :meth:`categories` read a string column's categorical codes.
+    :meth:`categories` read a string column's categorical codes. :meth:`prepared` takes
+    the columns as arrays already (a live feed's window) and builds the DataFrame
+    (:attr:`table`) only if something asks for it.
     """
 
     def __init__(self, table: pd.DataFrame) -> None:
-        self.table = table
+        self._table: pd.DataFrame | None = table
+        self._make: Callable[[], pd.DataFrame] | None = None
         self.names = frozenset(table.columns)
         self._n = len(table)
         self._values: dict[str, np.ndarray] = {}
         self._cats: dict[str, tuple[np.ndarray, list[str]]] = {}
+
+    @classmethod
+    def prepared(cls, n: int, values: dict[str, np.ndarray],
+                 cats: dict[str, tuple[np.ndarray, list[str]]],
+                 make: Callable[[], pd.DataFrame]) -> Columns:
+        """Return the columns of an ``n``-row table given as arrays: numbers in ``values``,
+        strings as (codes, category names) in ``cats``; ``make`` builds the same table as
+        a DataFrame, called only when :attr:`table` (or a string column's values) is read."""
+        self = cls.__new__(cls)
+        self._table, self._make = None, make
+        self.names = frozenset(values) | frozenset(cats)
+        self._n = n
+        self._values, self._cats = dict(values), dict(cats)
+        return self
+
+    @property
+    def table(self) -> pd.DataFrame:
+        """Return the table as a DataFrame (built now if it was given as arrays)."""
+        if self._table is None:
+            assert self._make is not None
+            self._table = self._make()
+        return self._table
 
     @classmethod
     def of(cls, table: pd.DataFrame | Columns) -> Columns:

@@ -39,6 +39,7 @@ from workbench.clocks.base import NoiseSource
 from workbench.clocks.history import traceless
 from workbench.clocks.registry import ClockModel
 from workbench.epochs.assembly import EpochStream
+from workbench.epochs.tables import Columns
 from workbench.gateway.ingest import TABLE_OF_KIND, Batch
 from workbench.live.outputs import LiveOutputs
 from workbench.logformat.tables import compact, empty_table, table_frame
@@ -118,8 +119,8 @@ class LivePipeline:
         self.keep = False  # keep every estimate (tests, uwb-live --estimates)
         self.stages = FixStages()
 
-    def push(self, rx: pd.DataFrame, tx: pd.DataFrame, boot: pd.DataFrame | None,
-             end_ns: int) -> int:
+    def push(self, rx: pd.DataFrame | Columns, tx: pd.DataFrame | Columns,
+             boot: pd.DataFrame | Columns | None, end_ns: int) -> int:
         """Return the fixes published after the window ending at ``end_ns``."""
         n = 0
         for run in self.runs:
@@ -191,10 +192,18 @@ def _sorted_rows(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return out
 
 
-def _table(table: str, cols: dict[str, np.ndarray]) -> pd.DataFrame:
-    """Return columns as the decoded log's table (strings as categoricals: the stream looks
-    its names up by their codes, and a string column would be converted at every look-up)."""
-    return table_frame(table, compact(table, [cols])) if len(cols["t_ns"]) else _empty(table)
+def _table(table: str, cols: dict[str, np.ndarray]) -> Columns:
+    """Return columns as the decoded log's table, for the stream: numbers as arrays, strings
+    as codes and categories (the stream looks its names up by their codes). The DataFrame
+    is built only if asked for: on a window of a few rows it cost as much as the rest of
+    taking the window."""
+    if not len(cols["t_ns"]):
+        return Columns(_empty(table))
+    group = compact(table, [cols])
+    values = {k: v for k, v in group.items() if isinstance(v, np.ndarray)}
+    cats = {k: (v.codes, v.categories) for k, v in group.items() if not isinstance(v, np.ndarray)}
+    return Columns.prepared(len(cols["t_ns"]), values, cats,
+                            functools.partial(table_frame, table, group))
 
 
 @functools.cache
@@ -249,7 +258,7 @@ class LiveFeed:
                 self.input_lag_ns.append(now - batch.t_ns)
         self.arrived.set()
 
-    def window(self, closing: bool = False) -> tuple[dict[str, pd.DataFrame], int]:
+    def window(self, closing: bool = False) -> tuple[dict[str, Columns], int]:
         """Return (tables, end) of the rows no later row can precede: the next window for
         :meth:`LivePipeline.push` (every row held when ``closing``)."""
         with self._lock:
@@ -274,7 +283,7 @@ class LiveFeed:
         for name in _TABLES:
             parts = [*self._held.get(name, []), *new[name]]
             if not parts:
-                ready[name] = _empty(name)
+                ready[name] = Columns(_empty(name))
                 continue
             rows = _sorted_rows(parts)
             t = rows["t_ns"]

@@ -31,6 +31,8 @@ from collections.abc import Mapping
 import numpy as np
 import pandas as pd
 
+from workbench.epochs.tables import Columns
+
 #: The stages, in order (see the module doc).
 STAGES = ("spread", "writer", "sender", "pipe", "busy", "feed", "wait", "epochs", "solve",
           "publish")
@@ -49,22 +51,23 @@ class FixStages:
         self._rows: list[tuple[int, ...]] = []
         self._pruned_ns = 0
 
-    def note_window(self, rx: pd.DataFrame, stamps: Mapping[str, np.ndarray],
+    def note_window(self, rx: pd.DataFrame | Columns, stamps: Mapping[str, np.ndarray],
                     taken_ns: int, idle_ns: int) -> None:
         """Take a window's RX rows and their stamps (:data:`STAMPS`, (n,) ns each; absent:
         the read time) as the feed handed them on at ``taken_ns``; the pipeline's previous
         run ended at ``idle_ns``."""
         if not len(rx):
             return
-        is_range = (rx["frame"] == "RANGE").to_numpy()
-        if not is_range.any():
+        table = Columns.of(rx)
+        rows = np.flatnonzero(table.codes_of("frame", ["RANGE"]) == 0)
+        if not len(rows):
             return
-        rows = np.flatnonzero(is_range)
-        t = rx["t_ns"].to_numpy()[rows]
+        t = table["t_ns"][rows]
         cols = [stamps[k][rows] if k in stamps else t for k in STAMPS]
+        codes, names = table.categories("src")
+        tags = np.array([*names, "nan"], dtype=object)[codes[rows]]
         last = self._last
-        for tag, seq, *times in zip(rx["src"].to_numpy()[rows].tolist(),
-                                    rx["seq"].to_numpy()[rows].tolist(), t.tolist(),
+        for tag, seq, *times in zip(tags.tolist(), table["seq"][rows].tolist(), t.tolist(),
                                     *(c.tolist() for c in cols)):
             key = (tag, seq)
             old = last.get(key)

@@ -24,7 +24,7 @@ def test_an_idle_read_of_a_quiet_gateway_releases_the_others_rows() -> None:
     feed.put(Batch("g2", 120, {}))  # g2 was read until 120 and had nothing
     tables, end = feed.window()
     assert end == 101 and list(tables["rx"]["t_ns"]) == [100]
-    assert str(tables["rx"]["gateway"].dtype) == "category"
+    assert str(tables["rx"].table["gateway"].dtype) == "category"
     feed.put(_rows("g2", 90))  # older than a window handed on: left out, counted
     feed.window()
     assert feed.late_rows == 1 and feed.dropped_lines == 0

@@ -52,7 +52,7 @@ def test_the_feed_hands_on_each_rows_stamps_with_it_across_windows() -> None:
     tables, _ = feed.window()
     assert tables["rx"]["t_ns"].tolist() == [100]
     assert feed.stamps["put_ns"].tolist() == [101] and feed.stamps["recv_ns"][0] >= 102
-    assert feed.window()[0]["rx"].empty and feed.stamps == {}
+    assert not len(feed.window()[0]["rx"]) and feed.stamps == {}
 
 
 def test_every_fix_of_a_live_run_is_traced_and_its_stages_are_its_latency() -> None:
