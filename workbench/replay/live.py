@@ -17,7 +17,8 @@ Latency: the stream hands a frame out once complete (every gateway that carries 
 anchors has reported it or delivered a later row; :mod:`workbench.epochs.delivery`), and
 :class:`LiveThread` runs as soon as a batch arrives, so a fix comes one serial read and
 the pipeline's own time after its first report; after a frame gap and the stream's lag (two
-frame gaps) when a gateway has gone quiet. docs/recording.md, "Live".
+frame gaps) when a gateway has gone quiet. Where each fix's time went, step by step:
+:mod:`workbench.replay.live_stages`. docs/recording.md, "Live".
 """
 
 from __future__ import annotations
@@ -260,7 +261,8 @@ class LiveFeed:
 
     def window(self, closing: bool = False) -> tuple[dict[str, Columns], int]:
         """Return (tables, end) of the rows no later row can precede: the next window for
-        :meth:`LivePipeline.push` (every row held when ``closing``)."""
+        :meth:`LivePipeline.push` (every row held when ``closing``), each table's columns
+        as a :class:`~workbench.epochs.tables.Columns`."""
         with self._lock:
             batches = list(self._items)
             self._items.clear()
