@@ -1,11 +1,17 @@
 """The live feed's watermark: rows are released once every gateway has been read past them;
 a read that found nothing (an empty batch) counts, so a quiet gateway does not hold the
-others back; rows at a gateway's latest read time are released with it."""
+others back; rows at a gateway's latest read time are released with it. Its windows' columns
+(arrays, no DataFrame) give the stream the fixes a DataFrame gives."""
 
 from __future__ import annotations
 
+import pandas as pd
+
+from tests.support.paths import SAMPLES
 from workbench.gateway.ingest import Batch, GatewayIngest
-from workbench.replay.live import LiveFeed
+from workbench.live.outputs import LiveOutputs
+from workbench.logformat.reader import iter_raw, read_survey
+from workbench.replay.live import LiveFeed, LivePipeline
 
 LINE = b"$UWB,1,A1,13,RX,RANGE,T3,1,8219833489,-85.0,-86.9,-3.151*38B1\r\n"
 
@@ -28,3 +34,28 @@ def test_an_idle_read_of_a_quiet_gateway_releases_the_others_rows() -> None:
     feed.put(_rows("g2", 90))  # older than a window handed on: left out, counted
     feed.window()
     assert feed.late_rows == 1 and feed.dropped_lines == 0
+
+
+def test_the_feeds_arrays_give_the_fixes_of_the_same_windows_as_dataframes() -> None:
+    # the feed hands the stream its columns as arrays (Columns.prepared) and builds no
+    # DataFrame: the fixes are those of the same windows handed on as DataFrames, to the bit
+    log = SAMPLES / "paper-tdoa-100ms.mcap"
+    survey = read_survey(log)
+    assert survey is not None
+    feed = LiveFeed()
+    arrays, frames = (LivePipeline(survey, ["tdoa-kf"], LiveOutputs([])) for _ in range(2))
+    arrays.keep = frames.keep = True
+    ingests: dict[str, GatewayIngest] = {}
+    t0 = None
+    for chunk in iter_raw(log):
+        t0 = chunk.t_ns if t0 is None else t0
+        if chunk.t_ns - t0 > 4_000_000_000:
+            break
+        ing = ingests.setdefault(chunk.gateway, GatewayIngest(chunk.gateway, chunk.gateway))
+        feed.put(ing.feed(chunk.t_ns, chunk.data))
+        tables, end = feed.window()
+        arrays.push(tables["rx"], tables["tx"], tables["boot"], end)
+        frames.push(tables["rx"].table, tables["tx"].table, tables["boot"].table, end)
+    assert arrays.published == frames.published > 20
+    pd.testing.assert_frame_equal(pd.concat(arrays.estimates), pd.concat(frames.estimates),
+                                  check_exact=True)
