@@ -4,12 +4,17 @@ The session of bench_live_latency.py (8 gateways, 10 tags at 50 Hz, serial reads
 is simulated, and its reads are parsed and put into a :class:`LiveFeed` in host-time order
 (with the quiet gateways' empty reads a live recorder reports); the :class:`LivePipeline`
 runs once per ``--period-ms`` of session time, on one thread, with nothing else running.
-Printed: per run, milliseconds to take the feed's window, to assemble the epochs, and for
+Printed: per run, milliseconds to take the feed's window, to note its rows' stamps (the
+stage trace, live_stages.py), to assemble the epochs, and for
 the clock, measurement, solve and output stages (mean, and median / p99 over the runs); and
 the latency the pipeline's own logic gives (session time of the run that publishes a fix -
 host time of its first report).
 
+``--encode`` adds the MQTT sink's encoding (``encode_fixes``, the messages' JSON) to the
+publish stage, as the recorder's live process does it before queueing the messages.
+
 Run: python benchmarks/bench_live_pipeline.py [--seconds 10] [--period-ms 10] [--config X] [--cpu]
+     [--encode]
 """
 
 from __future__ import annotations
@@ -29,7 +34,10 @@ from bench_record import scenario_text  # noqa: E402
 import workbench.pipelines.output as output  # noqa: E402
 import workbench.replay.live as live  # noqa: E402
 from workbench.gateway.ingest import Batch, GatewayIngest  # noqa: E402
+from workbench.live.fixes import encode_fixes  # noqa: E402
 from workbench.live.outputs import LiveOutputs  # noqa: E402
+from workbench.model.sinks import SinkCounts  # noqa: E402
+from workbench.replay.live_stages import stages_line  # noqa: E402
 from workbench.sim.scenario import parse_scenario  # noqa: E402
 from workbench.sim.session import deliver_world  # noqa: E402
 from workbench.sim.world import simulate  # noqa: E402
@@ -42,6 +50,8 @@ def main() -> None:
     ap.add_argument("--config", type=Path)
     ap.add_argument("--cpu", action="store_true",
                     help="time in this thread's CPU time, steadier than wall time under load")
+    ap.add_argument("--encode", action="store_true",
+                    help="encode each fix's MQTT message in the publish stage")
     args = ap.parse_args()
     clock = time.thread_time if args.cpu else time.perf_counter
     if args.cpu:  # the stages' timer too
@@ -52,13 +62,14 @@ def main() -> None:
     reads = sorted((t, gw, data) for gw, s in streams.items() for t, data in s.chunks)
     ingest = {gw: GatewayIngest(gw, gw) for gw in streams}
     feed = live.LiveFeed()
-    pipe = live.LivePipeline(sc.survey, ["tdoa-kf"], LiveOutputs([]), args.config)
+    sinks = [_EncodingSink()] if args.encode else []
+    pipe = live.LivePipeline(sc.survey, ["tdoa-kf"], LiveOutputs(sinks), args.config)
     run = pipe.runs[0]
     session_ns = [0]
     live.time.time_ns = lambda: session_ns[0]  # type: ignore[attr-defined]  # publish: session time
     period = int(args.period_ms * 1e6)
     due = reads[0][0] + period
-    cost: dict[str, list[float]] = {"window": [], "run": []}
+    cost: dict[str, list[float]] = {"window": [], "trace": [], "run": []}
     per_stage: dict[str, list[float]] = {}
     for t, gw, data in reads:
         while t >= due:
@@ -66,10 +77,13 @@ def main() -> None:
             c0 = clock()
             tables, end = feed.window()
             c1 = clock()
+            pipe.stages.note_window(tables["rx"], feed.stamps, due, due - period)
+            c2 = clock()
             before = dict(run.timer.seconds)
             pipe.push(tables["rx"], tables["tx"], tables["boot"], end)
             cost["window"].append(c1 - c0)
-            cost["run"].append(clock() - c1)
+            cost["trace"].append(c2 - c1)
+            cost["run"].append(clock() - c2)
             for stage, total in run.timer.seconds.items():
                 per_stage.setdefault(stage, [0.0] * (len(cost["run"]) - 1)).append(
                     total - before.get(stage, 0.0))
@@ -94,6 +108,25 @@ def main() -> None:
         for k, v in per_stage.items()))
     print(f"  latency of the pipeline's logic (session time): p50 {np.percentile(lat, 50):.0f} "
           f"ms, p99 {np.percentile(lat, 99):.0f} ms, max {lat.max():.0f} ms")
+    print("  " + stages_line(pipe.stages.ms()).replace("live stages", "stages (session time)"))
+
+
+class _EncodingSink:
+    """A sink that encodes each fix's MQTT message (the JSON) and sends it nowhere."""
+
+    name = "encode only"
+
+    def __init__(self) -> None:
+        self.sent = 0
+
+    def offer(self, estimates: object) -> None:
+        self.sent += len(encode_fixes(estimates))  # type: ignore[arg-type]
+
+    def counts(self) -> SinkCounts:
+        return SinkCounts(self.name, self.sent, 0, 0, True)
+
+    def close(self, timeout_s: float) -> SinkCounts:
+        return self.counts()
 
 
 if __name__ == "__main__":
