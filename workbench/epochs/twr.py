@@ -103,33 +103,70 @@ def build_epochs(
     """Return the epochs of every tag in ``ranges`` (t_ns, tag, anchor, range_m, var_m2).
 
     A NaN ``var_m2`` takes ``default_var_m2``. Epochs are ordered by time, tags interleaved.
+    The whole table is :class:`EpochBuilder` fed one window.
     """
-    if window_ns <= 0:
-        raise TwrError(f"window_ns must be positive, got {window_ns}")
-    anchors = tuple(anchors)
-    if not anchors:
-        raise TwrError("no anchors: the survey lists none")
-    df = check_ranges(ranges, anchors)
-    dropped = len(ranges) - len(df)
-    col_of = {a: i for i, a in enumerate(anchors)}
-    col = df["anchor"].astype(str).map(col_of).to_numpy(np.int64)
-    t = df["t_ns"].to_numpy(np.int64)
-    rng = df["range_m"].to_numpy(np.float64)
-    var = df["var_m2"].to_numpy(np.float64)
-    var = np.where(np.isnan(var), default_var_m2, var)
-    tags = df["tag"].astype(str).to_numpy(object)
-    n, k = len(df), len(anchors)
-    out_r, out_v = np.full((n, k), np.nan), np.full((n, k), np.nan)
-    out_age = np.full((n, k), -1, dtype=np.int64)
-    for tag in pd.unique(tags):
-        rows = np.flatnonzero(tags == tag)
-        src = _fill_latest(col[rows], len(rows), k)
-        have = src >= 0
-        idx = rows[np.where(have, src, 0)]
-        age = t[rows][:, None] - t[idx]
-        use = have & (age <= window_ns)
-        out_r[rows] = np.where(use, rng[idx], np.nan)
-        out_v[rows] = np.where(use, var[idx], np.nan)
-        out_age[rows] = np.where(use, age, -1)
-    seq = df["seq"].to_numpy(np.int64) if "seq" in df.columns else np.full(n, -1, dtype=np.int64)
-    return Epochs(t, tags, anchors, out_r, out_v, out_age, col, seq, dropped)
+    return EpochBuilder(anchors, window_ns=window_ns, default_var_m2=default_var_m2).push(ranges)
+
+
+@dataclass
+class _Latest:
+    """One tag's latest range per anchor column: host time (-1: none), range, variance."""
+
+    t_ns: np.ndarray
+    range_m: np.ndarray
+    var_m2: np.ndarray
+
+    @classmethod
+    def empty(cls, k: int) -> _Latest:
+        return cls(np.full(k, -1, dtype=np.int64), np.full(k, np.nan), np.full(k, np.nan))
+
+
+class EpochBuilder:
+    """Fix epochs window by window: each tag's latest range per anchor is carried, so an
+    epoch early in a window still holds the ranges of the window before (the same epochs
+    as :func:`build_epochs` over the whole table)."""
+
+    def __init__(self, anchors: Sequence[str], *, window_ns: int = DEFAULT_WINDOW_NS,
+                 default_var_m2: float = 0.05**2) -> None:
+        if window_ns <= 0:
+            raise TwrError(f"window_ns must be positive, got {window_ns}")
+        self.anchors = tuple(anchors)
+        if not self.anchors:
+            raise TwrError("no anchors: the survey lists none")
+        self.window_ns, self.default_var_m2 = int(window_ns), default_var_m2
+        self._col_of = {a: i for i, a in enumerate(self.anchors)}
+        self._latest: dict[str, _Latest] = {}
+
+    def push(self, ranges: pd.DataFrame) -> Epochs:
+        """Return the epochs of this window's ranges (later than the windows' before)."""
+        df = check_ranges(ranges, self.anchors)
+        dropped = len(ranges) - len(df)
+        col = df["anchor"].astype(str).map(self._col_of).to_numpy(np.int64)
+        t = df["t_ns"].to_numpy(np.int64)
+        rng = df["range_m"].to_numpy(np.float64)
+        var = df["var_m2"].to_numpy(np.float64)
+        var = np.where(np.isnan(var), self.default_var_m2, var)
+        tags = df["tag"].astype(str).to_numpy(object)
+        n, k = len(df), len(self.anchors)
+        out_r, out_v = np.full((n, k), np.nan), np.full((n, k), np.nan)
+        out_age = np.full((n, k), -1, dtype=np.int64)
+        for tag in pd.unique(tags):
+            rows = np.flatnonzero(tags == tag)
+            last = self._latest.setdefault(tag, _Latest.empty(k))
+            src = _fill_latest(col[rows], len(rows), k)
+            here = src >= 0
+            idx = rows[np.where(here, src, 0)]
+            t_src = np.where(here, t[idx], last.t_ns)
+            have = here | (last.t_ns >= 0)
+            age = t[rows][:, None] - t_src
+            use = have & (age <= self.window_ns)
+            out_r[rows] = np.where(use, np.where(here, rng[idx], last.range_m), np.nan)
+            out_v[rows] = np.where(use, np.where(here, var[idx], last.var_m2), np.nan)
+            out_age[rows] = np.where(use, age, -1)
+            newest = here[-1]
+            last.t_ns = np.where(newest, t_src[-1], last.t_ns)
+            last.range_m = np.where(newest, rng[idx[-1]], last.range_m)
+            last.var_m2 = np.where(newest, var[idx[-1]], last.var_m2)
+        seq = (df["seq"].to_numpy(np.int64) if "seq" in df.columns
+               else np.full(n, -1, dtype=np.int64))
+        return Epochs(t, tags, self.anchors, out_r, out_v, out_age, col, seq, dropped)

@@ -149,6 +149,20 @@ def _previous_full(full_ok: np.ndarray, p: np.ndarray, fallback: np.ndarray) -> 
     return np.where((before >= 0)[:, None], p[np.maximum(before, 0)], fallback)
 
 
+@dataclass(frozen=True, slots=True)
+class History:
+    """What a track's next fixes start from: the last ok fix (d,), and the last ok fix with
+    dims + 1 ranges (d,) (the batched solver's two-anchor start), each None before one."""
+
+    last_m: np.ndarray | None = None
+    last_full_m: np.ndarray | None = None
+
+    @classmethod
+    def start(cls, cfg: HistoryConfig, dims: int) -> History:
+        """Return the history before a track's first row: the configured start, if any."""
+        return cls(_first_start(cfg, dims))
+
+
 def solve_with_history(
     anchors_m: np.ndarray,
     ranges_m: np.ndarray,
@@ -166,10 +180,27 @@ def solve_with_history(
     rows in one call, and the batched solver the two-anchor rows in one call per anchor
     pair, started from the last full fix; the mirror choice is sequential for all.
     """
+    return solve_carried(anchors_m, ranges_m, cfg, History.start(cfg, dims), dims=dims,
+                         sigma_m=sigma_m)[0]
+
+
+def solve_carried(
+    anchors_m: np.ndarray,
+    ranges_m: np.ndarray,
+    cfg: HistoryConfig,
+    history: History,
+    *,
+    dims: int = 2,
+    sigma_m: float | np.ndarray = 0.05,
+) -> tuple[FixBatch, History]:
+    """Return (:func:`solve_with_history`'s fixes of these rows started from ``history``,
+    the history after them): a track solved in pieces, each piece's history handed to the
+    next, gives the fixes of one call."""
     pb = prepare(anchors_m, ranges_m, dims=dims, sigma_m=sigma_m)
     solver = Solver(cfg.solver)
     bnd = check_bounds(cfg.bounds_m, dims)
-    last = _first_start(cfg, dims)
+    first = _first_start(cfg, dims)
+    last = history.last_m
     n_meas = pb.mask.sum(axis=1)
     p = np.full((len(n_meas), dims), np.nan)
     status = np.full(len(n_meas), FixStatus.TOO_FEW_MEASUREMENTS.value, dtype=STATUS_DTYPE)
@@ -180,11 +211,15 @@ def solve_with_history(
         p[full], status[full] = fb.xyz_m[:, :dims], fb.status
     if solver is Solver.CLOSED:
         two[:] = False
+    full_ok = full & (status == FixStatus.OK.value)
+    last_full = history.last_full_m
     raw, conv = np.full_like(p, np.nan), np.zeros(len(p), dtype=bool)
     if solver is Solver.BATCHED and two.any():
-        fallback = _default_start(last, bnd, pb)
-        x0 = _previous_full(full & (status == FixStatus.OK.value), p, fallback)
+        fallback = last_full if last_full is not None else _default_start(first, bnd, pb)
+        x0 = _previous_full(full_ok, p, fallback)
         raw[two], conv[two] = _batched_two_anchor(pb, np.flatnonzero(two), x0[two], bnd)
+    if full_ok.any():
+        last_full = p[np.flatnonzero(full_ok)[-1]].copy()
     for i in np.flatnonzero(full | two):
         m = pb.mask[i]
         if full[i] and not vector:
@@ -206,7 +241,7 @@ def solve_with_history(
                 continue  # a fix on the anchors' line tells no side: keep the history
         if status[i] == FixStatus.OK.value:
             last = p[i]
-    return finish(pb, p, status)
+    return finish(pb, p, status), History(None if last is None else last.copy(), last_full)
 
 
 def _default_start(last: np.ndarray | None, bnd: Bounds | None, pb: Problem) -> np.ndarray:

@@ -28,6 +28,7 @@ afterwards; a reacquisition or a velocity restart is a boundary it does not cros
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -163,103 +164,160 @@ def run_ekf(
     range_m, var_m2 (n,); x0_m (3,) the starting position (the filter starts at rest, with
     zero range bias, at t_ns[0]). A rejected range gives status "residual_gate" and no
     position; after a gap over ``max_dt_s`` the velocity is reset to rest. ``smooth``: the
-    fixes are the RTS-smoothed states.
+    fixes are the RTS-smoothed states. The whole track is :class:`TwrEkf` fed once.
     """
-    cfg = cfg or EkfConfig()
-    a = np.asarray(anchors_m, dtype=np.float64)[:, :dims]
-    n, nx = len(t_ns), 2 * dims + cfg.has_bias
-    x = np.zeros(nx)
-    x[:dims] = np.asarray(x0_m, dtype=np.float64)[:dims]
-    if not np.isfinite(x).all():
-        raise TwrError(f"twr-ekf: start position {x0_m!r} is not finite")
-    p = _initial_cov(dims, cfg)
-    xyz, cov = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
-    innov, bias, bias_sd = np.full(n, np.nan), np.zeros(n), np.zeros(n)
-    status = np.full(n, FixStatus.OK.value, dtype=STATUS_DTYPE)
-    gated_run = reacquire = 0
-    t = np.asarray(t_ns, dtype=np.int64)
-    h = np.zeros(nx)
-    if cfg.has_bias:
-        h[-1] = 1.0
-    hist = _History(n, nx) if smooth else None
-    for i in range(n):
-        dt_s = (int(t[i]) - int(t[i - 1])) * 1e-9 if i else 0.0
-        if hist is not None:
-            hist.before(i, x, p, dt_s, dims, cfg)
-        x, p = _predict(x, p, dt_s, dims, cfg)
-        if hist is not None:
-            hist.predicted(i, x, p)
-        diff = x[:dims] - a[anchor_idx[i]]
-        dist = max(float(np.sqrt(diff @ diff)), 1e-9)
-        h[:dims] = diff / dist
-        y = float(range_m[i]) - dist - (x[-1] if cfg.has_bias else 0.0)
-        s = float(h @ p @ h) + float(var_m2[i])
-        innov[i] = abs(y)
-        if gated_run >= cfg.reset_after:  # lost: reopen the position, reacquire
-            p = _reopened(p, dims, cfg)
+    ekf = TwrEkf(anchors_m, x0_m, dims=dims, cfg=cfg, history=smooth)
+    track, steps = ekf.run(t_ns, anchor_idx, range_m, var_m2)
+    return track if steps is None else smoothed(track, steps, ekf.cfg, dims)
+
+
+class EkfSteps(NamedTuple):
+    """The filter's predictions and posteriors per range, for the RTS smoother: x_p, x_f
+    (n, nx), p_p, p_f (n, nx, nx), the transition and noise into each range f, q
+    (n, nx, nx), and boundary (n,) where a range does not follow the one before it (the
+    track's first, a velocity restart, a reacquisition)."""
+
+    x_p: np.ndarray
+    x_f: np.ndarray
+    p_p: np.ndarray
+    p_f: np.ndarray
+    f: np.ndarray
+    q: np.ndarray
+    boundary: np.ndarray
+
+    @staticmethod
+    def concat(parts: list[EkfSteps]) -> EkfSteps:
+        """Return consecutive pieces as one."""
+        return EkfSteps(*(np.concatenate(cols) for cols in zip(*parts)))
+
+    def rows(self, sel: slice) -> EkfSteps:
+        """Return the steps at ``sel``."""
+        return EkfSteps(*(a[sel] for a in self))
+
+
+class TwrEkf:
+    """The twr-ekf filter of one tag, carried from one call of :meth:`run` to the next: the
+    state and covariance, the time of the last range, the runs of gated and reacquiring
+    ranges. Ranges fed in pieces give the track of one :func:`run_ekf` call, bit for bit."""
+
+    def __init__(self, anchors_m: np.ndarray, x0_m: np.ndarray, *, dims: int = 2,
+                 cfg: EkfConfig | None = None, history: bool = False) -> None:
+        self.cfg = cfg or EkfConfig()
+        self.dims, self.history = dims, history
+        self.anchors_m = np.asarray(anchors_m, dtype=np.float64)[:, :dims]
+        self.x = np.zeros(2 * dims + self.cfg.has_bias)
+        self.x[:dims] = np.asarray(x0_m, dtype=np.float64)[:dims]
+        if not np.isfinite(self.x).all():
+            raise TwrError(f"twr-ekf: start position {x0_m!r} is not finite")
+        self.p = _initial_cov(dims, self.cfg)
+        self.gated_run = self.reacquire = 0
+        self.t_ns: int | None = None
+
+    def run(self, t_ns: np.ndarray, anchor_idx: np.ndarray, range_m: np.ndarray,
+            var_m2: np.ndarray) -> tuple[EkfTrack, EkfSteps | None]:
+        """Return the track of these ranges (after the ones fed before; :func:`run_ekf`'s
+        arguments), and with ``history`` the steps the smoother needs."""
+        cfg, dims, a = self.cfg, self.dims, self.anchors_m
+        n, nx = len(t_ns), len(self.x)
+        x, p = self.x, self.p
+        xyz, cov = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
+        innov, bias, bias_sd = np.full(n, np.nan), np.zeros(n), np.zeros(n)
+        status = np.full(n, FixStatus.OK.value, dtype=STATUS_DTYPE)
+        gated_run, reacquire = self.gated_run, self.reacquire
+        t = np.asarray(t_ns, dtype=np.int64)
+        h = np.zeros(nx)
+        if cfg.has_bias:
+            h[-1] = 1.0
+        hist = _History(n, nx, first=self.t_ns is None) if self.history else None
+        for i in range(n):
+            before = int(t[i - 1]) if i else self.t_ns
+            dt_s = (int(t[i]) - before) * 1e-9 if before is not None else 0.0
             if hist is not None:
-                hist.boundary[i] = True
+                hist.before(i, dt_s, dims, cfg)
+            x, p = _predict(x, p, dt_s, dims, cfg)
+            if hist is not None:
+                hist.predicted(i, x, p)
+            diff = x[:dims] - a[anchor_idx[i]]
+            dist = max(float(np.sqrt(diff @ diff)), 1e-9)
+            h[:dims] = diff / dist
+            y = float(range_m[i]) - dist - (x[-1] if cfg.has_bias else 0.0)
             s = float(h @ p @ h) + float(var_m2[i])
-            reacquire = cfg.reset_after
-        if reacquire:  # the next reset_after ranges are taken ungated, at full weight
-            reacquire -= 1
-            z = 0.0
-        elif y * y > cfg.gate_sigma**2 * s:
-            gated_run += 1
-            status[i] = FixStatus.RESIDUAL_GATE.value
-            bias[i], bias_sd[i] = _bias_of(x, p, cfg)
+            innov[i] = abs(y)
+            if gated_run >= cfg.reset_after:  # lost: reopen the position, reacquire
+                p = _reopened(p, dims, cfg)
+                if hist is not None:
+                    hist.boundary[i] = True
+                s = float(h @ p @ h) + float(var_m2[i])
+                reacquire = cfg.reset_after
+            if reacquire:  # the next reset_after ranges are taken ungated, at full weight
+                reacquire -= 1
+                z = 0.0
+            elif y * y > cfg.gate_sigma**2 * s:
+                gated_run += 1
+                status[i] = FixStatus.RESIDUAL_GATE.value
+                bias[i], bias_sd[i] = _bias_of(x, p, cfg)
+                if hist is not None:
+                    hist.filtered(i, x, p)
+                continue
+            else:
+                z = abs(y) / np.sqrt(s)
+            gated_run = 0
+            var = _huber_var(float(var_m2[i]), s, z, cfg.huber_k)
+            x, p = _update(x, p, h, y, var)
             if hist is not None:
                 hist.filtered(i, x, p)
-            continue
-        else:
-            z = abs(y) / np.sqrt(s)
-        gated_run = 0
-        var = _huber_var(float(var_m2[i]), s, z, cfg.huber_k)
-        x, p = _update(x, p, h, y, var)
-        if hist is not None:
-            hist.filtered(i, x, p)
-        xyz[i, :dims] = x[:dims]
-        cov[i, :dims, :dims] = p[:dims, :dims]
-        bias[i], bias_sd[i] = _bias_of(x, p, cfg)
-    n_meas = (status == FixStatus.OK.value).astype(np.int64)
-    if hist is not None:
-        xs, ps = hist.smoothed()
-        ok = status == FixStatus.OK.value
-        xyz[ok, :dims], cov[ok, :dims, :dims] = xs[ok, :dims], ps[ok, :dims, :dims]
-        bias = np.where(ok, xs[:, -1], bias) if cfg.has_bias else bias
-    fixes = FixBatch(xyz, cov, np.where(n_meas == 1, innov, np.nan), n_meas, status)
-    return EkfTrack(fixes, bias, bias_sd)
+            xyz[i, :dims] = x[:dims]
+            cov[i, :dims, :dims] = p[:dims, :dims]
+            bias[i], bias_sd[i] = _bias_of(x, p, cfg)
+        self.x, self.p, self.gated_run, self.reacquire = x, p, gated_run, reacquire
+        if n:
+            self.t_ns = int(t[-1])
+        n_meas = (status == FixStatus.OK.value).astype(np.int64)
+        fixes = FixBatch(xyz, cov, np.where(n_meas == 1, innov, np.nan), n_meas, status)
+        return EkfTrack(fixes, bias, bias_sd), None if hist is None else hist.steps()
+
+
+def smoothed(track: EkfTrack, steps: EkfSteps, cfg: EkfConfig, dims: int) -> EkfTrack:
+    """Return the track with the RTS-smoothed states of its ok fixes (``steps`` its
+    filter's, the same rows)."""
+    xs, ps = rts_smooth(steps.x_f[None], steps.p_f[None], steps.x_p[None], steps.p_p[None],
+                        steps.f[None], steps.q[None], steps.boundary[None])
+    xs, ps = xs[0], ps[0]
+    f = track.fixes
+    ok = f.status == FixStatus.OK.value
+    xyz, cov = f.xyz_m.copy(), f.cov_m2.copy()
+    xyz[ok, :dims], cov[ok, :dims, :dims] = xs[ok, :dims], ps[ok, :dims, :dims]
+    bias = np.where(ok, xs[:, -1], track.range_bias_m) if cfg.has_bias else track.range_bias_m
+    fixes = FixBatch(xyz, cov, f.residual_rms_m, f.n_meas, f.status)
+    return EkfTrack(fixes, bias, track.range_bias_sigma_m)
 
 
 class _History:
     """The filter's predictions and posteriors per range, for the RTS smoother."""
 
-    def __init__(self, n: int, nx: int) -> None:
-        self.x_p, self.x_f = np.zeros((1, n, nx)), np.zeros((1, n, nx))
-        self.p_p, self.p_f = np.zeros((1, n, nx, nx)), np.zeros((1, n, nx, nx))
-        self.f, self.q = np.tile(np.eye(nx), (1, n, 1, 1)), np.zeros((1, n, nx, nx))
+    def __init__(self, n: int, nx: int, first: bool) -> None:
+        self.x_p, self.x_f = np.zeros((n, nx)), np.zeros((n, nx))
+        self.p_p, self.p_f = np.zeros((n, nx, nx)), np.zeros((n, nx, nx))
+        self.f, self.q = np.tile(np.eye(nx), (n, 1, 1)), np.zeros((n, nx, nx))
         self.boundary = np.zeros(n, dtype=bool)
-        self.boundary[0] = True
+        if first and n:
+            self.boundary[0] = True
 
-    def before(self, i: int, x: np.ndarray, p: np.ndarray, dt_s: float, d: int,
-               cfg: EkfConfig) -> None:
+    def before(self, i: int, dt_s: float, d: int, cfg: EkfConfig) -> None:
         """Record the transition into range i (a velocity restart is a boundary)."""
         if dt_s > cfg.max_dt_s:
             self.boundary[i] = True
         elif dt_s > 0:
-            self.f[0, i], self.q[0, i] = _transition(dt_s, d, cfg)
+            self.f[i], self.q[i] = _transition(dt_s, d, cfg)
 
     def predicted(self, i: int, x: np.ndarray, p: np.ndarray) -> None:
-        self.x_p[0, i], self.p_p[0, i] = x, p
+        self.x_p[i], self.p_p[i] = x, p
 
     def filtered(self, i: int, x: np.ndarray, p: np.ndarray) -> None:
-        self.x_f[0, i], self.p_f[0, i] = x, p
+        self.x_f[i], self.p_f[i] = x, p
 
-    def smoothed(self) -> tuple[np.ndarray, np.ndarray]:
-        """Return (x (n, nx), p (n, nx, nx)) smoothed."""
-        xs, ps = rts_smooth(self.x_f, self.p_f, self.x_p, self.p_p, self.f, self.q,
-                            self.boundary[None])
-        return xs[0], ps[0]
+    def steps(self) -> EkfSteps:
+        return EkfSteps(self.x_p, self.x_f, self.p_p, self.p_f, self.f, self.q, self.boundary)
 
 
 def _bias_of(x: np.ndarray, p: np.ndarray, cfg: EkfConfig) -> tuple[float, float]:
