@@ -35,36 +35,79 @@ def _need(df: pd.DataFrame, cols: set[str], table: str) -> None:
         raise TwrError(f"{table} table lacks column(s) {', '.join(missing)}")
 
 
-def _frames(
-    df: pd.DataFrame, frame: str, peer: str, ts_name: str, extra: list[str]
-) -> pd.DataFrame:
-    sel = df[df["frame"].astype(str) == frame]
-    out = pd.DataFrame(
-        {
-            "t_ns": sel["t_ns"].to_numpy(np.int64),
-            "anchor": sel["node"].astype(str).to_numpy(object),
-            "tag": sel[peer].astype(str).to_numpy(object),
-            "seq": sel["seq"].to_numpy(np.int64),
-            ts_name: sel["ts"].to_numpy(np.int64),
-        }
-    )
-    for col in extra:
-        out[col] = sel[col].to_numpy()
-    return out.sort_values("t_ns", kind="stable").reset_index(drop=True)
+#: One frame's lines as columns: t_ns, anchor and tag (name codes), seq, ts, and extras.
+_Lines = dict[str, np.ndarray]
 
 
-def _match(left: pd.DataFrame, right: pd.DataFrame, max_ns: int) -> pd.DataFrame:
-    right = right.rename(columns={"t_ns": "t_match_ns"})
-    return pd.merge_asof(
-        left,
-        right,
-        left_on="t_ns",
-        right_on="t_match_ns",
-        by=["anchor", "tag", "seq"],
-        direction="backward",
-        tolerance=max_ns,
-        allow_exact_matches=True,
-    )
+class _Names:
+    """Integer codes of the anchor and tag names, kept from window to window."""
+
+    def __init__(self) -> None:
+        self.code: dict[str, int] = {}
+        self.names: list[str] = []
+
+    def of(self, col: pd.Series, rows: np.ndarray) -> np.ndarray:
+        """Return the code of each value of ``col`` at ``rows`` (its string, "nan" when
+        missing)."""
+        cat = col if isinstance(col.dtype, pd.CategoricalDtype) else col.astype("category")
+        cats = [*map(str, cat.cat.categories), "nan"]
+        lut = np.array([self.code.setdefault(c, len(self.code)) for c in cats], dtype=np.int64)
+        if len(self.names) < len(self.code):
+            self.names.extend(list(self.code)[len(self.names):])
+        return lut[cat.cat.codes.to_numpy()[rows]]  # code -1 (missing) takes the last, "nan"
+
+    def strings(self, codes: np.ndarray) -> pd.Categorical:
+        """Return the names of ``codes`` as a Categorical (categories sorted)."""
+        return pd.Categorical(np.array(self.names, dtype=object)[codes])
+
+
+def _frames(df: pd.DataFrame, frame: str, peer: str, extra: list[str], names: _Names) -> _Lines:
+    """Return the ``frame`` lines of ``df`` in host-time order (stable)."""
+    col = df["frame"]
+    if isinstance(col.dtype, pd.CategoricalDtype):  # compare codes, not a string per row
+        cats = [str(c) for c in col.cat.categories]
+        is_frame = col.cat.codes.to_numpy() == (cats.index(frame) if frame in cats else -2)
+    else:
+        is_frame = (col.astype(str) == frame).to_numpy()
+    rows = np.flatnonzero(is_frame)
+    t = df["t_ns"].to_numpy(np.int64)[rows]
+    order = np.argsort(t, kind="stable")
+    rows = rows[order]
+    out = {"t_ns": t[order], "anchor": names.of(df["node"], rows),
+           "tag": names.of(df[peer], rows), "seq": df["seq"].to_numpy(np.int64)[rows],
+           "ts": df["ts"].to_numpy(np.int64)[rows]}
+    out.update({c: df[c].to_numpy()[rows] for c in extra})
+    return out
+
+
+def _keys(*lines: _Lines) -> list[np.ndarray]:
+    """Return one integer per line of each set naming its (anchor, tag, seq)."""
+    rows = np.concatenate([np.column_stack([x["anchor"], x["tag"], x["seq"]]) for x in lines])
+    kid = np.unique(rows, axis=0, return_inverse=True)[1].ravel() if len(rows) else \
+        np.empty(0, dtype=np.int64)
+    return np.split(kid, np.cumsum([len(x["t_ns"]) for x in lines])[:-1])
+
+
+def _match(f_t: np.ndarray, f_key: np.ndarray, r_t: np.ndarray, r_key: np.ndarray,
+           max_ns: int) -> np.ndarray:
+    """Return per left line the index of the latest right line of its key at or before it
+    and at most ``max_ns`` older (-1: none): ``pd.merge_asof(direction="backward")``'s."""
+    n_r = len(r_t)
+    t = np.concatenate([r_t, f_t])
+    key = np.concatenate([r_key, f_key])
+    left = np.concatenate([np.zeros(n_r, dtype=bool), np.ones(len(f_t), dtype=bool)])
+    order = np.lexsort((left, t, key))  # a right line at the same time comes first
+    pos = np.arange(len(order))
+    last = np.maximum.accumulate(np.where(left[order], -1, pos)) if len(order) else pos
+    key_sorted = key[order]
+    ok = last >= np.searchsorted(key_sorted, key_sorted, "left")  # within the same key
+    hit = np.where(ok, order[np.maximum(last, 0)], -1)
+    out = np.full(len(f_t), -1, dtype=np.int64)
+    at = left[order]
+    out[order[at] - n_r] = hit[at]
+    late = (out >= 0) & (f_t - r_t[np.maximum(out, 0)] > max_ns)
+    out[late] = -1
+    return out
 
 
 def assemble_exchanges(
@@ -95,54 +138,71 @@ class ExchangeStream:
 
     def __init__(self, max_exchange_ns: int = DEFAULT_MAX_EXCHANGE_NS) -> None:
         self.max_exchange_ns = int(max_exchange_ns)
-        self._polls: pd.DataFrame | None = None
-        self._resps: pd.DataFrame | None = None
-        self._used: pd.DataFrame | None = None
+        self._names = _Names()
+        self._polls: _Lines | None = None
+        self._resps: _Lines | None = None
+        #: (anchor, tag, seq, poll_rx, t_poll_ns) of the exchanges whose POLL is carried.
+        self._used = np.empty((0, 5), dtype=np.int64)
         #: FINAL lines seen, and exchanges handed out.
         self.finals = 0
         self.exchanges = 0
 
     def push(self, rx: pd.DataFrame, tx: pd.DataFrame, end_ns: int | None = None
              ) -> pd.DataFrame:
-        """Return the exchanges completed by the FINALs of this window (rx and tx rows in
-        host-time order, after those of the windows before); ``end_ns`` the window's end
-        (None: the last one, nothing is carried)."""
+        """Return the exchanges completed by the FINALs of this window (rx and tx rows after
+        those of the windows before, in host time), columns :data:`EXCHANGE_COLUMNS`;
+        ``end_ns`` the window's end (None: the last one, nothing is carried)."""
         _need(rx, _RX_NEEDS, "rx")
         _need(tx, _TX_NEEDS, "tx")
-        extra = ["poll_tx_ts", "resp_rx_ts", "final_tx_ts"]
+        tags = ["poll_tx_ts", "resp_rx_ts", "final_tx_ts"]
         power = [c for c in ("rxp_dbm", "fpp_dbm") if c in rx.columns]
-        finals = _frames(rx, "FINAL", "src", "final_rx", extra + power)
-        finals = finals.rename(
-            columns={"poll_tx_ts": "poll_tx", "resp_rx_ts": "resp_rx", "final_tx_ts": "final_tx"}
-        )
-        polls = _carried(self._polls, _frames(rx, "POLL", "src", "poll_rx", []))
-        resps = _carried(self._resps, _frames(tx, "RESP", "dst", "resp_tx", []))
-        m = _match(finals, polls, self.max_exchange_ns).rename(columns={"t_match_ns": "t_poll_ns"})
-        m = _match(m, resps, self.max_exchange_ns).rename(columns={"t_match_ns": "t_resp_ns"})
-        ok = m[list(_TS_COLS)].notna().all(axis=1) & (
-            m[["poll_tx", "resp_rx", "final_tx"]] >= 0).all(axis=1)
-        ok &= m["t_poll_ns"] <= m["t_resp_ns"]
-        out = m[ok].drop_duplicates(subset=list(_KEY), keep="first")
-        out = self._unused(out)
-        self.finals += len(finals)
-        self.exchanges += len(out)
+        finals = _frames(rx, "FINAL", "src", tags + power, self._names)
+        polls = _carried(self._polls, _frames(rx, "POLL", "src", [], self._names))
+        resps = _carried(self._resps, _frames(tx, "RESP", "dst", [], self._names))
+        k_f, k_p, k_r = _keys(finals, polls, resps)
+        ip = _match(finals["t_ns"], k_f, polls["t_ns"], k_p, self.max_exchange_ns)
+        ir = _match(finals["t_ns"], k_f, resps["t_ns"], k_r, self.max_exchange_ns)
+        extras = [np.asarray(finals[c], dtype=np.float64) for c in tags]
+        ok = (ip >= 0) & (ir >= 0)
+        ok &= np.logical_and.reduce([np.isfinite(x) & (x >= 0) for x in extras])
+        t_poll, t_resp = polls["t_ns"][np.maximum(ip, 0)], resps["t_ns"][np.maximum(ir, 0)]
+        ok &= t_poll <= t_resp
+        rows = np.flatnonzero(ok)
+        poll_rx = polls["ts"][ip[rows]]
+        key = np.column_stack([finals["anchor"][rows], finals["tag"][rows], finals["seq"][rows],
+                               poll_rx, t_poll[rows]])
+        rows, key = self._first(rows, key)
+        self.finals += len(finals["t_ns"])
+        self.exchanges += len(rows)
         if end_ns is not None:  # what a FINAL at or after end_ns can still match
             horizon = int(end_ns) - self.max_exchange_ns
-            self._polls = polls[polls["t_ns"].to_numpy() >= horizon]
-            self._resps = resps[resps["t_ns"].to_numpy() >= horizon]
-            used = out[[*_KEY, "t_poll_ns"]]
-            if self._used is not None:
-                used = pd.concat([self._used, used], ignore_index=True)
-            self._used = used[used["t_poll_ns"].to_numpy() >= horizon]
-        return _typed(out)
+            self._polls = _since(polls, horizon)
+            self._resps = _since(resps, horizon)
+            used = np.concatenate([self._used, key])
+            self._used = used[used[:, 4] >= horizon]
+        out = {"t_ns": finals["t_ns"][rows], "anchor": self._names.strings(finals["anchor"][rows]),
+               "tag": self._names.strings(finals["tag"][rows]), "seq": finals["seq"][rows],
+               "poll_tx": extras[0][rows].astype(np.int64),
+               "resp_rx": extras[1][rows].astype(np.int64),
+               "final_tx": extras[2][rows].astype(np.int64),
+               "poll_rx": polls["ts"][ip[rows]], "resp_tx": resps["ts"][ir[rows]],
+               "final_rx": finals["ts"][rows]}
+        for col in ("rxp_dbm", "fpp_dbm"):
+            out[col] = (np.asarray(finals[col], dtype=np.float64)[rows] if col in finals
+                        else np.full(len(rows), np.nan))
+        return pd.DataFrame(out, columns=list(EXCHANGE_COLUMNS))
 
-    def _unused(self, out: pd.DataFrame) -> pd.DataFrame:
-        """Return the exchanges whose POLL no earlier window's exchange took."""
-        if self._used is None or not len(self._used) or not len(out):
-            return out
-        hit = out[list(_KEY)].merge(self._used[list(_KEY)].drop_duplicates(), how="left",
-                                    indicator=True)["_merge"].to_numpy() == "both"
-        return out[~hit]
+    def _first(self, rows: np.ndarray, key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return the rows (and keys) whose exchange no earlier FINAL took, this window's
+        or a carried one's (the first FINAL of an exchange wins)."""
+        both = np.concatenate([self._used, key])
+        if not len(both):
+            return rows, key
+        first = np.unique(both[:, :4], axis=0, return_index=True)[1]
+        mine = np.zeros(len(both), dtype=bool)
+        mine[first] = True
+        keep = mine[len(self._used):]
+        return rows[keep], key[keep]
 
     def report(self) -> None:
         """Log how many FINALs gave no exchange (incomplete or repeated)."""
@@ -151,29 +211,17 @@ class ExchangeStream:
                      self.finals - self.exchanges, self.finals)
 
 
-#: What names one exchange: a repeated FINAL of it matches the same POLL.
-_KEY = ("anchor", "tag", "seq", "poll_rx")
-
-
-def _carried(kept: pd.DataFrame | None, new: pd.DataFrame) -> pd.DataFrame:
+def _carried(kept: _Lines | None, new: _Lines) -> _Lines:
     """Return the carried lines then the window's (both in host-time order)."""
-    if kept is None or not len(kept):
+    if kept is None or not len(kept["t_ns"]):
         return new
-    return pd.concat([kept, new], ignore_index=True)
+    return {k: np.concatenate([kept[k], new[k]]) for k in new}
 
 
-def _typed(out: pd.DataFrame) -> pd.DataFrame:
-    """Return the exchanges in :data:`EXCHANGE_COLUMNS` with their final dtypes."""
-    out = out.copy()
-    for col in _TS_COLS:
-        out[col] = out[col].astype(np.int64)
-    for col in ("rxp_dbm", "fpp_dbm"):
-        if col not in out.columns:
-            out[col] = np.nan
-    out = out[list(EXCHANGE_COLUMNS)].reset_index(drop=True)
-    for col in ("anchor", "tag"):
-        out[col] = out[col].astype("category")
-    return out
+def _since(lines: _Lines, t_ns: int) -> _Lines:
+    """Return the lines at or after ``t_ns``."""
+    keep = lines["t_ns"] >= t_ns
+    return {k: v[keep] for k, v in lines.items()}
 
 
 def exchange_ranges(

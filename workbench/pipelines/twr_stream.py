@@ -17,7 +17,7 @@ that end; the rest wait, and :meth:`TwrStream.flush` smooths them over what is l
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,12 +28,16 @@ from workbench.epochs.twr import EpochBuilder, Epochs
 from workbench.measurements.calibration import correct_ranges
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
+from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.output import PipelineOutput, StageTimer, concat_fixes
+from workbench.pipelines.track_params import TrackMode
 from workbench.pipelines.twr_params import RangeSource, TwrParams, TwrSolver
 from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 from workbench.solvers.twoanchor import History, HistoryConfig, solve_carried
 from workbench.solvers.twr import Bounds, Solver, range_residuals_m, solve, solve_batched
 from workbench.tracks.twr_ekf import EkfConfig, EkfSteps, EkfTrack, TwrEkf, smoothed
+
+_log = logging.getLogger(__name__)
 
 Progress = Callable[[str, int, int], None]
 
@@ -368,3 +372,41 @@ def resolve_source(params: TwrParams, has_final: bool) -> RangeSource:
     if source is RangeSource.AUTO:
         return RangeSource.EXCHANGES if has_final else RangeSource.RANGES
     return source
+
+
+#: The columns of the rx and tx tables the exchanges read (the others are not decoded).
+EXCHANGE_READS = {"rx": ("node", "frame", "src", "seq", "ts", "poll_tx_ts", "resp_rx_ts",
+                         "final_tx_ts", "rxp_dbm", "fpp_dbm"),
+                  "tx": ("node", "frame", "dst", "seq", "ts")}
+
+
+class TwrWindows:
+    """A TWR method as a streamed replay's window consumer: the tables (and columns) it
+    reads, :meth:`feed` each window's tables, :meth:`flush` at the end, ``lag_ns`` how far
+    behind the window's start its fixes may be (twr-smooth's lag, else 0)."""
+
+    def __init__(self, survey: Survey, config: MethodConfig, source: RangeSource,
+                 tag: str | None = None) -> None:
+        smooth = config.track.mode is TrackMode.SMOOTH
+        self.stream = TwrStream(survey, config.twr, source, tag=tag, smooth=smooth,
+                                lag_ns=int(config.track.smooth_lag_s * 1e9))
+        self.lag_ns = self.stream.lag_ns
+        exchanges = self.stream.source is RangeSource.EXCHANGES
+        self.tables = frozenset(EXCHANGE_READS) if exchanges else frozenset({"ranges"})
+        self.columns: dict[str, tuple[str, ...]] = dict(EXCHANGE_READS) if exchanges else {}
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Return the stream's counts so far."""
+        return self.stream.counts
+
+    def feed(self, tables: Mapping[str, pd.DataFrame], end_ns: int) -> list[PipelineOutput]:
+        """Return the fixes the window ending at ``end_ns`` hands out."""
+        return [self.stream.feed(tables.get("rx"), tables.get("tx"), tables.get("ranges"),
+                                 end_ns)]
+
+    def flush(self) -> list[PipelineOutput]:
+        """Return the fixes still held when the log ends (and log the stream's summary)."""
+        out = self.stream.flush()
+        self.stream.report(_log)
+        return [out]
