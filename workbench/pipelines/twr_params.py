@@ -78,11 +78,16 @@ class TwrParams:
     range_bias_sigma_m: float = 0.2
     range_bias_walk_m_sqrt_s: float = 0.001
     huber_k: float = 1.345
+    #: twr-smooth streamed (``uwb-replay --stream``): an epoch is smoothed over the ranges of
+    #: this many seconds after it (the whole log's smoother reaches to the end). The range
+    #: bias state has a long memory, so the lag is long: docs/methods.md, "Incremental replay".
+    smooth_lag_s: float = 120.0
 
 
 _ENUMS: dict[str, type[enum.StrEnum]] = {"solver": TwrSolver, "source": RangeSource,
                                          "scheme": Scheme}
-_POSITIVE = ("sigma_m", "max_exchange_ms", "window_ms", "accel_psd_m2_s3", "gate_sigma")
+_POSITIVE = ("sigma_m", "max_exchange_ms", "window_ms", "accel_psd_m2_s3", "gate_sigma",
+             "smooth_lag_s")
 
 
 def _number(value: Any, where: str) -> float:

@@ -10,7 +10,7 @@ before it starts, how many full epochs were tried to start it). The fixes are th
 the whole-log replay, which is this stream fed one window (:func:`run_twr`).
 
 twr-smooth runs the RTS smoother as a fixed-lag pass: an epoch is handed out once the
-window's end is ``[track] smooth_lag_s`` after it, smoothed over the tag's ranges up to
+window's end is ``[twr] smooth_lag_s`` after it, smoothed over the tag's ranges up to
 that end; the rest wait, and :meth:`TwrStream.flush` smooths them over what is left.
 """
 
@@ -389,7 +389,7 @@ class TwrWindows:
                  tag: str | None = None) -> None:
         smooth = config.track.mode is TrackMode.SMOOTH
         self.stream = TwrStream(survey, config.twr, source, tag=tag, smooth=smooth,
-                                lag_ns=int(config.track.smooth_lag_s * 1e9))
+                                lag_ns=int(config.twr.smooth_lag_s * 1e9))
         self.lag_ns = self.stream.lag_ns
         exchanges = self.stream.source is RangeSource.EXCHANGES
         self.tables = frozenset(EXCHANGE_READS) if exchanges else frozenset({"ranges"})

@@ -58,7 +58,7 @@ def test_a_streamed_csv_matches_the_parquet(tmp_path: Path) -> None:
     assert (a["status"].astype(str).to_numpy() == b["status"].to_numpy()).all()
 
 
-@pytest.mark.parametrize("method", ["tdoa-meas-track", "tdoa-meas", "twr-ekf"])
+@pytest.mark.parametrize("method", ["tdoa-meas-track", "tdoa-meas"])
 def test_methods_that_need_the_whole_log_are_refused(method: str) -> None:
     with pytest.raises(MethodError, match="cannot stream"):
         replay_stream(SAMPLES / "paper-tdoa-300ms.mcap", method)
