@@ -205,10 +205,11 @@ def _measurements(ep: Epochs, fb: FixBatch, anchors_m: np.ndarray, dims: int,
 
 
 def _concat_epochs(a: Epochs, b: Epochs) -> Epochs:
-    return Epochs(*(np.concatenate([getattr(a, f), getattr(b, f)])
-                    for f in ("t_ns", "tag")), a.anchors,
-                  *(np.concatenate([getattr(a, f), getattr(b, f)])
-                    for f in ("range_m", "var_m2", "age_ns", "trigger", "seq")))
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(a, name), getattr(b, name)])
+
+    return Epochs(cat("t_ns"), cat("tag"), a.anchors, cat("range_m"), cat("var_m2"),
+                  cat("age_ns"), cat("trigger"), cat("seq"))
 
 
 class TwrStream:

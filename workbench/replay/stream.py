@@ -25,7 +25,6 @@ columns it reads.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import resource
 import time
@@ -361,8 +360,7 @@ def twr_source(path: Path, config: MethodConfig, window_ns: int) -> RangeSource:
     final = False
     if has("rx"):
         windows = iter_windows(path, window_ns, tables={"rx"}, columns={"rx": ("frame",)})
-        with contextlib.closing(windows):
-            final = any((w.table("rx")["frame"].astype(str) == "FINAL").any() for w in windows)
+        final = any((w.table("rx")["frame"].astype(str) == "FINAL").any() for w in windows)
     return resolve_source(config.twr, final)
 
 
@@ -420,8 +418,8 @@ class _TruthWait:
               ) -> list[PipelineOutput]:
         """Return the pieces, held ones first, whose tags' truth is past them (in order)."""
         if len(truth):
-            t = truth["t_ns"].to_numpy()
-            for tag, last in pd.Series(t).groupby(truth["tag"].astype(str).to_numpy()).max().items():
+            tags = truth["tag"].astype(str).to_numpy()
+            for tag, last in pd.Series(truth["t_ns"].to_numpy()).groupby(tags).max().items():
                 self._last_ns[str(tag)] = max(int(last), self._last_ns.get(str(tag), -(2**62)))
         queue, self.held = self.held + pieces, []
         for k, piece in enumerate(queue):

@@ -143,9 +143,10 @@ def _largest_move_m(got: pd.DataFrame, want: pd.DataFrame) -> float:
 
 
 def test_twr_smooth_streams_within_its_bound_at_the_default_lag(tmp_path: Path) -> None:
-    # The 120 s default lag on the 330 s sample: measured 8.4e-4 m (10 s windows; 30 s lag
-    # 5.2e-2 m, 60 s 1.9e-2 m; 30 s windows, a lag of 120 to 150 s: 4.9e-4 m): the tag's range bias, a state of long memory, carries the
-    # later ranges back. docs/methods.md, "Incremental replay".
+    # The 120 s default lag on the 330 s sample: measured 8.4e-4 m with 10 s windows (a 30 s
+    # lag 5.2e-2 m, 60 s 1.9e-2 m), 4.9e-4 m with these 30 s ones (a lag of 120 to 150 s):
+    # the tag's range bias, a state of long memory, carries the later ranges back.
+    # docs/methods.md, "Incremental replay".
     got, _ = _streamed(SAMPLE, "twr-smooth", 30.0, tmp_path)
     move = _largest_move_m(got, replay(read_log(SAMPLE), "twr-smooth").estimates)
     assert 0 < move < 2e-3  # 0 would mean it smoothed the whole track
