@@ -11,12 +11,27 @@ with 2, and the fixes taken while the tag stands still are scored (% within 10
 and 15 cm); time per fix is the solve stage's wall time over the fixes made.
 Figures are CPU seconds (process time), medians of repeats: the machine is shared
 and wall time would measure the neighbours.
+
+With --stream, part 3 alone: a TWR method replayed whole (read_log + replay + estimates
+to Parquet) and streamed (uwb-replay --stream: windows, estimates by row group) on a
+10-minute and an hour-long log of the TWR hall (8 anchors, 10 tags at 25 exchanges per
+second: 2.2 M radio events an hour), each run in a process of its own so that its peak
+resident memory is its own; missing logs are simulated into --keep first (the hour takes
+about 10 minutes):
+
+    .venv/bin/python benchmarks/bench_twr.py --stream [--keep DIR] [--method twr-ekf]
+        [--window-s 30] [--no-whole]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -128,11 +143,101 @@ def _row(log_, survey, params: TwrParams) -> None:
           f"{len(err):>7} {ref}")
 
 
+def twr_hall_text(duration_s: float, n_anchors: int = 8, n_tags: int = 10,
+                  rate_hz: float = 25.0) -> str:
+    """Return a DS-TWR scenario: anchors around a 20 x 20 m hall, tags on circles, 2-D."""
+    corners = [(0, 0), (20, 0), (20, 20), (0, 20), (10, 0), (20, 10), (10, 20), (0, 10)]
+    ids = [f"A{i + 1}" for i in range(n_anchors)]
+    lines = ["seed = 1", f"duration_s = {duration_s}", "[survey]", "version = 1",
+             'name = "bench-hall"', 'frame = "hall"', "dimensions = 2"]
+    for i, name in enumerate(ids):
+        x, y = corners[i % len(corners)]
+        lines += ["[[survey.node]]", f'id = "{name}"', 'role = "anchor"',
+                  f"position_m = [{x}, {y}, 0.0]"]
+    lines += ["[protocol]", 'kind = "twr"', f"anchors = {json.dumps(ids)}",
+              f"rate_hz = {rate_hz}", "reply_delay_us = 500"]
+    for j in range(n_tags):
+        lines += ["[[tag]]", f'id = "T{j + 1}"', 'trajectory = "circle"',
+                  "center_m = [10.0, 10.0, 0.0]", f"radius_m = {2.0 + 0.5 * j}",
+                  f"period_s = {20.0 + j}", f"slot = {j}"]
+    return "\n".join(lines) + "\n"
+
+
+#: One run of part 3 in a child process: prints its figures as one JSON line.
+CHILD = """
+import json, resource, sys, time
+from pathlib import Path
+mode, path, method, window_s, out = sys.argv[1:6]
+t0 = time.perf_counter()
+if mode == "stream":
+    from workbench.replay.stream import replay_stream
+    r = replay_stream(path, method, estimates=out, window_s=float(window_s))
+    events, fixes = r.events, r.fixes
+else:
+    from workbench.logformat.reader import read_log
+    from workbench.replay.run import replay, write_estimates
+    log = read_log(path)
+    events = len(log.rx) + len(log.tx)
+    est = replay(log, method).estimates
+    write_estimates(est, out)
+    fixes = len(est)
+wall = time.perf_counter() - t0
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps({"events": events, "fixes": fixes, "wall_s": wall, "peak_mb": peak}))
+"""
+
+
+def _child(mode: str, path: Path, method: str, window_s: float, out: Path) -> dict[str, float]:
+    done = subprocess.run([sys.executable, "-c", CHILD, mode, str(path), method, str(window_s),
+                           str(out)], check=True, capture_output=True, text=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _hall_log(minutes: int, into: Path) -> Path:
+    """Return the TWR hall log of ``minutes`` in ``into``, simulated if missing."""
+    from workbench.sim.session import run
+
+    out = into / f"twr{minutes}.mcap"
+    if not out.exists():
+        scenario = out.with_suffix(".toml")
+        scenario.write_text(twr_hall_text(60.0 * minutes))
+        t0 = time.perf_counter()
+        s = run(scenario, out)
+        print(f"simulated {s.lines:,} lines in {time.perf_counter() - t0:.0f} s -> {out}")
+    return out
+
+
+def stream_figures(args: argparse.Namespace) -> None:
+    """Print part 3: peak RSS and events/s of the whole and the streamed replay."""
+    with tempfile.TemporaryDirectory() as tmp:
+        into = args.keep or Path(tmp)
+        print(f"{args.method}, windows of {args.window_s:g} s; {os.cpu_count()} CPUs")
+        for minutes in (10, 60):
+            log = _hall_log(minutes, into)
+            modes = ("stream",) if args.no_whole else ("stream", "whole")
+            for mode in modes:
+                load = os.getloadavg()[0]
+                r = _child(mode, log, args.method, args.window_s, Path(tmp) / "est.parquet")
+                print(f"{minutes:2d} min, {mode:<6}: {r['events']:,.0f} radio events, "
+                      f"{r['fixes']:,.0f} fixes in {r['wall_s']:.1f} s = "
+                      f"{r['events'] / r['wall_s']:,.0f} events/s; peak RSS "
+                      f"{r['peak_mb']:.0f} MB (load average {load:.1f} at the start)",
+                      flush=True)
+
+
 def main() -> None:
-    """Run both parts and print their figures."""
+    """Run parts 1 and 2 (or part 3 with --stream) and print their figures."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sample", type=Path, default=Path("data_samples/paper-twr-calibration.mcap"))
+    p.add_argument("--stream", action="store_true", help="part 3 only: whole vs streamed")
+    p.add_argument("--keep", type=Path, help="part 3: the folder of the hall logs (kept)")
+    p.add_argument("--method", default="twr-ekf", help="part 3: the method")
+    p.add_argument("--window-s", type=float, default=30.0, help="part 3: the stream's window")
+    p.add_argument("--no-whole", action="store_true", help="part 3: the streamed runs only")
     args = p.parse_args()
+    if args.stream:
+        stream_figures(args)
+        return
     bench_solvers()
     if args.sample.exists():
         table1(args.sample)

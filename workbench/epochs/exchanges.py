@@ -80,12 +80,24 @@ def _frames(df: pd.DataFrame, frame: str, peer: str, extra: list[str], names: _N
     return out
 
 
+def _group_ids(rows: np.ndarray) -> np.ndarray:
+    """Return an integer per row of ``rows`` (n, c), equal for equal rows."""
+    n = len(rows)
+    if not n:
+        return np.empty(0, dtype=np.int64)
+    order = np.lexsort(rows.T[::-1])
+    ordered = rows[order]
+    new = np.ones(n, dtype=bool)
+    new[1:] = (ordered[1:] != ordered[:-1]).any(axis=1)
+    ids = np.empty(n, dtype=np.int64)
+    ids[order] = np.cumsum(new) - 1
+    return ids
+
+
 def _keys(*lines: _Lines) -> list[np.ndarray]:
     """Return one integer per line of each set naming its (anchor, tag, seq)."""
     rows = np.concatenate([np.column_stack([x["anchor"], x["tag"], x["seq"]]) for x in lines])
-    kid = np.unique(rows, axis=0, return_inverse=True)[1].ravel() if len(rows) else \
-        np.empty(0, dtype=np.int64)
-    return np.split(kid, np.cumsum([len(x["t_ns"]) for x in lines])[:-1])
+    return np.split(_group_ids(rows), np.cumsum([len(x["t_ns"]) for x in lines])[:-1])
 
 
 def _match(f_t: np.ndarray, f_key: np.ndarray, r_t: np.ndarray, r_key: np.ndarray,
@@ -198,10 +210,10 @@ class ExchangeStream:
         both = np.concatenate([self._used, key])
         if not len(both):
             return rows, key
-        first = np.unique(both[:, :4], axis=0, return_index=True)[1]
-        mine = np.zeros(len(both), dtype=bool)
-        mine[first] = True
-        keep = mine[len(self._used):]
+        ids = _group_ids(both[:, :4])
+        first = np.full(int(ids.max()) + 1, len(both))
+        np.minimum.at(first, ids, np.arange(len(both)))
+        keep = (first[ids] == np.arange(len(both)))[len(self._used):]
         return rows[keep], key[keep]
 
     def report(self) -> None:
