@@ -57,8 +57,14 @@ class _Names:
         return lut[cat.cat.codes.to_numpy()[rows]]  # code -1 (missing) takes the last, "nan"
 
     def strings(self, codes: np.ndarray) -> pd.Categorical:
-        """Return the names of ``codes`` as a Categorical (categories sorted)."""
-        return pd.Categorical(np.array(self.names, dtype=object)[codes])
+        """Return the names of ``codes`` as a Categorical (of the names present, sorted)."""
+        present = np.unique(codes)
+        names = np.array(self.names, dtype=object)[present]
+        order = np.argsort(names.astype(str), kind="stable")
+        rank = np.empty(len(present), dtype=np.int64)
+        rank[order] = np.arange(len(present))
+        return pd.Categorical.from_codes(rank[np.searchsorted(present, codes)],
+                                         categories=pd.Index(list(names[order])))
 
 
 def _frames(df: pd.DataFrame, frame: str, peer: str, extra: list[str], names: _Names) -> _Lines:

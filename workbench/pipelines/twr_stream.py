@@ -346,6 +346,8 @@ class TwrStream:
             track = self._tags[name]
             assert isinstance(track, _TagTrack)
             rows = np.flatnonzero(ep.tag == name)
+            if not rows.size or rows[0] >= n_out:
+                continue  # none of the tag's epochs goes out: its smoothing can wait
             held = track.held()
             if held is None:
                 continue
