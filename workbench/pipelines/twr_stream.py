@@ -297,6 +297,8 @@ class TwrStream:
         gave no ranges (of the tag)."""
         if self.source is RangeSource.EXCHANGES and not self.exchanges.finals:
             raise MethodError("no DS-TWR exchanges (RX FINAL lines) in this log")
+        if self.source is RangeSource.RANGES and not self._counts["ranges"]:
+            raise MethodError("neither DS-TWR exchanges (RX FINAL lines) nor a ranges table")
         if self.tag is not None and not self._tag_ranges:
             raise MethodError(f"no ranges of tag {self.tag!r}")
         self.exchanges.report()
