@@ -5,8 +5,9 @@ One anchor's gateway reports all six timestamps of an exchange with a tag
 the tag's poll_tx_ts, resp_rx_ts and final_tx_ts as extras). The three lines
 share (anchor, tag, seq); the 8-bit seq wraps every 256 exchanges of a tag, so
 host time decides: a FINAL takes the latest POLL and RESP of the same key no
-older than ``max_exchange_ns``. One ``merge_asof`` per frame does it for the whole
-log at once.
+older than ``max_exchange_ns`` (a backward ``merge_asof`` by key, written in numpy:
+one sort of the lines per window). :class:`ExchangeStream` does it window by window,
+carrying the lines a later FINAL can still match; the whole log is one window.
 """
 
 from __future__ import annotations

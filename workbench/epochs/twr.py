@@ -3,7 +3,8 @@
 Every arriving range opens an epoch of its tag at its host time; the epoch holds
 each anchor's latest range of that tag no older than ``window_ns`` (the arriving
 one included). A per-column forward fill over the time-sorted rows does it for
-the whole log at once.
+a window at once; :class:`EpochBuilder` carries each tag's latest range per anchor
+from one window to the next, and the whole log is one window.
 """
 
 from __future__ import annotations

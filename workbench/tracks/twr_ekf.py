@@ -23,6 +23,8 @@ taken ungated at full weight while the track reacquires.
 The filter is per event by nature; the matrices are at most 7 x 7, so plain numpy.
 ``smooth=True`` runs the RTS smoother (workbench/tracks/rts.py) over the whole track
 afterwards; a reacquisition or a velocity restart is a boundary it does not cross.
+:class:`TwrEkf` is the filter carried from one piece of ranges to the next (a streamed
+replay's windows), with the steps the smoother needs (:class:`EkfSteps`, :func:`smoothed`).
 """
 
 from __future__ import annotations
