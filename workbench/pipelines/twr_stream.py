@@ -35,7 +35,7 @@ from workbench.pipelines.twr_params import RangeSource, TwrParams, TwrSolver
 from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 from workbench.solvers.twoanchor import History, HistoryConfig, solve_carried
 from workbench.solvers.twr import Bounds, Solver, range_residuals_m, solve, solve_batched
-from workbench.tracks.twr_ekf import EkfConfig, EkfSteps, EkfTrack, TwrEkf, smoothed
+from workbench.tracks.twr_ekf import EkfConfig, EkfSteps, EkfTrack, TwrEkf, smoothed_many
 
 _log = logging.getLogger(__name__)
 
@@ -162,23 +162,23 @@ class _TagTrack:
             self._steps.append(steps)
         return concat_fixes([_empty(i0), track.fixes])
 
-    def held(self) -> FixBatch | None:
-        """Return the smoothed fixes of the filter's held epochs (the tag's last ones)."""
+    def held(self) -> tuple[EkfTrack, EkfSteps] | None:
+        """Return the filter's track and steps of its held epochs (the tag's last ones)."""
         if not self._steps:
             return None
-        track = EkfTrack(concat_fixes([t.fixes for t in self._track]),
-                         *(np.concatenate([getattr(t, f) for t in self._track])
-                           for f in ("range_bias_m", "range_bias_sigma_m")))
-        steps = EkfSteps.concat(self._steps)
-        self._track, self._steps = [track], [steps]
-        return smoothed(track, steps, self.cfg, self.site.dims).fixes
+        if len(self._steps) > 1:
+            track = EkfTrack(concat_fixes([t.fixes for t in self._track]),
+                             *(np.concatenate([getattr(t, f) for t in self._track])
+                               for f in ("range_bias_m", "range_bias_sigma_m")))
+            self._track, self._steps = [track], [EkfSteps.concat(self._steps)]
+        return self._track[0], self._steps[0]
 
     def drop(self, k: int) -> None:
         """Forget the filter's first ``k`` held epochs (handed out)."""
-        if k <= 0 or not self._steps:
+        held = self.held()
+        if k <= 0 or held is None:
             return
-        self.held()  # one piece of each
-        t, s = self._track[0], self._steps[0]
+        t, s = held
         keep = slice(k, None)
         self._track = [EkfTrack(_rows(t.fixes, keep), t.range_bias_m[keep],
                                 t.range_bias_sigma_m[keep])]
@@ -344,19 +344,22 @@ class TwrStream:
         ep, fb = self._held
         n_out = len(ep) if cut_ns is None else int(np.searchsorted(ep.t_ns, cut_ns, "left"))
         parts = {f: getattr(fb, f).copy() for f in _FIELDS}
+        going: list[tuple[_TagTrack, np.ndarray, tuple[EkfTrack, EkfSteps]]] = []
         for name in pd.unique(ep.tag):
             track = self._tags[name]
             assert isinstance(track, _TagTrack)
             rows = np.flatnonzero(ep.tag == name)
-            if not rows.size or rows[0] >= n_out:
-                continue  # none of the tag's epochs goes out: its smoothing can wait
             held = track.held()
-            if held is None:
-                continue
-            mine = rows[len(rows) - len(held.status):]
-            for f, arr in parts.items():
-                arr[mine] = getattr(held, f)
-            track.drop(int((mine < n_out).sum()))
+            if held is None or rows[0] >= n_out:
+                continue  # none of the tag's epochs goes out: its smoothing can wait
+            going.append((track, rows[len(rows) - len(held[1].boundary):], held))
+        if going:  # one smoother pass over the tags whose epochs go out
+            tracks = smoothed_many([h[0] for _, _, h in going], [h[1] for _, _, h in going],
+                                   going[0][0].cfg, self.site.dims)
+            for (track, mine, _), smooth in zip(going, tracks):
+                for f, arr in parts.items():
+                    arr[mine] = getattr(smooth.fixes, f)
+                track.drop(int((mine < n_out).sum()))
         done, rest = np.arange(n_out), np.arange(n_out, len(ep))
         self._held = (ep.select(rest), _rows(fb, rest))
         return self._output(ep.select(done), _rows(FixBatch(**parts), done))

@@ -282,9 +282,37 @@ class TwrEkf:
 def smoothed(track: EkfTrack, steps: EkfSteps, cfg: EkfConfig, dims: int) -> EkfTrack:
     """Return the track with the RTS-smoothed states of its ok fixes (``steps`` its
     filter's, the same rows)."""
-    xs, ps = rts_smooth(steps.x_f[None], steps.p_f[None], steps.x_p[None], steps.p_p[None],
-                        steps.f[None], steps.q[None], steps.boundary[None])
-    xs, ps = xs[0], ps[0]
+    return smoothed_many([track], [steps], cfg, dims)[0]
+
+
+def smoothed_many(tracks: list[EkfTrack], steps: list[EkfSteps], cfg: EkfConfig,
+                  dims: int) -> list[EkfTrack]:
+    """Return :func:`smoothed` of several tracks, in one RTS pass batched over them (the
+    shorter ones padded at the end with boundary steps, which the smoother does not use)."""
+    n = max(len(s.boundary) for s in steps)
+    nx = steps[0].x_f.shape[1]
+
+    def pad(name: str) -> np.ndarray:
+        first = getattr(steps[0], name)
+        out = np.full((len(steps), n, *first.shape[1:]), np.nan)
+        for b, s in enumerate(steps):
+            out[b, :len(s.boundary)] = getattr(s, name)
+        return out
+
+    boundary = np.ones((len(steps), n), dtype=bool)
+    for b, s in enumerate(steps):
+        boundary[b, :len(s.boundary)] = s.boundary
+    f = pad("f")
+    f[np.isnan(f)] = np.broadcast_to(np.eye(nx), f.shape)[np.isnan(f)]
+    xs, ps = rts_smooth(pad("x_f"), pad("p_f"), pad("x_p"), pad("p_p"), f,
+                        np.nan_to_num(pad("q")), boundary)
+    return [_with_states(t, xs[b, :len(s.boundary)], ps[b, :len(s.boundary)], cfg, dims)
+            for b, (t, s) in enumerate(zip(tracks, steps))]
+
+
+def _with_states(track: EkfTrack, xs: np.ndarray, ps: np.ndarray, cfg: EkfConfig,
+                 dims: int) -> EkfTrack:
+    """Return the track with the states ``xs``, ``ps`` (n, nx[, nx]) at its ok fixes."""
     f = track.fixes
     ok = f.status == FixStatus.OK.value
     xyz, cov = f.xyz_m.copy(), f.cov_m2.copy()
