@@ -180,3 +180,13 @@ def test_the_command_streams_a_twr_method(
                         "--estimates", str(out)]) == 0
     assert "streamed" in capsys.readouterr().out
     assert len(pd.read_parquet(out)) == len(replay(read_log(SAMPLE), "twr-ekf").estimates)
+
+
+def test_one_tag_streams_to_its_whole_log_estimates(tmp_path: Path, faulty: Path) -> None:
+    out = tmp_path / "t2.parquet"
+    replay_stream(faulty, "twr-lsq", tag="T2", estimates=out, window_s=0.8)
+    whole = replay(read_log(faulty), "twr-lsq", tag="T2")
+    _assert_same(pd.read_parquet(out), whole.estimates)
+    assert set(whole.estimates["tag"].astype(str)) == {"T2"}
+    with pytest.raises(MethodError, match="no ranges of tag 'T9'"):
+        replay_stream(faulty, "twr-lsq", tag="T9", window_s=5.0)
