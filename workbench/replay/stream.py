@@ -18,7 +18,9 @@ causal EKF carried across windows, :mod:`workbench.pipelines.track_stream`), and
 fixed-lag smoothers tdoa-rts (``[clock] smooth_lag_s``, 10 s, within 1e-6 m of the
 whole-log smoother on the bundled samples) and tdoa-smooth (``[track] smooth_lag_s`` too,
 5 s; docs/methods.md, "Incremental replay"). The -meas- methods read the logged tdoa
-table, which the stream does not read.
+table, which the stream does not read. The TWR methods stream through their own window
+consumer, :class:`workbench.pipelines.twr_stream.TwrWindows`, which names the tables and
+columns it reads (:mod:`workbench.replay.consumer` feeds it).
 """
 
 from __future__ import annotations
@@ -169,16 +171,16 @@ def _arrow_table(table: pd.DataFrame, schema: Any) -> Any:
 
 def streamable(method: Method) -> None:
     """Raise MethodError (one line, why) for a method a streamed replay cannot run (every
-    radio-event method streams: the smoothers as fixed-lag passes)."""
+    radio-event method streams, the TWR ones too: the smoothers as fixed-lag passes)."""
     if method.layer is Layer.TDOA:
         raise MethodError(
             f"{method.name} cannot stream: the stream reads radio events, not the logged tdoa "
             "table it starts from; replay it whole (or stream tdoa-track on radio events)")
-    if method.layer is not Layer.RADIO:
+    if method.layer not in (Layer.RADIO, Layer.TWR, Layer.RANGES):
         raise MethodError(
             f"{method.name} cannot stream: a streamed replay runs the forward-TDoA methods "
             "(tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-rts, tdoa-track, tdoa-smooth and their "
-            "variants); replay it whole")
+            "variants) and the TWR methods; replay it whole")
 
 
 #: Per time base, the Kalman clock's per-column parameters; and the identified noise of
@@ -293,6 +295,13 @@ def replay_stream(
         cfg = replace(cfg, solver=replace(cfg.solver, chunk=min(cfg.solver.chunk,
                                                                 _STREAM_CHUNK)))
         warm(cfg.solver.workers)
+    if m.layer is not Layer.RADIO:  # the TWR methods: their own window consumer
+        from workbench.replay.consumer import replay_consumer, twr_consumer
+
+        return replay_consumer(path, twr_consumer(path, site, cfg, tag, window_ns),
+                               StreamedReplay(method_label(m, cfg)),
+                               None if estimates is None else _ParquetOut(Path(estimates)),
+                               window_ns, progress, t0, on_estimates)
     out = None if estimates is None else _ParquetOut(Path(estimates))
     timer = StageTimer()
     identification = None
@@ -315,16 +324,7 @@ def replay_stream(
                             else identification.result()[0])
 
     def emit(pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
-        for piece in pieces:
-            with timer.stage("estimates"):
-                est = estimates_frame(piece, label, truth)
-                if with_truth and "err_m" not in est.columns:  # no truth in reach yet
-                    est = est.assign(**dict.fromkeys(TRUTH_COLUMNS, np.nan))
-                result.summary.add(est)
-                if out is not None:
-                    out.write(est)
-                if on_estimates is not None and len(est):
-                    on_estimates(est)
+        _emit(pieces, result, truth if with_truth else None, out, timer, on_estimates)
 
     try:
         with traceless():  # no clock trace: the clock streams keep what they need
@@ -374,6 +374,23 @@ def _output_lag_ns(cfg: MethodConfig) -> int:
     if cfg.track.mode is TrackMode.SMOOTH:
         lag_s += cfg.track.smooth_lag_s
     return int(lag_s * 1e9)
+
+
+def _emit(pieces: list[PipelineOutput], result: StreamedReplay, truth: pd.DataFrame | None,
+          out: _ParquetOut | None, timer: StageTimer,
+          on_estimates: Callable[[pd.DataFrame], None] | None = None) -> None:
+    """Tally and write the estimates of ``pieces`` and give them to ``on_estimates``
+    (``truth`` None: the log has none)."""
+    for piece in pieces:
+        with timer.stage("estimates"):
+            est = estimates_frame(piece, result.method, truth)
+            if truth is not None and "err_m" not in est.columns:  # no truth in reach yet
+                est = est.assign(**dict.fromkeys(TRUTH_COLUMNS, np.nan))
+            result.summary.add(est)
+            if out is not None:
+                out.write(est)
+            if on_estimates is not None and len(est):
+                on_estimates(est)
 
 
 def _keep_truth(kept: pd.DataFrame, new: pd.DataFrame, oldest_ns: int) -> pd.DataFrame:
