@@ -41,7 +41,14 @@ from workbench.clocks.base import (
     process_noise_ticks,
     trace_frame,
 )
-from workbench.clocks.history import KEEP_TRACE, Rows, SyncBuffer
+from workbench.clocks.history import (
+    KEEP_TRACE,
+    Rows,
+    SyncBuffer,
+    horizon_start,
+    no_trace,
+    too_old,
+)
 from workbench.clocks.noise import column_params, fixed_params
 from workbench.model.constants import TICK_S
 from workbench.model.errors import MethodError
@@ -227,9 +234,10 @@ class KfStream:
     ``cols`` (K,): each column's parameters, given up front: a stream cannot identify the
     oscillators from a log it has not seen (``noise = "auto"`` needs them from elsewhere).
     Opened where :data:`~workbench.clocks.history.KEEP_TRACE` is False, it keeps only the
-    SYNC rows later receptions can need: from ``_KEEP_BEHIND_S`` of SYNC time before the row
-    each window's earliest reception maps from (receptions come in time order); one older
-    than that is a MethodError, and so is asking for the trace.
+    SYNC rows later receptions can need: from ``KEEP_BEHIND_S`` of SYNC time before the row
+    each window's earliest reception maps from (receptions come in time order,
+    :func:`~workbench.clocks.history.horizon_start`); one older than that is a MethodError,
+    and so is asking for the trace.
     """
 
     def __init__(
@@ -271,22 +279,13 @@ class KfStream:
         let go."""
         rows = earliest_rows(syncs, hist, query_ticks)
         if self.dropped and ((rows < 0) & (hist.n_meas[0] > 0)).any():
-            raise MethodError(f"a reception older than the {_KEEP_BEHIND_S:g} s of SYNCs kept "
-                              "before the last window's earliest one; receptions must come "
-                              "in time order")
+            raise too_old()
         return rows
 
     def _prune(self, syncs: SyncTable, rows: np.ndarray) -> None:
-        """Let go of the rows before ``_KEEP_BEHIND_S`` of SYNC time (and ``_KEEP_ROWS``
-        rows) before the first one the queries mapped from (``rows`` (K,): a column's -1
-        mapped from none, needs none; later receptions are later)."""
-        t = syncs.t_tx_ticks
-        need = rows[(rows >= 0) & (rows < len(t))]
-        if not len(need):
-            return
-        first = int(need.min())
-        m = int(np.searchsorted(t, t[first] - _KEEP_BEHIND_S / TICK_S, side="left"))
-        m = min(m, first - _KEEP_ROWS)
+        """Let go of the rows :func:`~workbench.clocks.history.horizon_start` of ``rows`` (K,)
+        (the first one the queries mapped from) allows."""
+        m = horizon_start(syncs.t_tx_ticks, rows)
         if m > 0:
             self.buffer.drop(m)
             self.filter.drop(m)
@@ -313,15 +312,8 @@ class KfStream:
     def _whole(self) -> KfHistory:
         """Return the history of every SYNC so far; MethodError once rows were let go."""
         if self.dropped:
-            raise MethodError("no clock trace: this stream kept only the SYNCs its receptions "
-                              "needed (clocks.history.KEEP_TRACE was False)")
+            raise no_trace()
         return self.filter.history()
-
-
-#: Kept before the row a window's earliest reception maps from, in a stream that lets the
-#: older SYNC rows go: SYNC time (s) and rows (the fixed-lag smoother's margin, rts.py).
-_KEEP_BEHIND_S = 60.0
-_KEEP_ROWS = 16
 
 
 def earliest_rows(syncs: SyncTable, hist: KfHistory, query_ticks: np.ndarray) -> np.ndarray:

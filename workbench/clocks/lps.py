@@ -30,7 +30,7 @@ from workbench.clocks.base import (
     offset_noise_ticks2,
     trace_frame,
 )
-from workbench.clocks.history import Rows, SyncBuffer
+from workbench.clocks.history import KEEP_TRACE, Rows, SyncBuffer, horizon_start, no_trace
 from workbench.model.constants import TICK_S
 
 
@@ -70,7 +70,7 @@ def lps_steps(
 
 def lps(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> ClockEstimate:
     """Return the receptions ``query_ticks`` (n, K) mapped with the LPS clock-ratio estimator."""
-    stream = LpsStream(params, syncs.anchors, syncs.zeta_ticks)
+    stream = LpsStream(params, syncs.anchors, syncs.zeta_ticks, keep_trace=True)
     stream.advance(syncs)
     return ClockEstimate(*stream.estimate(query_ticks), stream.trace())
 
@@ -80,12 +80,20 @@ class LpsStream:
 
     State: the SYNC rows so far, the ratio in force after each SYNC an anchor heard and
     whether that update was accepted (per row and column), and per column the recursion's
-    (ratio, bucket) and its last heard SYNC (the first candidate of the next chunk).
+    (ratio, bucket) and its last heard SYNC (the first candidate of the next chunk). Opened
+    where :data:`~workbench.clocks.history.KEEP_TRACE` is False (or ``keep_trace`` False), it
+    folds the rows and their ratios as the two-SYNC stream does
+    (:class:`workbench.clocks.two_sync.TwoSyncStream`): a mapping reads a column's last SYNC
+    before the reception and the one before that (the variance), and the count of the SYNCs
+    the column heard.
     """
 
-    def __init__(self, params: ClockParams, anchors: tuple[str, ...], zeta_ticks: np.ndarray):
+    def __init__(self, params: ClockParams, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
+                 keep_trace: bool | None = None) -> None:
         self.params = params
         self.buffer = SyncBuffer(anchors, zeta_ticks)
+        self.keep_trace = KEEP_TRACE.get() if keep_trace is None else keep_trace
+        self.dropped = 0  # SYNC rows let go so far
         k_count = len(anchors)
         self._ratio = Rows((k_count,))
         self._ok = Rows((k_count,), bool)
@@ -126,11 +134,22 @@ class LpsStream:
 
     def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return (t_sync, var, status) (n, K) of receptions against the SYNCs so far."""
-        return _map(self.buffer.table, self._ratio.view, self._ok.view, query_ticks,
-                    self.params)
+        t, v, s, rows = _map(self.buffer, self._ratio.view, self._ok.view, query_ticks,
+                             self.params)
+        if not self.keep_trace:
+            m = horizon_start(self.buffer.table.t_tx_ticks, rows)
+            self.dropped += self.buffer.fold(m, (self._ratio, self._ok))
+        return t, v, s
+
+    @property
+    def nbytes(self) -> int:
+        """Return the bytes of the stream's state (the SYNC rows held and their ratios)."""
+        return self.buffer.nbytes + self._ratio.nbytes + self._ok.nbytes
 
     def trace(self) -> pd.DataFrame:
-        """Return the clock trace of the SYNCs so far."""
+        """Return the clock trace of the SYNCs so far; MethodError once rows were let go."""
+        if self.dropped:
+            raise no_trace()
         syncs = self.buffer.table
         n, k_count = syncs.rx_ticks.shape
         skew, innov = np.full((n, k_count), np.nan), np.full((n, k_count), np.nan)
@@ -150,19 +169,22 @@ class LpsStream:
 
 
 def _map(
-    syncs: SyncTable,
+    buffer: SyncBuffer,
     ratios: np.ndarray,
     oks: np.ndarray,
     query_ticks: np.ndarray,
     params: ClockParams,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Return (t_sync, var, status) (n, K): receptions mapped with the ratio in force after
-    each SYNC, ``ratios`` (m, K), accepted ``oks`` (m, K)."""
+    each SYNC of ``buffer``, ``ratios`` (m, K), accepted ``oks`` (m, K); and (K,) per column
+    the row its earliest query maps from (:meth:`SyncBuffer.count`)."""
+    syncs = buffer.table
     t_out, v_out, s_out = empty_estimate(query_ticks.shape)
+    first = np.full(syncs.n_anchors, -1, dtype=np.int64)
     r_var = params.sync_var_ticks2
     for k in range(syncs.n_anchors):
         idx = np.flatnonzero(~np.isnan(syncs.rx_ticks[:, k]))
-        if len(idx) < 2:
+        if buffer.unheld[k] + len(idx) < 2:
             s_out[~np.isnan(query_ticks[:, k]), k] = ClockStatus.NOT_READY
             continue
         rx, tx = syncs.rx_ticks[idx, k], syncs.t_tx_ticks[idx]
@@ -170,10 +192,12 @@ def _map(
         rows = np.flatnonzero(~np.isnan(query_ticks[:, k]))
         q = query_ticks[rows, k]
         j = last_index_before(rx, q)
+        j_all, first[k] = buffer.count(k, idx, j)
         jj = np.maximum(j, 0)
         since = q - rx[jj]
         status = np.full(len(q), ClockStatus.OK, dtype=np.int8)
-        status[(j < max(params.min_syncs, 2) - 1) | np.isnan(ratio[jj])] = ClockStatus.NOT_READY
+        status[(j_all < max(params.min_syncs, 2) - 1) | np.isnan(ratio[jj])] = (
+            ClockStatus.NOT_READY)
         if params.lps_require_reliable:
             status[(status == ClockStatus.OK) & ~ok[jj]] = ClockStatus.UNRELIABLE
         status[(status == ClockStatus.OK) & (since * TICK_S > params.max_extrapolation_s)] = (
@@ -186,4 +210,4 @@ def _map(
         wander = offset_noise_ticks2(since[good], params)
         v_out[rows[good], k] = r_var * ((1 + a) ** 2 + a**2) + wander
         s_out[rows, k] = status
-    return t_out, v_out, s_out
+    return t_out, v_out, s_out, first

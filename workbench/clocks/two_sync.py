@@ -27,7 +27,7 @@ from workbench.clocks.base import (
     offset_noise_ticks2,
     trace_frame,
 )
-from workbench.clocks.history import SyncBuffer
+from workbench.clocks.history import KEEP_TRACE, SyncBuffer, horizon_start, no_trace
 from workbench.model.constants import TICK_S
 
 
@@ -60,7 +60,7 @@ def two_sync(syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams) -> 
     The variance is that of t_hat from independent offset errors of the two SYNCs,
     R ((1 + a)^2 + a^2), plus the oscillator wander over the extrapolation.
     """
-    stream = TwoSyncStream(params, syncs.anchors, syncs.zeta_ticks)
+    stream = TwoSyncStream(params, syncs.anchors, syncs.zeta_ticks, keep_trace=True)
     stream.advance(syncs)
     return ClockEstimate(*stream.estimate(query_ticks), stream.trace())
 
@@ -69,11 +69,20 @@ class TwoSyncStream:
     """The two-SYNC model fed in windows (:class:`workbench.clocks.history.ClockStream`).
 
     Its state is the SYNC rows so far: a reception's last two SYNCs may be any way back.
+    Opened where :data:`~workbench.clocks.history.KEEP_TRACE` is False (or ``keep_trace``
+    False), it keeps only the rows later receptions can need
+    (:func:`~workbench.clocks.history.horizon_start`) and each column's last two SYNCs before
+    them with the count of the others (:meth:`SyncBuffer.fold`), so a window's mapping runs
+    over the rows of the horizon, not of the log; a reception older than that is a
+    MethodError, and so is asking for the trace.
     """
 
-    def __init__(self, params: ClockParams, anchors: tuple[str, ...], zeta_ticks: np.ndarray):
+    def __init__(self, params: ClockParams, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
+                 keep_trace: bool | None = None) -> None:
         self.params = params
         self.buffer = SyncBuffer(anchors, zeta_ticks)
+        self.keep_trace = KEEP_TRACE.get() if keep_trace is None else keep_trace
+        self.dropped = 0  # SYNC rows let go so far
 
     def advance(self, chunk: SyncTable) -> None:
         """Take the next rows of the SYNC table."""
@@ -81,10 +90,20 @@ class TwoSyncStream:
 
     def estimate(self, query_ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return (t_sync, var, status) (n, K) of receptions against the SYNCs so far."""
-        return _map(self.buffer.table, query_ticks, self.params)
+        t, v, s, rows = _map(self.buffer, query_ticks, self.params)
+        if not self.keep_trace:
+            self.dropped += self.buffer.fold(horizon_start(self.buffer.table.t_tx_ticks, rows))
+        return t, v, s
+
+    @property
+    def nbytes(self) -> int:
+        """Return the bytes of the stream's state (the SYNC rows held)."""
+        return self.buffer.nbytes
 
     def trace(self) -> pd.DataFrame:
-        """Return the clock trace of the SYNCs so far."""
+        """Return the clock trace of the SYNCs so far; MethodError once rows were let go."""
+        if self.dropped:
+            raise no_trace()
         return _trace(self.buffer.table, self.params)
 
     def widen(self, anchors: tuple[str, ...], zeta_ticks: np.ndarray,
@@ -94,30 +113,33 @@ class TwoSyncStream:
 
 
 def _map(
-    syncs: SyncTable, query_ticks: np.ndarray, params: ClockParams
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return (t_sync, var, status) (n, K) of :func:`two_sync`."""
+    buffer: SyncBuffer, query_ticks: np.ndarray, params: ClockParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return (t_sync, var, status) (n, K) of :func:`two_sync` against the rows of ``buffer``,
+    and (K,) per column the row its earliest query maps from (:meth:`SyncBuffer.count`)."""
+    syncs = buffer.table
     t_out, v_out, s_out = empty_estimate(query_ticks.shape)
+    first = np.full(syncs.n_anchors, -1, dtype=np.int64)
     r_var = params.sync_var_ticks2
     max_ticks = params.max_extrapolation_s / TICK_S
     min_j = max(params.min_syncs, 2) - 1
     for k in range(syncs.n_anchors):
-        heard = ~np.isnan(syncs.rx_ticks[:, k])
+        heard = np.flatnonzero(~np.isnan(syncs.rx_ticks[:, k]))
         rows = np.flatnonzero(~np.isnan(query_ticks[:, k]))
         q = query_ticks[rows, k]
-        t_hat, j, a = two_sync_times(
-            syncs.t_tx_ticks[heard], syncs.rx_ticks[heard, k], syncs.zeta_ticks[k], q
-        )
-        since = q - syncs.rx_ticks[heard, k][np.maximum(j, 0)] if heard.any() else q * np.nan
+        rx = syncs.rx_ticks[heard, k]
+        t_hat, j, a = two_sync_times(syncs.t_tx_ticks[heard], rx, syncs.zeta_ticks[k], q)
+        j_all, first[k] = buffer.count(k, heard, j)
+        since = q - rx[np.maximum(j, 0)] if len(heard) else q * np.nan
         status = np.full(len(q), ClockStatus.OK, dtype=np.int8)
-        status[j < min_j] = ClockStatus.NOT_READY
+        status[j_all < min_j] = ClockStatus.NOT_READY
         status[(status == ClockStatus.OK) & (since > max_ticks)] = ClockStatus.STALE
         ok = status == ClockStatus.OK
         t_out[rows[ok], k] = t_hat[ok]
         wander = offset_noise_ticks2(since[ok], params)
         v_out[rows[ok], k] = r_var * ((1 + a[ok]) ** 2 + a[ok] ** 2) + wander
         s_out[rows, k] = status
-    return t_out, v_out, s_out
+    return t_out, v_out, s_out, first
 
 
 def _trace(syncs: SyncTable, params: ClockParams) -> pd.DataFrame:

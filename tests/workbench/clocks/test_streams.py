@@ -3,12 +3,14 @@ whole-table model does, and their traces are the whole table's."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
-from clock_synth import make_clocks
+from clock_synth import SynthClocks, make_clocks
 
-from workbench.clocks.base import ClockParams, NoiseSource
-from workbench.clocks.history import KEEP_TRACE, sync_rows
+from workbench.clocks.base import ClockParams, ClockStatus, NoiseSource
+from workbench.clocks.history import KEEP_TRACE, ClockStream, sync_rows
 from workbench.clocks.registry import ClockModel, estimate_clocks, open_clock
 from workbench.model.errors import MethodError
 
@@ -55,20 +57,25 @@ def _chunked(stream, s, chunk: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return tuple(np.concatenate(parts) for parts in zip(*out, strict=True))
 
 
-@pytest.mark.parametrize("model", [ClockModel.KF, ClockModel.RTS])
+def _traceless(model: ClockModel, s: SynthClocks, params: ClockParams = PARAMS) -> ClockStream:
+    """Return ``model``'s stream opened as a replay without clock trace opens it."""
+    token = KEEP_TRACE.set(False)
+    try:
+        return open_clock(model, params, s.syncs.anchors, s.syncs.zeta_ticks)
+    finally:
+        KEEP_TRACE.reset(token)
+
+
+@pytest.mark.parametrize("model", [*CAUSAL, ClockModel.RTS])
 def test_a_stream_without_trace_lets_old_syncs_go_and_maps_the_same(model: ClockModel) -> None:
     # 200 s of SYNCs, beyond the 60 s a stream without trace keeps behind its receptions
     s = make_clocks(33, n_sync=2000, miss_prob=0.2)
     kept = open_clock(model, PARAMS, s.syncs.anchors, s.syncs.zeta_ticks)
-    token = KEEP_TRACE.set(False)
-    try:
-        pruned = open_clock(model, PARAMS, s.syncs.anchors, s.syncs.zeta_ticks)
-    finally:
-        KEEP_TRACE.reset(token)
+    pruned = _traceless(model, s)
     want, got = _chunked(kept, s, 50), _chunked(pruned, s, 50)
     for a, b in zip(want, got, strict=True):
         np.testing.assert_array_equal(a, b)
-    if model is ClockModel.KF:
+    if model in CAUSAL:
         whole = estimate_clocks(model, s.syncs, s.query_ticks, PARAMS)
         np.testing.assert_array_equal(got[0], whole.t_sync_ticks)
         np.testing.assert_array_equal(got[1], whole.var_ticks2)
@@ -78,3 +85,44 @@ def test_a_stream_without_trace_lets_old_syncs_go_and_maps_the_same(model: Clock
         pruned.trace()
     with pytest.raises(MethodError, match="time order"):  # a reception of the first second
         pruned.estimate(s.query_ticks[:1])
+
+
+@pytest.mark.parametrize("min_syncs", [2, 5])
+@pytest.mark.parametrize("model", [ClockModel.TWO_SYNC, ClockModel.LPS])
+def test_a_column_that_stops_hearing_syncs_keeps_its_last_two(model: ClockModel,
+                                                               min_syncs: int) -> None:
+    # column 1 hears no SYNC after 30 s and column 2 none at all, and both keep receiving:
+    # 170 s later column 1's receptions are still stale (its last two SYNCs kept, and the
+    # count of the others: more than min_syncs), column 2's not ready, as in the whole table
+    params = replace(PARAMS, min_syncs=min_syncs)
+    s = make_clocks(34, n_sync=2000, miss_prob=0.2)
+    rx = s.syncs.rx_ticks.copy()
+    rx[300:, 1] = np.nan
+    rx[:, 2] = np.nan
+    s = replace(s, syncs=replace(s.syncs, rx_ticks=rx))
+    whole = estimate_clocks(model, s.syncs, s.query_ticks, params)
+    pruned = _traceless(model, s, params)
+    got = _chunked(pruned, s, 50)
+    for a, b in zip((whole.t_sync_ticks, whole.var_ticks2, whole.status), got, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert (got[2][400:, 1] == ClockStatus.STALE).all()
+    assert (got[2][:, 2] == ClockStatus.NOT_READY).all()
+    assert pruned.dropped > 1000 and pruned.buffer.unheld[1] > 200
+
+
+@pytest.mark.parametrize("model", [ClockModel.TWO_SYNC, ClockModel.LPS])
+def test_the_state_kept_does_not_grow_with_the_syncs(model: ClockModel) -> None:
+    # 150 s and 600 s of SYNCs: past the 60 s horizon the stream holds the same rows, and
+    # bytes for at most twice them (the arrays double as they grow)
+    held = []
+    for n_sync in (1500, 6000):
+        s = make_clocks(35, n_sync=n_sync, miss_prob=0.2)
+        stream = _traceless(model, s)
+        _chunked(stream, s, 50)
+        held.append((len(stream.buffer), stream.nbytes))
+    (rows_n, bytes_n), (rows_4n, bytes_4n) = held
+    k_count = len(s.syncs.anchors)
+    assert rows_n < 700  # 60 s of SYNCs at 10 Hz, 16 rows and a chunk of 50
+    assert abs(rows_4n - rows_n) <= 2 * k_count  # the columns' last two SYNCs
+    row_bytes = 16 + 8 * k_count + (9 * k_count if model is ClockModel.LPS else 0)
+    assert max(bytes_n, bytes_4n) <= 2 * 700 * row_bytes

@@ -1,7 +1,8 @@
 """A streamed replay's clocks keep only the SYNCs later receptions can need: with the
 horizon shortened to 1 s, far less than the logs, they let most SYNC rows go and the
-estimates are still bit for bit those of the whole log (the Kalman clock) or of the stream
-that keeps every SYNC (the smoothing clock, a fixed lag of its own)."""
+estimates are still bit for bit those of the whole log (the Kalman, two-SYNC and LPS
+clocks) or of the stream that keeps every SYNC (the smoothing clock, a fixed lag of its
+own)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from workbench.clocks import kf
+from tests.support.stream_logs import TDOA_SAMPLES, faulty_log
+from workbench.clocks import history
 from workbench.clocks.history import SyncBuffer
 from workbench.logformat.reader import read_log
 from workbench.replay.run import replay
@@ -20,10 +22,18 @@ from workbench.replay.stream import replay_stream
 SAMPLES = Path(__file__).resolve().parents[3] / "data_samples"
 
 
+@pytest.fixture(scope="module")
+def faulty(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Return the path of the log with an anchor and a sync-node reboot and lost lines."""
+    folder = tmp_path_factory.mktemp("faulty")
+    faulty_log(folder, 40.0)
+    return folder / "faulty.mcap"
+
+
 @pytest.fixture
 def dropped(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     """Return the list of SYNC rows let go by each drop, the horizon set to 1 s."""
-    monkeypatch.setattr(kf, "_KEEP_BEHIND_S", 1.0)
+    monkeypatch.setattr(history, "KEEP_BEHIND_S", 1.0)
     seen: list[int] = []
     drop = SyncBuffer.drop
 
@@ -57,12 +67,26 @@ def test_a_pruned_kalman_clock_gives_the_whole_log_estimates(
     _assert_same(pd.read_parquet(tmp_path / "f.parquet"), replay(log, method).estimates)
 
 
+@pytest.mark.parametrize("method", ["tdoa", "tdoa-lps"])
+@pytest.mark.parametrize("name", [*TDOA_SAMPLES, "faulty"])
+def test_pruned_two_sync_and_lps_clocks_give_the_whole_log_estimates(
+        tmp_path: Path, dropped: list[int], faulty: Path, name: str, method: str) -> None:
+    # drone-flight has an anchor that never hears a SYNC; the faulty log an anchor restart
+    # (a clock column more), a second time base and lost SYNC lines
+    path = faulty if name == "faulty" else SAMPLES / f"{name}.mcap"
+    window_s = 3.0 if name in ("faulty", "drone-flight") else 10.0  # the paper logs are long
+    replay_stream(path, method, estimates=tmp_path / "f.parquet", window_s=window_s)
+    log = read_log(path)
+    assert sum(dropped) > len(log.tx) // 2
+    _assert_same(pd.read_parquet(tmp_path / "f.parquet"), replay(log, method).estimates)
+
+
 def test_a_pruned_smoothing_clock_gives_the_stream_that_keeps_every_sync(
         tmp_path: Path, dropped: list[int], monkeypatch: pytest.MonkeyPatch) -> None:
     path = SAMPLES / "drone-flight.mcap"
     replay_stream(path, "tdoa-smooth", estimates=tmp_path / "p.parquet", window_s=10.0)
     assert dropped
-    monkeypatch.setattr(kf, "_KEEP_BEHIND_S", 1e9)  # keeps every row
+    monkeypatch.setattr(history, "KEEP_BEHIND_S", 1e9)  # keeps every row
     dropped.clear()
     replay_stream(path, "tdoa-smooth", estimates=tmp_path / "k.parquet", window_s=10.0)
     assert not dropped
