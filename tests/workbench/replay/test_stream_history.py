@@ -93,14 +93,15 @@ def test_a_pruned_smoothing_clock_gives_the_stream_that_keeps_every_sync(
     _assert_same(pd.read_parquet(tmp_path / "p.parquet"), pd.read_parquet(tmp_path / "k.parquet"))
 
 
-def test_the_live_pipelines_clocks_are_pruned_too(dropped: list[int]) -> None:
+@pytest.mark.parametrize("method", ["tdoa-kf", "tdoa"])
+def test_the_live_pipelines_clocks_are_pruned_too(dropped: list[int], method: str) -> None:
     from workbench.live.outputs import LiveOutputs
     from workbench.logformat.reader import read_survey
     from workbench.logformat.stream import iter_windows
     from workbench.replay.live import LivePipeline
 
     path = SAMPLES / "drone-flight.mcap"
-    pipe = LivePipeline(read_survey(path), ["tdoa-kf"], LiveOutputs([]))  # the TCXO preset
+    pipe = LivePipeline(read_survey(path), [method], LiveOutputs([]))  # kf: the TCXO preset
     pipe.keep = True
     for w in iter_windows(path, 500_000_000, tables={"rx", "tx", "boot"}):
         pipe.push(w.table("rx"), w.table("tx"), w.table("boot"), w.end_ns)
@@ -108,6 +109,6 @@ def test_the_live_pipelines_clocks_are_pruned_too(dropped: list[int]) -> None:
     log = read_log(path)
     assert sum(dropped) > len(log.tx) // 2
     got = pd.concat(pipe.estimates, ignore_index=True)
-    want = replay(log, "tdoa-kf", config={"clock": {"noise": "tcxo"}}).estimates
+    want = replay(log, method, config={"clock": {"noise": "tcxo"}}).estimates
     for col in ("t_ns", "x_m", "y_m", "z_m"):
         np.testing.assert_array_equal(got[col].to_numpy(), want[col].to_numpy())
