@@ -3,8 +3,8 @@
 Runs ``replay_stream`` (what ``uwb-replay LOG --method M --stream`` runs) with the clock
 stream's ``advance`` and ``estimate`` timed per window (thread CPU time with ``--cpu``, else
 wall time), and prints, per time base, the bytes of the stream's SYNC state (its arrays,
-room for growth included) and the clock stage's milliseconds per window over the first and
-the last ``--span-min`` minutes of SYNC time, and the SYNC rows held at the end.
+room for growth included) at 10 minutes of SYNC time and at the end, the clock stage's
+milliseconds per window over the ``--span-min`` minutes to each, and the rows held.
 
 The code before a change runs from another tree on ``PYTHONPATH`` (the state is measured
 from the stream's arrays, so it needs no property of the new code):
@@ -88,13 +88,14 @@ def main() -> None:
         t = np.array([r[0] for r in rows])
         t = t - t[0]
         ms = np.array([r[1] for r in rows]) * 1e3
-        first, last = t <= span, t >= t[-1] - span
         at10 = int(np.searchsorted(t, 600.0, side="right")) - 1
+        by10 = (t > t[at10] - span) & (t <= t[at10])
+        last = t > t[-1] - span
         print(f"  time base {n}: {len(rows)} windows over {t[-1] / 60:.1f} min of SYNCs; "
-              f"clock {ms[first].mean():.2f} ms/window in the first {args.span_min:g} min, "
-              f"{ms[last].mean():.2f} in the last; state {rows[at10][2] / 1e3:.0f} kB at "
-              f"10 min, {rows[-1][2] / 1e3:.0f} kB at the end ({rows[-1][3]} rows held)")
-
+              f"clock ms/window: {ms[by10].mean():.2f} over the {args.span_min:g} min to "
+              f"{t[at10] / 60:.1f} min, {ms[last].mean():.2f} over the last; state "
+              f"{rows[at10][2] / 1e3:.0f} kB at {t[at10] / 60:.1f} min, "
+              f"{rows[-1][2] / 1e3:.0f} kB at the end ({rows[-1][3]} rows held)")
 
 if __name__ == "__main__":
     main()
