@@ -64,7 +64,14 @@ from workbench.pipelines.track_params import Smoother, TrackMode
 from workbench.solvers.fixes import FixBatch
 from workbench.tracks.motion import order
 from workbench.tracks.resident import release_compiler_code
-from workbench.tracks.tdoa_ekf import FrameEpochs, Snapshots, TrackCarry, TrackResult, run_track
+from workbench.tracks.tdoa_ekf import (
+    FrameEpochs,
+    PairEpochs,
+    Snapshots,
+    TrackCarry,
+    TrackResult,
+    run_track,
+)
 
 #: Per epoch pair slots (n, M) and clock columns (n, K), and what pads those of a narrower
 #: window (a time base gains a clock column when an anchor restarts).
@@ -169,7 +176,10 @@ class _TimeBaseTrack:
              anchors_m: np.ndarray, names: tuple[str, ...]) -> PipelineOutput | None:
         """Return the output the frames (time order, after the ones before) make final."""
         self.names, self.anchors_m = names, anchors_m
-        new = self._filter(frames, fixes, est, batch, anchors_m)
+        return self._take(self._filter(frames, fixes, est, batch, anchors_m))
+
+    def _take(self, new: _Rows) -> PipelineOutput | None:
+        """Return the output the newly filtered epochs ``new`` make final."""
         self.newest_s = max(self.newest_s, float(new.t_s.max()))
         rows = _Rows.concat(self.held, new)
         self.held = None  # in rows now
@@ -280,10 +290,7 @@ class _TimeBaseTrack:
         part = rows.take(idx) if len(idx) < len(rows) else rows
         layout, res, t_s = _result(part)
         if self.two_filter:
-            epochs = FrameEpochs(t_s, layout.take(part.toa, np.nan),
-                                 layout.take(part.var, np.nan))
-            snaps = snapshots_of(layout, part.t_s, part.tag, part.snap_ok, part.snap_xyz,
-                                 part.snap_var)
+            epochs, snaps = self._backward_inputs(part, layout, t_s)
             back = backward_track(self.anchors_m, epochs, snaps, self.dims, self.params,
                                   self.bounds, t_end)
             release_compiler_code()
@@ -295,6 +302,15 @@ class _TimeBaseTrack:
         todo = ~part.done[layout.idx[present]]
         at = idx[layout.idx[present][todo]]
         rows.xs[at], rows.ps[at] = x[present][todo], p[present][todo]
+
+    def _backward_inputs(self, part: _Rows, layout: Lockstep, t_s: np.ndarray
+                         ) -> tuple[FrameEpochs | PairEpochs, Snapshots]:
+        """Return the epochs and snapshot fixes of the rows ``part`` (laid out per tag as
+        ``layout``, times ``t_s`` (T, E)) that the two-filter smoother's backward pass runs
+        over: the frames' arrivals and their own fixes."""
+        epochs = FrameEpochs(t_s, layout.take(part.toa, np.nan), layout.take(part.var, np.nan))
+        return epochs, snapshots_of(layout, part.t_s, part.tag, part.snap_ok, part.snap_xyz,
+                                    part.snap_var)
 
     def _keep(self, rows: _Rows) -> np.ndarray:
         """Return (n,) the rows a rate output still needs: those not out, and per tag the

@@ -17,8 +17,9 @@ The forward-TDoA methods stream: tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-track 
 causal EKF carried across windows, :mod:`workbench.pipelines.track_stream`), and as
 fixed-lag smoothers tdoa-rts (``[clock] smooth_lag_s``, 10 s, within 1e-6 m of the
 whole-log smoother on the bundled samples) and tdoa-smooth (``[track] smooth_lag_s`` too,
-5 s; docs/methods.md, "Incremental replay"). The -meas- methods read the logged tdoa
-table, which the stream does not read.
+5 s; docs/methods.md, "Incremental replay"). The measurement-layer methods (tdoa-meas,
+tdoa-meas-track, tdoa-meas-smooth) read the logged tdoa table window by window instead
+(:mod:`workbench.pipelines.meas_stream`).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from workbench.model.errors import MethodError
 from workbench.model.survey import Survey, load_survey
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import StreamSolver
+from workbench.pipelines.meas_stream import MeasStream
 from workbench.pipelines.output import TRUTH_COLUMNS, PipelineOutput, StageTimer
 from workbench.pipelines.pool import processes, submit, warm, worker_peak_rss_mb
 from workbench.pipelines.registry import Layer, Method, method_label
@@ -148,12 +150,8 @@ def _arrow_table(table: pd.DataFrame, schema: Any) -> Any:
 
 def streamable(method: Method) -> None:
     """Raise MethodError (one line, why) for a method a streamed replay cannot run (every
-    radio-event method streams: the smoothers as fixed-lag passes)."""
-    if method.layer is Layer.TDOA:
-        raise MethodError(
-            f"{method.name} cannot stream: the stream reads radio events, not the logged tdoa "
-            "table it starts from; replay it whole (or stream tdoa-track on radio events)")
-    if method.layer is not Layer.RADIO:
+    radio-event and logged-TDoA method streams: the smoothers as fixed-lag passes)."""
+    if method.layer not in (Layer.RADIO, Layer.TDOA):
         raise MethodError(
             f"{method.name} cannot stream: a streamed replay runs the forward-TDoA methods "
             "(tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-rts, tdoa-track, tdoa-smooth and their "
@@ -263,6 +261,9 @@ def replay_stream(
         warm(cfg.solver.workers)
     out = None if estimates is None else _ParquetOut(Path(estimates))
     timer = StageTimer()
+    if m.layer is Layer.TDOA:
+        return _stream_tdoa_table(path, m, MeasStream(site, cfg, tag), method_label(m, cfg),
+                                  window_ns, out, timer, progress, t0)
     identification = None
     if cfg.clock_model in (ClockModel.KF, ClockModel.RTS) and cfg.clock.noise is NoiseSource.AUTO:
         identification = _Identification(path, site, cfg, window_ns, timer)
@@ -283,14 +284,7 @@ def replay_stream(
                             else identification.columns())
 
     def emit(pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
-        for piece in pieces:
-            with timer.stage("estimates"):
-                est = estimates_frame(piece, label, truth)
-                if with_truth and "err_m" not in est.columns:  # no truth in reach yet
-                    est = est.assign(**dict.fromkeys(TRUTH_COLUMNS, np.nan))
-                _tally(result, est)
-                if out is not None:
-                    out.write(est)
+        _write(pieces, truth, label, with_truth, result, out, timer)
 
     try:
         with traceless():  # no clock trace: the clock streams keep what they need
@@ -328,6 +322,54 @@ def replay_stream(
     if processes(cfg.solver.workers) > 1:
         result.worker_peak_rss_mb = worker_peak_rss_mb()
     return result
+
+
+def _stream_tdoa_table(path: Path, m: Method, stream: MeasStream, label: str, window_ns: int,
+                       out: _ParquetOut | None, timer: StageTimer,
+                       progress: Callable[[float], None] | None, t0: float) -> StreamedReplay:
+    """Return the figures of a measurement-layer method streamed over the log's tdoa table."""
+    result = StreamedReplay(label)
+    present = tables_present(path)
+    if present is not None and "tdoa" not in present:
+        raise MethodError(f"{m.name} cannot stream {path.name}: the log has no tdoa rows; "
+                          "measurement-layer methods need TDoA differences (an imported "
+                          "dataset); use a forward-TDoA method for radio logs")
+    with_truth = present is None or "truth" in present
+    truth, start = pd.DataFrame(), None
+    try:
+        for w in iter_windows(path, window_ns, tables={"tdoa", "truth"}):
+            tdoa = w.table("tdoa")
+            result.events += len(tdoa)
+            truth = _keep_truth(truth, w.table("truth"), w.start_ns - stream.lag_ns)
+            _write(stream.feed(tdoa, w.end_ns, timer), truth, label, with_truth, result, out,
+                   timer)
+            start = w.start_ns if start is None else start
+            if progress is not None:
+                progress((w.end_ns - start) * 1e-9)
+        _write(stream.flush(timer), truth, label, with_truth, result, out, timer)
+    except MethodError as err:
+        raise MethodError(f"{m.name}: {err}") from err
+    finally:
+        if out is not None:
+            out.close()
+    result.counts = stream.counts
+    result.timings_s = timer.seconds
+    result.wall_s = time.perf_counter() - t0
+    result.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return result
+
+
+def _write(pieces: list[PipelineOutput], truth: pd.DataFrame, label: str, with_truth: bool,
+           result: StreamedReplay, out: _ParquetOut | None, timer: StageTimer) -> None:
+    """Write the estimates of ``pieces`` (truth interpolated from ``truth``) and tally them."""
+    for piece in pieces:
+        with timer.stage("estimates"):
+            est = estimates_frame(piece, label, truth)
+            if with_truth and "err_m" not in est.columns:  # no truth in reach yet
+                est = est.assign(**dict.fromkeys(TRUTH_COLUMNS, np.nan))
+            _tally(result, est)
+            if out is not None:
+                out.write(est)
 
 
 def _keep_truth(kept: pd.DataFrame, new: pd.DataFrame, oldest_ns: int) -> pd.DataFrame:
