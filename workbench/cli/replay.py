@@ -303,7 +303,7 @@ def _run_stream(args: argparse.Namespace, names: list[str]) -> int:
                           estimates=args.estimates, window_s=args.stream)
         lines = [f"method        {r.method}",
                  f"fixes         {r.ok} ok of {r.fixes}",
-                 f"streamed      {r.events} radio events in {r.wall_s:.1f} s "
+                 f"streamed      {r.events} {r.events_name} in {r.wall_s:.1f} s "
                  f"({r.events / max(r.wall_s, 1e-9) / 1e3:.0f}k events/s), "
                  f"peak RSS {r.peak_rss_mb:.0f} MB"
                  + (f" (workers: {r.worker_peak_rss_mb:.0f} MB each at most)"

@@ -211,9 +211,11 @@ class WindowFixes:
     def _append(self, df: pd.DataFrame) -> None:
         if not len(df):
             return
-        tags = df["tag"].to_numpy()
-        for name, rows in pd.Series(np.arange(len(df))).groupby(tags, sort=True).indices.items():
-            rows = rows[np.argsort(df["t_ns"].to_numpy()[rows], kind="stable")]
+        tags = df["tag"].to_numpy().astype(str)
+        t_ns = df["t_ns"].to_numpy(np.int64)
+        for name in np.unique(tags).tolist():
+            rows = np.flatnonzero(tags == name)
+            rows = rows[np.argsort(t_ns[rows], kind="stable")]
             new = {c: df[c].to_numpy(t)[rows] for c, t in _SAMPLE_COLUMNS.items()}
             st = self.tags.get(name)
             if st is None:

@@ -89,6 +89,8 @@ class StreamedReplay:
     counts: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     events: int = 0
+    #: What ``events`` counts: radio events, or the samples of a logged tdoa table.
+    events_name: str = "radio events"
     wall_s: float = 0.0
     peak_rss_mb: float = 0.0
     #: The largest peak resident memory of a worker process (0: none ran), MB.
@@ -328,7 +330,7 @@ def _stream_tdoa_table(path: Path, m: Method, stream: MeasStream, label: str, wi
                        out: _ParquetOut | None, timer: StageTimer,
                        progress: Callable[[float], None] | None, t0: float) -> StreamedReplay:
     """Return the figures of a measurement-layer method streamed over the log's tdoa table."""
-    result = StreamedReplay(label)
+    result = StreamedReplay(label, events_name="tdoa samples")
     present = tables_present(path)
     if present is not None and "tdoa" not in present:
         raise MethodError(f"{m.name} cannot stream {path.name}: the log has no tdoa rows; "
