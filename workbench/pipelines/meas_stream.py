@@ -103,9 +103,11 @@ class _SampleTrack(_TimeBaseTrack):
         self.anchors_m = survey.positions(list(self.names))
         self.snaps = _Snaps(self.dims)
 
-    def step_samples(self, s: dict[str, np.ndarray]) -> PipelineOutput | None:
+    def step_samples(self, s: dict[str, np.ndarray], closing: bool = False
+                     ) -> PipelineOutput | None:
         """Return the output the samples ``s`` (columns t_ns, tag, a (-1: gated), b,
-        ddiff_m, var_m2, in time order per tag) make final."""
+        ddiff_m, var_m2, in time order per tag) make final (``closing``: the last ones, so
+        everything held too)."""
         layout = lockstep(s["tag"], s["t_ns"])
         t_s = (s["t_ns"] - self.t0_ns) * 1e-9
         epochs = PairEpochs(layout.take(t_s, np.nan), layout.take(s["a"], -1),
@@ -139,7 +141,7 @@ class _SampleTrack(_TimeBaseTrack):
         cols.update(xs=xs, ps=ps, done=np.zeros(n, bool))
         if self.two_filter:  # the samples again, for the backward pass
             cols.update(ea=s["a"], eb=s["b"], ez=s["ddiff_m"], ev=s["var_m2"])
-        return self._take(_Rows(cols))
+        return self._take(_Rows(cols), closing)
 
     def _backward_inputs(self, part: _Rows, layout: Lockstep, t_s: np.ndarray
                          ) -> tuple[PairEpochs, Snapshots]:
@@ -272,7 +274,7 @@ class MeasStream:
         rows = np.flatnonzero(now)
         tag_codes = np.unique(p["tag"][rows].astype(str), return_inverse=True)[1]
         rows = rows[np.lexsort((p["t_ns"][rows], tag_codes))]  # as the whole log's samples
-        out = track.step_samples({k: v[rows] for k, v in p.items()})
+        out = track.step_samples({k: v[rows] for k, v in p.items()}, closing=cut_ns is None)
         self.pending = {k: v[~now] for k, v in p.items()}
         passed = int(p["t_ns"][now].max()) + 1 if cut_ns is None else cut_ns
         track.snaps.prune(passed, track.held_from_ns())

@@ -178,15 +178,16 @@ class _TimeBaseTrack:
         self.names, self.anchors_m = names, anchors_m
         return self._take(self._filter(frames, fixes, est, batch, anchors_m))
 
-    def _take(self, new: _Rows) -> PipelineOutput | None:
-        """Return the output the newly filtered epochs ``new`` make final."""
+    def _take(self, new: _Rows, closing: bool = False) -> PipelineOutput | None:
+        """Return the output the newly filtered epochs ``new`` make final (``closing``: the
+        last of the time base's, so all of it)."""
         self.newest_s = max(self.newest_s, float(new.t_s.max()))
         rows = _Rows.concat(self.held, new)
         self.held = None  # in rows now
         if self.rate_hz > 0:
             self.details = _Rows.concat(self.details, new)
         del new  # in rows (a copy where rows were held): not kept beside it
-        return self._emit(rows, closing=False)
+        return self._emit(rows, closing=closing)
 
     def close(self) -> PipelineOutput | None:
         """Return what is still held (the time base has ended)."""
