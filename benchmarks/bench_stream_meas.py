@@ -42,15 +42,32 @@ else:
     res.estimates.astype({c: str for c in ("tag", "method", "status")}).to_parquet(out)
     ok = int((res.estimates["status"] == "ok").sum())
 wall = time.perf_counter() - t0
-print(json.dumps({"samples": samples, "ok": ok, "wall_s": wall,
-                  "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+# VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec, so a child of a large parent
+# would report the parent's size
+hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
+print(json.dumps({"samples": samples, "ok": ok, "wall_s": wall, "peak_mb": hwm / 1024}))
+"""
+
+MAKE = """
+import sys
+sys.path.insert(0, sys.argv[1])
+from benchmarks.bench_stream_meas import write_log
+write_log(float(sys.argv[2]), sys.argv[3])
 """
 
 
 def make_log(minutes: float, out: Path) -> Path:
-    """Return ``out``, an imported synthetic Crazyflie flight of ``minutes`` (made if missing)."""
-    if out.exists():
-        return out
+    """Return ``out``, an imported synthetic Crazyflie flight of ``minutes``, made if missing
+    in a process of its own (the flight's arrays are GBs for an hour)."""
+    if not out.exists():
+        subprocess.run([sys.executable, "-c", MAKE, str(ROOT), str(minutes), str(out)],
+                       check=True, cwd=ROOT)
+    return out
+
+
+def write_log(minutes: float, out: str | Path) -> None:
+    """Write the imported synthetic Crazyflie flight of ``minutes`` to ``out``."""
+    out = Path(out)
     sys.path.insert(0, str(ROOT))
     from tests.support import crazyflie_synth as cs
     from workbench.importers.crazyflie import import_crazyflie
@@ -62,7 +79,6 @@ def make_log(minutes: float, out: Path) -> Path:
     del streams
     import_crazyflie(usd, anchors, out)
     usd.unlink()
-    return out
 
 
 def run(log: Path, method: str, mode: str, window_s: float) -> dict[str, float]:

@@ -42,8 +42,7 @@ from workbench.pipelines.tdoa_track import Lockstep, lockstep, snapshot_rows, sn
 from workbench.pipelines.track_params import TrackMode, TrackParams
 from workbench.pipelines.track_stream import _Rows, _TimeBaseTrack
 from workbench.solvers.tdoa import gate_physical
-from workbench.tracks.resident import release_compiler_code
-from workbench.tracks.tdoa_ekf import PairEpochs, Snapshots, run_track
+from workbench.tracks.tdoa_ekf import PairEpochs, Snapshots
 
 #: A sample goes to the track this long before the newest windowed fix known, ns: the
 #: track matches a snapshot fix to the sample of its time within 1 us (tdoa_ekf).
@@ -113,32 +112,10 @@ class _SampleTrack(_TimeBaseTrack):
         epochs = PairEpochs(layout.take(t_s, np.nan), layout.take(s["a"], -1),
                             layout.take(s["b"], -1), layout.take(s["ddiff_m"], np.nan),
                             layout.take(s["var_m2"], np.nan))
-        idx = self._carry_rows(layout.tags)
-        carry = self.carry.rows(idx)
-        res = run_track(self.anchors_m, epochs, self.snaps.of(layout, "t_ns", self.t0_ns),
-                        dims=self.dims, cfg=self.cfg, bounds_m=self.bounds, carry=carry)
-        release_compiler_code()
-        self.carry.put(idx, carry)
-        self.rejected += int(res.rejected.sum())
-        self.lost += int(res.lost.sum())
-        present = layout.present
-        at = layout.idx[present]
-
-        def flat(values: np.ndarray) -> np.ndarray:
-            out = np.empty((len(t_s),) + values.shape[2:], values.dtype)
-            out[at] = values[present]
-            return out
-
-        n = len(t_s)
-        cols = {"t_ns": s["t_ns"], "tag": np.asarray(s["tag"], dtype=object),
-                "seq": np.full(n, -1, np.int64), "t_s": t_s, "x": flat(res.x),
-                "p": flat(res.p), "x_pred": flat(res.x_pred), "p_pred": flat(res.p_pred),
-                "dt": flat(res.dt_s), "seg": flat(res.segment), "live": flat(res.live),
-                "q": flat(res.q_scale), "pa": flat(res.pair_a), "pb": flat(res.pair_b),
-                "innov": flat(res.innovation_m), "sig": flat(res.sigma_m),
-                "rej": flat(res.rejected), "ddiff": s["ddiff_m"][:, None]}
-        xs, ps = (cols["x"].copy(), cols["p"].copy()) if self.smooth else (cols["x"], cols["p"])
-        cols.update(xs=xs, ps=ps, done=np.zeros(n, bool))
+        snaps = self.snaps.of(layout, "t_ns", self.t0_ns)
+        _, cols, _ = self._run(layout, t_s, epochs, snaps, self.anchors_m, s["t_ns"], s["tag"],
+                               np.full(len(t_s), -1, np.int64))
+        cols["ddiff"] = s["ddiff_m"][:, None]
         if self.two_filter:  # the samples again, for the backward pass
             cols.update(ea=s["a"], eb=s["b"], ez=s["ddiff_m"], ev=s["var_m2"])
         return self._take(_Rows(cols), closing)

@@ -30,6 +30,7 @@ stream's has not seen (docs/methods.md, "Incremental replay").
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -200,6 +201,21 @@ class _TimeBaseTrack:
         layout, t_s, epochs, toa = frame_epochs(frames, est, batch, self.config, self.t0_ns)
         snaps = self._snapshots(layout.tags, snapshots(layout, t_s, fixes, frames.tag,
                                                        self.dims))
+        res, cols, flat = self._run(layout, t_s, epochs, snaps, anchors_m, frames.t_ns,
+                                    frames.tag, frames.seq)
+        cols["ddiff"] = flat(frame_ddiff(res, layout, toa))
+        if self.two_filter:
+            ok, xyz, var = snapshot_rows(fixes, self.dims)
+            cols.update(toa=flat(epochs.toa_m), var=flat(epochs.var_m2), snap_ok=ok,
+                        snap_xyz=xyz, snap_var=var)
+        return _Rows(cols)
+
+    def _run(self, layout: Lockstep, t_s: np.ndarray, epochs: FrameEpochs | PairEpochs,
+             snaps: Snapshots, anchors_m: np.ndarray, t_ns: np.ndarray, tag: np.ndarray,
+             seq: np.ndarray) -> tuple[TrackResult, dict[str, np.ndarray],
+                                       Callable[[np.ndarray], np.ndarray]]:
+        """Return (the track run on from the carry over ``epochs``, the rows' columns but
+        the measured differences, the (T, E, ...) -> (n, ...) flattening of the result)."""
         idx = self._carry_rows(layout.tags)
         carry = self.carry.rows(idx)
         res = run_track(anchors_m, epochs, snaps, dims=self.dims, cfg=self.cfg,
@@ -216,21 +232,16 @@ class _TimeBaseTrack:
             out[at] = values[present]
             return out
 
-        cols = {"t_ns": frames.t_ns, "tag": np.asarray(frames.tag, dtype=object),
-                "seq": frames.seq, "t_s": t_s, "x": flat(res.x), "p": flat(res.p),
-                "x_pred": flat(res.x_pred), "p_pred": flat(res.p_pred), "dt": flat(res.dt_s),
-                "seg": flat(res.segment), "live": flat(res.live), "q": flat(res.q_scale),
-                "pa": flat(res.pair_a), "pb": flat(res.pair_b), "innov": flat(res.innovation_m),
-                "sig": flat(res.sigma_m), "rej": flat(res.rejected),
-                "ddiff": flat(frame_ddiff(res, layout, toa))}
+        cols = {"t_ns": t_ns, "tag": np.asarray(tag, dtype=object), "seq": seq, "t_s": t_s,
+                "x": flat(res.x), "p": flat(res.p), "x_pred": flat(res.x_pred),
+                "p_pred": flat(res.p_pred), "dt": flat(res.dt_s), "seg": flat(res.segment),
+                "live": flat(res.live), "q": flat(res.q_scale), "pa": flat(res.pair_a),
+                "pb": flat(res.pair_b), "innov": flat(res.innovation_m),
+                "sig": flat(res.sigma_m), "rej": flat(res.rejected)}
         # the final states: the filter's, which only the smoother writes over
         xs, ps = (cols["x"].copy(), cols["p"].copy()) if self.smooth else (cols["x"], cols["p"])
         cols.update(xs=xs, ps=ps, done=np.zeros(len(t_s), bool))
-        if self.two_filter:
-            ok, xyz, var = snapshot_rows(fixes, self.dims)
-            cols.update(toa=flat(epochs.toa_m), var=flat(epochs.var_m2), snap_ok=ok,
-                        snap_xyz=xyz, snap_var=var)
-        return _Rows(cols)
+        return res, cols, flat
 
     def _carry_rows(self, tags: np.ndarray) -> np.ndarray:
         idx = np.array([self.tag_row.setdefault(str(t), len(self.tag_row)) for t in tags],

@@ -109,15 +109,9 @@ def test_streamed_measurement_methods_write_the_whole_log_estimates(
     whole = _whole(path, method)
     want = whole.estimates
     got, table = _streamed(path, method, window_s, tmp_path / "fixes.parquet")
-    assert list(table.columns) == list(want.columns)
     assert got.fixes == len(want) and got.ok == int((want["status"] == "ok").sum())
-    for col in want.columns:
-        a, b = table[col].to_numpy(), want[col].to_numpy()
-        if col in ("tag", "method", "status"):
-            np.testing.assert_array_equal(a.astype(str), b.astype(str))
-        else:
-            np.testing.assert_array_equal(a, b)
-    assert {k: v for k, v in got.counts.items() if k in whole.counts} == whole.counts
+    plain = dict.fromkeys(("tag", "method", "status"), str)
+    pd.testing.assert_frame_equal(table.astype(plain), want.astype(plain), check_exact=True)
     assert got.counts == whole.counts
 
 
