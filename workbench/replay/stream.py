@@ -150,9 +150,14 @@ def _arrow_table(table: pd.DataFrame, schema: Any) -> Any:
     return pa.Table.from_pandas(table, preserve_index=False).cast(schema)
 
 
-def streamable(method: Method) -> None:
-    """Raise MethodError (one line, why) for a method a streamed replay cannot run (every
-    radio-event and logged-TDoA method streams: the smoothers as fixed-lag passes)."""
+def streamable(method: Method, *, tdoa_table: bool = False) -> None:
+    """Raise MethodError (one line, why) for a method a stream cannot run (every radio-event
+    method streams, the smoothers as fixed-lag passes; with ``tdoa_table``, a stream that
+    reads the log's tdoa table as a file replay does, the measurement-layer ones too)."""
+    if method.layer is Layer.TDOA and not tdoa_table:
+        raise MethodError(
+            f"{method.name} cannot stream: the stream reads radio events, not the logged tdoa "
+            "table it starts from; replay the log with uwb-replay (whole or --stream)")
     if method.layer not in (Layer.RADIO, Layer.TDOA):
         raise MethodError(
             f"{method.name} cannot stream: a streamed replay runs the forward-TDoA methods "
@@ -248,7 +253,7 @@ def replay_stream(
     """
     t0 = time.perf_counter()
     m, cfg = resolve(method, config)
-    streamable(m)
+    streamable(m, tdoa_table=True)
     path = Path(path)
     site = survey if isinstance(survey, Survey) else (
         load_survey(survey) if survey is not None else read_survey(path))
