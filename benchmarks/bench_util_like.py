@@ -23,9 +23,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tests.support.util_like_synth import score, session  # noqa: E402
+from workbench.pipelines.meas_stream import run_meas_track  # noqa: E402
 from workbench.pipelines.registry import get_method  # noqa: E402
 from workbench.pipelines.tdoa_meas import run_measurements  # noqa: E402
-from workbench.pipelines.tdoa_track import run_meas_track  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 

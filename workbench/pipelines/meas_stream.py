@@ -16,6 +16,9 @@
   smoother's backward pass run from the newest sample over the held ones with the windowed
   fixes stamped at their oldest sample, as the whole-log smoother does over the whole log.
 
+:func:`run_meas_track` (the whole-log replay of the two track methods) is the stream fed the
+whole table as its one and last window.
+
 Memory: per tag the samples of the open windows, the snapshot fixes not yet passed by
 the track (and, smoothing, those of the lag), and the held rows of the lag.
 """
@@ -30,7 +33,13 @@ import pandas as pd
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
 from workbench.pipelines.config import MethodConfig
-from workbench.pipelines.output import PipelineOutput, StageTimer
+from workbench.pipelines.output import (
+    PipelineOutput,
+    StageTimer,
+    concat_outputs,
+    snapshot_fixes,
+)
+from workbench.pipelines.solve import Progress
 from workbench.pipelines.tdoa_meas import (
     NO_SURVEYED,
     NO_TDOA,
@@ -140,8 +149,9 @@ class MeasStream:
     tdoa table: :meth:`feed` each window, :meth:`flush` at the end; :attr:`counts` as the
     whole-log replay's."""
 
-    def __init__(self, survey: Survey, config: MethodConfig, tag: str | None = None) -> None:
-        self.survey, self.config, self.tag = survey, config, tag
+    def __init__(self, survey: Survey, config: MethodConfig, tag: str | None = None,
+                 progress: Progress | None = None) -> None:
+        self.survey, self.config, self.tag, self.progress = survey, config, tag, progress
         self.tracked = config.track.mode is not TrackMode.OFF
         # a track starts from the windowed fixes of the method without its track stage
         self.windows = WindowFixes(survey, replace(config, track=TrackParams()))
@@ -150,6 +160,8 @@ class MeasStream:
         self.rows = 0
         self.tags: set[str] = set()
         self.gated = 0
+        #: The snapshot fixes handed to the track, if kept (None: not kept).
+        self.snapshots: list[PipelineOutput] | None = None
 
     @property
     def lag_ns(self) -> int:
@@ -171,9 +183,10 @@ class MeasStream:
                 "tdoa_samples_unsurveyed": c["tdoa_samples_unsurveyed"],
                 "samples_gated_physical": self.gated, **track}
 
-    def feed(self, tdoa: pd.DataFrame, end_ns: int,
+    def feed(self, tdoa: pd.DataFrame, end_ns: int | None,
              timer: StageTimer | None = None) -> list[PipelineOutput]:
-        """Return the output the tdoa rows of host time before ``end_ns`` make final."""
+        """Return the output the tdoa rows of host time before ``end_ns`` make final (None:
+        they are the last ones: everything but what :meth:`flush` checks)."""
         timer = timer or StageTimer()
         self.rows += len(tdoa)
         if len(tdoa):
@@ -202,13 +215,15 @@ class MeasStream:
 
     def _step(self, df: pd.DataFrame, unsurveyed: int, end_ns: int | None,
               timer: StageTimer) -> list[PipelineOutput]:
-        got = self.windows.feed(df, unsurveyed, end_ns, timer)
+        got = self.windows.feed(df, unsurveyed, end_ns, timer, self.progress)
         if not self.tracked:
             return [] if got is None else [got[0]]
         with timer.stage("track"):
             self._hold(df)
             if got is not None:
                 self._snapshots().add(*got)
+                if self.snapshots is not None:
+                    self.snapshots.append(snapshot_fixes(got[0]))
             cut = None if end_ns is None else end_ns - self.windows.window_ns - _MATCH_NS
             out = self._track_to(cut)
         return [] if out is None else [out]
@@ -258,4 +273,18 @@ class MeasStream:
         return out
 
 
-__all__ = ["MeasStream"]
+def run_meas_track(tdoa: pd.DataFrame, survey: Survey, config: MethodConfig,
+                   tag: str | None = None, progress: Progress | None = None) -> PipelineOutput:
+    """Return the track of every tag over the logged TDoA samples ``tdoa`` (one epoch per
+    sample; smoothed over the whole log for ``[track] mode = "smooth"``): the stream fed
+    the whole table as its one and last window."""
+    timer = StageTimer()
+    stream = MeasStream(survey, config, tag, progress)
+    stream.snapshots = []
+    outs = stream.feed(tdoa, None, timer) + stream.flush(timer)
+    out = concat_outputs(outs, survey.dimensions)
+    return replace(out, counts=stream.counts, timings_s=timer.seconds,
+                   snapshots=concat_outputs(stream.snapshots, survey.dimensions))
+
+
+__all__ = ["MeasStream", "run_meas_track"]

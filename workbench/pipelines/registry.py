@@ -22,11 +22,12 @@ from workbench.pipelines.config import (
     apply_overrides,
     read_variant,
 )
+from workbench.pipelines.meas_stream import run_meas_track
 from workbench.pipelines.output import PipelineOutput
 from workbench.pipelines.solve import Progress
 from workbench.pipelines.tdoa_meas import run_measurements
 from workbench.pipelines.tdoa_raw import run_radio
-from workbench.pipelines.tdoa_track import run_meas_track, run_radio_track
+from workbench.pipelines.tdoa_track import run_radio_track
 from workbench.pipelines.track_params import TrackMode, TrackParams
 from workbench.pipelines.twr import run_twr, twr_methods
 

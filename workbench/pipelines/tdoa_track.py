@@ -5,10 +5,11 @@ fixes (epochs, clock model, TDoA batch, least squares); each frame's mapped arri
 their variances (clock model + timestamp noise) become one epoch of the EKF
 (workbench/tracks/tdoa_ekf.py), which whitens the frame's reference pairs; the snapshot
 fixes start and reacquire the track. ``tdoa-meas-track`` / ``tdoa-meas-smooth`` (the
-tdoa table): each logged sample is one epoch; the windowed ``tdoa-meas`` fixes start the
-track. ``[track] mode = "smooth"`` smooths the whole track afterwards: by default the same EKF
-also runs backward in time and the two are fused per epoch (workbench/tracks/two_filter.py);
-``[track] smoother = "rts"`` runs RTS over the forward track instead.
+tdoa table, workbench/pipelines/meas_stream.py): each logged sample is one epoch; the
+windowed ``tdoa-meas`` fixes start the track. ``[track] mode = "smooth"`` smooths the whole
+track afterwards: by default the same EKF also runs backward in time and the two are fused
+per epoch (workbench/tracks/two_filter.py); ``[track] smoother = "rts"`` runs RTS over the
+forward track instead.
 
 Output: one row per frame (per sample), or per tag at ``[track] rate_hz`` from its first to
 its last tracked epoch, with the state's position covariance and its velocity. The
@@ -29,7 +30,7 @@ from workbench.epochs.assembly import assemble_epochs
 from workbench.epochs.tdoa import Epochs, FrameTable
 from workbench.measurements.tdoa import TdoaBatch, anchor_variances_m2
 from workbench.model.survey import Survey
-from workbench.pipelines.config import MethodConfig, WindowParams
+from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.output import (
     PipelineOutput,
     StageTimer,
@@ -38,11 +39,9 @@ from workbench.pipelines.output import (
     snapshot_fixes,
 )
 from workbench.pipelines.solve import Progress
-from workbench.pipelines.tdoa_meas import run_measurements, tdoa_samples, window_index
 from workbench.pipelines.tdoa_raw import arrivals_m, solve_epochs
 from workbench.pipelines.track_params import Smoother, TrackMode, TrackParams
 from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
-from workbench.solvers.tdoa import gate_physical
 from workbench.tracks.rts import rts_smooth, smooth_at
 from workbench.tracks.tdoa_ekf import (
     FrameEpochs,
@@ -354,70 +353,8 @@ def pair_details(pair_a: np.ndarray, pair_b: np.ndarray, ddiff_m: np.ndarray,
     return frame.assign(fix=fix[order_])
 
 
-def window_first_ns(samples: pd.DataFrame, params: WindowParams, tag: np.ndarray,
-                    newest_ns: np.ndarray) -> np.ndarray:
-    """Return (n,) the time of the oldest sample of each windowed fix, given the fixes' tags
-    and newest sample times (n,) and the samples (tdoa_samples) they were solved from."""
-    first = np.array(newest_ns, np.int64)  # a fix the windows do not name: its newest sample
-    t_all = samples["t_ns"].to_numpy(np.int64)
-    tag = np.asarray(tag).astype(str)
-    for name, rows in samples.groupby("tag", sort=True).indices.items():
-        t = t_all[rows]
-        idx, newest = window_index(t, params)
-        oldest = t[np.where(idx >= 0, idx, len(t) - 1).min(axis=1)]
-        mine = np.flatnonzero(tag == name)
-        at = np.clip(np.searchsorted(t[newest], newest_ns[mine]), 0, len(newest) - 1)
-        first[mine] = np.where(t[newest][at] == newest_ns[mine], oldest[at], newest_ns[mine])
-    return first
-
-
 def _t0(t_ns: np.ndarray) -> int:
     return int(np.min(t_ns)) if len(t_ns) else 0
-
-
-def run_meas_track(tdoa: pd.DataFrame, survey: Survey, config: MethodConfig,
-                   tag: str | None = None, progress: Progress | None = None) -> PipelineOutput:
-    """Return the track of every tag over the logged TDoA samples (one epoch per sample)."""
-    timer = StageTimer()
-    anchors = tuple(survey.anchors)
-    anchors_m, dims = survey.positions(list(anchors)), survey.dimensions
-    with timer.stage("snapshots"):
-        snap = run_measurements(tdoa, survey, replace(config, track=TrackParams()), tag, progress)
-    with timer.stage("samples"):
-        df, unsurveyed = tdoa_samples(tdoa, survey, tag)
-        a, b = df["a"].to_numpy(), df["b"].to_numpy()
-        z = df["ddiff_m"].to_numpy()
-        gated = np.zeros(len(df), bool)
-        if config.gating.physical:
-            gated = ~gate_physical(anchors_m, a[:, None], b[:, None], z[:, None],
-                                   config.gating.physical_margin_m, dims=dims)[:, 0]
-        var = df["var_m2"].to_numpy()
-        default = config.track.sigma_m or config.window.sigma_m
-        var = np.where(np.isfinite(var) & (var > 0) & (config.track.sigma_m == 0), var,
-                       default**2)
-        t_ns = df["t_ns"].to_numpy(np.int64)
-        layout = lockstep(df["tag"].to_numpy(), t_ns)
-        t0 = _t0(t_ns)
-        t_s = (t_ns - t0) * 1e-9
-        epochs = PairEpochs(layout.take(t_s, np.nan), layout.take(np.where(gated, -1, a), -1),
-                            layout.take(b, -1), layout.take(z, np.nan), layout.take(var, np.nan))
-        snaps = snapshots(layout, (snap.t_ns - t0) * 1e-9, snap.fixes, snap.tag, dims)
-        first_ns = window_first_ns(df, config.window, snap.tag, snap.t_ns)
-        snaps_first = snapshots(layout, (first_ns - t0) * 1e-9, snap.fixes, snap.tag, dims)
-    with timer.stage("track"):
-        res = run_track(anchors_m, epochs, snaps, dims=dims, cfg=config.track.filter_config(),
-                        bounds_m=survey.bounds_m(LOST_MARGIN_M))
-        back = backward_track(anchors_m, epochs, snaps_first, dims, config.track,
-                              survey.bounds_m(LOST_MARGIN_M))
-    counts = {"tdoa_samples": len(df), "tdoa_samples_unsurveyed": unsurveyed,
-              "samples_gated_physical": int(gated.sum())}
-    with timer.stage("output"):
-        src = _Source(t_ns, df["tag"].to_numpy(dtype=object), np.full(len(df), -1, np.int64),
-                      anchors, t0)
-        out = track_output(res, layout, src, layout.take(z, np.nan)[..., None], config.track,
-                           dims, counts, back)
-    _log_track(out, res)
-    return replace(out, timings_s=timer.seconds, snapshots=snapshot_fixes(snap))
 
 
 def frame_ddiff(res: TrackResult, layout: Lockstep, toa: np.ndarray) -> np.ndarray:
@@ -487,6 +424,6 @@ def _log_track(out: PipelineOutput, res: TrackResult) -> None:
              len(out.t_ns), int(out.fixes.ok.sum()), int(res.rejected.sum()), int(res.lost.sum()))
 
 
-__all__ = ["Lockstep", "backward_track", "fused", "lockstep", "run_meas_track",
+__all__ = ["Lockstep", "backward_track", "fused", "lockstep",
            "run_radio_track", "smoothed", "snapshot_rows", "snapshots", "snapshots_of",
            "track_output"]

@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 
 from tests.support.util_like_synth import SIGMA_M, score, session
+from workbench.pipelines.meas_stream import run_meas_track
 from workbench.pipelines.registry import get_method
 from workbench.pipelines.tdoa_meas import run_measurements
-from workbench.pipelines.tdoa_track import run_meas_track
 
 
 def test_track_and_smoother_beat_the_snapshot_fixes_and_one_sample_sigma() -> None:
