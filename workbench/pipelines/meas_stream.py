@@ -49,7 +49,7 @@ from workbench.pipelines.tdoa_meas import (
 )
 from workbench.pipelines.tdoa_track import Lockstep, lockstep, snapshot_rows, snapshots_of
 from workbench.pipelines.track_params import TrackMode, TrackParams
-from workbench.pipelines.track_stream import _Rows, _TimeBaseTrack
+from workbench.pipelines.track_stream import TimeBaseTrack, TrackRows
 from workbench.solvers.tdoa import gate_physical
 from workbench.tracks.tdoa_ekf import PairEpochs, Snapshots
 
@@ -100,7 +100,7 @@ class _Snaps:
         self.cols = {k: v[keep] for k, v in c.items()}
 
 
-class _SampleTrack(_TimeBaseTrack):
+class _SampleTrack(TimeBaseTrack):
     """The track of every tag over the logged samples, window by window: the radio track
     stream's state and output (per sample, at a rate, fixed-lag smoothed), with one logged
     sample per epoch."""
@@ -127,9 +127,9 @@ class _SampleTrack(_TimeBaseTrack):
         cols["ddiff"] = s["ddiff_m"][:, None]
         if self.two_filter:  # the samples again, for the backward pass
             cols.update(ea=s["a"], eb=s["b"], ez=s["ddiff_m"], ev=s["var_m2"])
-        return self._take(_Rows(cols), closing)
+        return self._take(TrackRows(cols), closing)
 
-    def _backward_inputs(self, part: _Rows, layout: Lockstep, t_s: np.ndarray
+    def _backward_inputs(self, part: TrackRows, layout: Lockstep, t_s: np.ndarray
                          ) -> tuple[PairEpochs, Snapshots]:
         """Return the held samples and the snapshot fixes stamped at their oldest sample."""
         epochs = PairEpochs(t_s, layout.take(part.ea, -1), layout.take(part.eb, -1),

@@ -81,7 +81,7 @@ _SLOT_FILL = {"pa": -1, "pb": -1, "innov": np.nan, "sig": np.nan, "rej": False,
 
 
 @dataclass
-class _Rows:
+class TrackRows:
     """Epochs of one time base as flat rows (n, ...) in time order: the filter's result per
     epoch, the final (smoothed) state ``xs``/``ps`` and ``done`` (output already); for the
     two-filter smoother also the epoch's inputs (``toa``, ``var`` (n, K) as in
@@ -99,11 +99,11 @@ class _Rows:
         except KeyError:
             raise AttributeError(name) from None
 
-    def take(self, idx: np.ndarray) -> _Rows:
-        return _Rows({k: v[idx] for k, v in self.cols.items()})
+    def take(self, idx: np.ndarray) -> TrackRows:
+        return TrackRows({k: v[idx] for k, v in self.cols.items()})
 
     @staticmethod
-    def concat(a: _Rows | None, b: _Rows) -> _Rows:
+    def concat(a: TrackRows | None, b: TrackRows) -> TrackRows:
         """Return a's rows then b's, the pair slots and clock columns padded to the wider."""
         if a is None or not len(a):
             return b
@@ -114,7 +114,7 @@ class _Rows:
                 m = max(va.shape[1], vb.shape[1])
                 va, vb = (_pad(v, m, _SLOT_FILL[k]) for v in (va, vb))
             out[k] = np.concatenate([va, vb])
-        return _Rows(out)
+        return TrackRows(out)
 
 
 def _pad(v: np.ndarray, m: int, fill: float | int | bool) -> np.ndarray:
@@ -123,7 +123,7 @@ def _pad(v: np.ndarray, m: int, fill: float | int | bool) -> np.ndarray:
     return np.concatenate([v, np.full((len(v), m - v.shape[1]), fill, v.dtype)], axis=1)
 
 
-def _result(rows: _Rows) -> tuple[Lockstep, TrackResult, np.ndarray]:
+def _result(rows: TrackRows) -> tuple[Lockstep, TrackResult, np.ndarray]:
     """Return (the rows' per-tag layout, the rows as a lockstep TrackResult with the
     whole-log padding, t_s (T, E))."""
     layout = lockstep(rows.tag, rows.t_ns)
@@ -150,8 +150,9 @@ def _count_below(t_first_s: float, rate_hz: float, upper_s: float) -> int:
     return n
 
 
-class _TimeBaseTrack:
-    """The track of every tag of one sync-node time base, window by window."""
+class TimeBaseTrack:
+    """The track of every tag of one sync-node time base, window by window (the frames of
+    :meth:`step`; the logged samples of meas_stream's subclass)."""
 
     def __init__(self, survey: Survey, config: MethodConfig, t0_ns: int) -> None:
         self.config, self.params = config, config.track
@@ -166,8 +167,8 @@ class _TimeBaseTrack:
         self.carry = TrackCarry.start(0, order(self.cfg.model) * self.dims, self.cfg)
         self.tag_row: dict[str, int] = {}
         self.last_snap: dict[str, tuple[float, np.ndarray, float]] = {}
-        self.held: _Rows | None = None
-        self.details: _Rows | None = None  # at a rate: epochs not yet given an output row
+        self.held: TrackRows | None = None
+        self.details: TrackRows | None = None  # at a rate: epochs not yet given an output row
         self.grid: dict[str, list[float]] = {}  # at a rate: [first live epoch, points out]
         self.newest_s = -np.inf
         self.names: tuple[str, ...] = ()
@@ -179,14 +180,14 @@ class _TimeBaseTrack:
         self.names, self.anchors_m = names, anchors_m
         return self._take(self._filter(frames, fixes, est, batch, anchors_m))
 
-    def _take(self, new: _Rows, closing: bool = False) -> PipelineOutput | None:
+    def _take(self, new: TrackRows, closing: bool = False) -> PipelineOutput | None:
         """Return the output the newly filtered epochs ``new`` make final (``closing``: the
         last of the time base's, so all of it)."""
         self.newest_s = max(self.newest_s, float(new.t_s.max()))
-        rows = _Rows.concat(self.held, new)
+        rows = TrackRows.concat(self.held, new)
         self.held = None  # in rows now
         if self.rate_hz > 0:
-            self.details = _Rows.concat(self.details, new)
+            self.details = TrackRows.concat(self.details, new)
         del new  # in rows (a copy where rows were held): not kept beside it
         return self._emit(rows, closing=closing)
 
@@ -197,7 +198,7 @@ class _TimeBaseTrack:
         return self._emit(self.held, closing=True)
 
     def _filter(self, frames: FrameTable, fixes: FixBatch, est: ClockEstimate,
-                batch: TdoaBatch, anchors_m: np.ndarray) -> _Rows:
+                batch: TdoaBatch, anchors_m: np.ndarray) -> TrackRows:
         layout, t_s, epochs, toa = frame_epochs(frames, est, batch, self.config, self.t0_ns)
         snaps = self._snapshots(layout.tags, snapshots(layout, t_s, fixes, frames.tag,
                                                        self.dims))
@@ -208,7 +209,7 @@ class _TimeBaseTrack:
             ok, xyz, var = snapshot_rows(fixes, self.dims)
             cols.update(toa=flat(epochs.toa_m), var=flat(epochs.var_m2), snap_ok=ok,
                         snap_xyz=xyz, snap_var=var)
-        return _Rows(cols)
+        return TrackRows(cols)
 
     def _run(self, layout: Lockstep, t_s: np.ndarray, epochs: FrameEpochs | PairEpochs,
              snaps: Snapshots, anchors_m: np.ndarray, t_ns: np.ndarray, tag: np.ndarray,
@@ -269,7 +270,7 @@ class _TimeBaseTrack:
                                         snaps.xyz_m[i, n - 1].copy(), float(snaps.var_m2[i, n - 1]))
         return Snapshots(ts, xyz, var)
 
-    def _emit(self, rows: _Rows, closing: bool) -> PipelineOutput | None:
+    def _emit(self, rows: TrackRows, closing: bool) -> PipelineOutput | None:
         if self.smooth:
             self._smooth(rows)
         ready = ~rows.done
@@ -283,7 +284,7 @@ class _TimeBaseTrack:
         self.held = rows.take(np.flatnonzero(self._keep(rows)))
         return out
 
-    def _smooth(self, rows: _Rows) -> None:
+    def _smooth(self, rows: TrackRows) -> None:
         """Smooth the rows not yet out: RTS backward from the newest epoch, or the fusion
         with the backward filter run from the newest epoch over the rows (two-filter), one
         tag at a time (each tag's run is its own; one tag's (E, ...) arrays at a time)."""
@@ -297,7 +298,7 @@ class _TimeBaseTrack:
         for name in np.unique(tags).tolist():
             self._smooth_part(rows, np.flatnonzero(tags == name), t_end)
 
-    def _smooth_part(self, rows: _Rows, idx: np.ndarray, t_end: float | None) -> None:
+    def _smooth_part(self, rows: TrackRows, idx: np.ndarray, t_end: float | None) -> None:
         """Smooth rows ``idx`` (a tag's, or all of them)."""
         part = rows.take(idx) if len(idx) < len(rows) else rows
         layout, res, t_s = _result(part)
@@ -315,7 +316,7 @@ class _TimeBaseTrack:
         at = idx[layout.idx[present][todo]]
         rows.xs[at], rows.ps[at] = x[present][todo], p[present][todo]
 
-    def _backward_inputs(self, part: _Rows, layout: Lockstep, t_s: np.ndarray
+    def _backward_inputs(self, part: TrackRows, layout: Lockstep, t_s: np.ndarray
                          ) -> tuple[FrameEpochs | PairEpochs, Snapshots]:
         """Return the epochs and snapshot fixes of the rows ``part`` (laid out per tag as
         ``layout``, times ``t_s`` (T, E)) that the two-filter smoother's backward pass runs
@@ -324,7 +325,7 @@ class _TimeBaseTrack:
         return epochs, snapshots_of(layout, part.t_s, part.tag, part.snap_ok, part.snap_xyz,
                                     part.snap_var)
 
-    def _keep(self, rows: _Rows) -> np.ndarray:
+    def _keep(self, rows: TrackRows) -> np.ndarray:
         """Return (n,) the rows a rate output still needs: those not out, and per tag the
         epochs out from the one before its next grid point on (the output interpolates
         from them)."""
@@ -340,7 +341,7 @@ class _TimeBaseTrack:
             keep[mine[before[-1] if before.size else 0:]] = True
         return keep
 
-    def _per_frame(self, rows: _Rows) -> PipelineOutput | None:
+    def _per_frame(self, rows: TrackRows) -> PipelineOutput | None:
         if not len(rows):
             return None
         n_used, rms = pair_rms(rows.pa, rows.rej, rows.innov)
@@ -351,7 +352,7 @@ class _TimeBaseTrack:
                               fixes.n_meas.copy(), details, pd.DataFrame(), {},
                               velocity_mps=vel)
 
-    def _at_rate(self, rows: _Rows, closing: bool) -> PipelineOutput | None:
+    def _at_rate(self, rows: TrackRows, closing: bool) -> PipelineOutput | None:
         """Return the grid points whose epochs before and after are out."""
         layout, res, t_s = _result(rows)
         tags = layout.tags
@@ -430,7 +431,7 @@ class TrackStream:
     def __init__(self, survey: Survey, config: MethodConfig) -> None:
         self.survey, self.config = survey, config
         self.t0_ns: int | None = None
-        self.runs: dict[int, _TimeBaseTrack] = {}
+        self.runs: dict[int, TimeBaseTrack] = {}
         self._closed = {"measurements_rejected": 0, "track_lost": 0}
 
     @property
@@ -454,7 +455,7 @@ class TrackStream:
             self.t0_ns = int(frames.t_ns[0])
         run = self.runs.get(segment)
         if run is None:
-            run = self.runs[segment] = _TimeBaseTrack(self.survey, self.config, self.t0_ns)
+            run = self.runs[segment] = TimeBaseTrack(self.survey, self.config, self.t0_ns)
         out = run.step(frames, fixes, est, batch, anchors_m, names)
         return outs + ([out] if out is not None else [])
 
@@ -478,4 +479,4 @@ def tracked(config: MethodConfig) -> bool:
     return config.track.mode is not TrackMode.OFF
 
 
-__all__ = ["TrackStream", "tracked"]
+__all__ = ["TimeBaseTrack", "TrackRows", "TrackStream", "tracked"]
