@@ -17,8 +17,9 @@ The forward-TDoA methods stream: tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-track 
 causal EKF carried across windows, :mod:`workbench.pipelines.track_stream`), and as
 fixed-lag smoothers tdoa-rts (``[clock] smooth_lag_s``, 10 s, within 1e-6 m of the
 whole-log smoother on the bundled samples) and tdoa-smooth (``[track] smooth_lag_s`` too,
-5 s; docs/methods.md, "Incremental replay"). The -meas- methods read the logged tdoa
-table, which the stream does not read. The TWR methods stream through their own window
+5 s; docs/methods.md, "Incremental replay"). The measurement-layer methods (tdoa-meas,
+tdoa-meas-track, tdoa-meas-smooth) read the logged tdoa table window by window instead
+(:mod:`workbench.pipelines.meas_stream`). The TWR methods stream through their own window
 consumer, :class:`workbench.pipelines.twr_stream.TwrWindows`, which names the tables and
 columns it reads (:mod:`workbench.replay.consumer` feeds it).
 """
@@ -51,6 +52,7 @@ from workbench.model.survey import Survey, load_survey
 from workbench.pipelines.clock_noise import noise_frame
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import StreamSolver
+from workbench.pipelines.meas_stream import MeasStream
 from workbench.pipelines.output import TRUTH_COLUMNS, PipelineOutput, StageTimer
 from workbench.pipelines.pool import processes, submit, warm, worker_peak_rss_mb
 from workbench.pipelines.registry import Layer, Method, method_label
@@ -92,6 +94,8 @@ class StreamedReplay:
     counts: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     events: int = 0
+    #: What ``events`` counts: radio events, or the samples of a logged tdoa table.
+    events_name: str = "radio events"
     wall_s: float = 0.0
     peak_rss_mb: float = 0.0
     #: The largest peak resident memory of a worker process (0: none ran), MB.
@@ -169,18 +173,23 @@ def _arrow_table(table: pd.DataFrame, schema: Any) -> Any:
     return pa.Table.from_pandas(table, preserve_index=False).cast(schema)
 
 
-def streamable(method: Method) -> None:
-    """Raise MethodError (one line, why) for a method a streamed replay cannot run (every
-    radio-event method streams, the TWR ones too: the smoothers as fixed-lag passes)."""
-    if method.layer is Layer.TDOA:
+def streamable(method: Method, *, file: bool = False) -> None:
+    """Raise MethodError (one line, why) for a method a stream cannot run: live (the lines
+    as they arrive) only the radio-event TDoA methods; a replay of a file (``file``) also
+    the measurement-layer ones, which read the log's tdoa table, and the TWR ones. The
+    smoothers stream as fixed-lag passes."""
+    if method.layer is Layer.TDOA and not file:
         raise MethodError(
             f"{method.name} cannot stream: the stream reads radio events, not the logged tdoa "
-            "table it starts from; replay it whole (or stream tdoa-track on radio events)")
-    if method.layer not in (Layer.RADIO, Layer.TWR, Layer.RANGES):
+            "table it starts from; replay the log with uwb-replay (whole or --stream)")
+    if method.layer in (Layer.TWR, Layer.RANGES) and not file:
         raise MethodError(
-            f"{method.name} cannot stream: a streamed replay runs the forward-TDoA methods "
-            "(tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-rts, tdoa-track, tdoa-smooth and their "
-            "variants) and the TWR methods; replay it whole")
+            f"{method.name} cannot run live: the live pipeline runs the forward-TDoA methods; "
+            "replay the recorded log with uwb-replay (whole or --stream)")
+    if method.layer not in (Layer.RADIO, Layer.TDOA, Layer.TWR, Layer.RANGES):
+        raise MethodError(
+            f"{method.name} cannot stream: a streamed replay runs the TDoA and TWR methods; "
+            "replay it whole")
 
 
 #: Per time base, the Kalman clock's per-column parameters; and the identified noise of
@@ -282,7 +291,7 @@ def replay_stream(
     """
     t0 = time.perf_counter()
     m, cfg = resolve(method, config)
-    streamable(m)
+    streamable(m, file=True)
     path = Path(path)
     site = survey if isinstance(survey, Survey) else (
         load_survey(survey) if survey is not None else read_survey(path))
@@ -295,7 +304,7 @@ def replay_stream(
         cfg = replace(cfg, solver=replace(cfg.solver, chunk=min(cfg.solver.chunk,
                                                                 _STREAM_CHUNK)))
         warm(cfg.solver.workers)
-    if m.layer is not Layer.RADIO:  # the TWR methods: their own window consumer
+    if m.layer in (Layer.TWR, Layer.RANGES):  # the TWR methods: their own window consumer
         from workbench.replay.consumer import replay_consumer, twr_consumer
 
         return replay_consumer(path, twr_consumer(path, site, cfg, tag, window_ns),
@@ -304,6 +313,9 @@ def replay_stream(
                                window_ns, progress, t0, on_estimates)
     out = None if estimates is None else _ParquetOut(Path(estimates))
     timer = StageTimer()
+    if m.layer is Layer.TDOA:
+        return _stream_tdoa_table(path, m, MeasStream(site, cfg, tag), method_label(m, cfg),
+                                  window_ns, out, timer, progress, t0, on_estimates)
     identification = None
     if cfg.clock_model in (ClockModel.KF, ClockModel.RTS) and cfg.clock.noise is NoiseSource.AUTO:
         identification = _Identification(path, site, cfg, window_ns, timer)
@@ -391,6 +403,43 @@ def _emit(pieces: list[PipelineOutput], result: StreamedReplay, truth: pd.DataFr
                 out.write(est)
             if on_estimates is not None and len(est):
                 on_estimates(est)
+
+
+def _stream_tdoa_table(path: Path, m: Method, stream: MeasStream, label: str, window_ns: int,
+                       out: _ParquetOut | None, timer: StageTimer,
+                       progress: Callable[[float], None] | None, t0: float,
+                       on_estimates: Callable[[pd.DataFrame], None] | None) -> StreamedReplay:
+    """Return the figures of a measurement-layer method streamed over the log's tdoa table."""
+    result = StreamedReplay(label, events_name="tdoa samples")
+    present = tables_present(path)
+    if present is not None and "tdoa" not in present:
+        raise MethodError(f"{m.name} cannot stream {path.name}: the log has no tdoa rows; "
+                          "measurement-layer methods need TDoA differences (an imported "
+                          "dataset); use a forward-TDoA method for radio logs")
+    with_truth = present is None or "truth" in present
+    truth, start = pd.DataFrame(), None
+    try:
+        for w in iter_windows(path, window_ns, tables={"tdoa", "truth"}):
+            tdoa = w.table("tdoa")
+            result.events += len(tdoa)
+            truth = _keep_truth(truth, w.table("truth"), w.start_ns - stream.lag_ns)
+            _emit(stream.feed(tdoa, w.end_ns, timer), result, truth if with_truth else None,
+                  out, timer, on_estimates)
+            start = w.start_ns if start is None else start
+            if progress is not None:
+                progress((w.end_ns - start) * 1e-9)
+        _emit(stream.flush(timer), result, truth if with_truth else None, out, timer,
+              on_estimates)
+    except MethodError as err:
+        raise MethodError(f"{m.name}: {err}") from err
+    finally:
+        if out is not None:
+            out.close()
+    result.counts = stream.counts
+    result.timings_s = timer.seconds
+    result.wall_s = time.perf_counter() - t0
+    result.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return result
 
 
 def _keep_truth(kept: pd.DataFrame, new: pd.DataFrame, oldest_ns: int) -> pd.DataFrame:
