@@ -18,7 +18,7 @@ import multiprocessing
 import os
 import threading
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
@@ -128,17 +128,6 @@ def _shutdown_locked() -> None:
 
 
 atexit.register(shutdown)
-
-
-def submit(fn: Callable[..., Any], *args: Any, requested: int) -> Future[Any]:
-    """Return the future of ``fn(*args)`` run on one of the worker processes of ``[solver]
-    workers = requested`` (which must ask for more than one): work that can overlap this
-    process's own, such as a streamed replay's first pass."""
-    workers = processes(requested)
-    if workers <= 1:
-        raise ValueError(f"submit needs worker processes; [solver] workers = {requested} "
-                         "asks for none")
-    return _executor(workers).submit(fn, *args)
 
 
 def map_ordered(fn: Callable[..., Any], tasks: Iterable[tuple[Any, ...]], workers: int

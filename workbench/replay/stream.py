@@ -11,8 +11,10 @@ SYNCs (the clock models' history: about 50 bytes per anchor per SYNC) and one fl
 fix for the error statistics.
 
 With ``[clock] noise = "auto"`` the Kalman clock needs each column's oscillator before
-its first SYNC, so the log is read twice: a first pass assembles only the SYNC side and
-identifies the oscillators of each time base, exactly as the whole-log replay does.
+its first SYNC, which only the SYNCs of the whole log identify: the log is read once, and
+the assembled windows wait in a temporary file (about 200 bytes per frame) until the
+log's SYNC tables, kept in memory, have identified the oscillators of each time base
+exactly as the whole-log replay does; they are then solved in order.
 The forward-TDoA methods stream: tdoa, tdoa-kf, tdoa-lps, tdoa-chan, tdoa-track (the
 causal EKF carried across windows, :mod:`workbench.pipelines.track_stream`), and as
 fixed-lag smoothers tdoa-rts (``[clock] smooth_lag_s``, 10 s, within 1e-6 m of the
@@ -24,10 +26,11 @@ table, which the stream does not read.
 from __future__ import annotations
 
 import logging
+import pickle
 import resource
+import tempfile
 import time
-from collections.abc import Callable
-from concurrent.futures import Future
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -41,6 +44,7 @@ from workbench.clocks.history import traceless
 from workbench.clocks.noise import column_params
 from workbench.clocks.registry import ClockModel
 from workbench.epochs.assembly import EpochStream, StreamPart, time_bases
+from workbench.epochs.tdoa import FrameTable
 from workbench.logformat.reader import read_survey, tables_present
 from workbench.logformat.stream import iter_windows
 from workbench.model.errors import MethodError
@@ -48,7 +52,7 @@ from workbench.model.survey import Survey, load_survey
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import StreamSolver
 from workbench.pipelines.output import TRUTH_COLUMNS, PipelineOutput, StageTimer
-from workbench.pipelines.pool import processes, submit, warm, worker_peak_rss_mb
+from workbench.pipelines.pool import processes, warm, worker_peak_rss_mb
 from workbench.pipelines.registry import Layer, Method, method_label
 from workbench.replay.run import estimates_format, estimates_frame, resolve
 
@@ -69,9 +73,6 @@ _STR_COLUMNS = ("tag", "method", "status")
 #: A streamed solve on worker processes goes in chunks of at most this many frames, so that
 #: each wave of a window's tracked start (workbench/pipelines/solve.py) is split among them.
 _STREAM_CHUNK = 2048
-#: While the identification pass runs on a worker, at most this many radio events' worth
-#: of assembled parts are held (about 40 MB of epochs) before the stream waits for it.
-_HOLD_EVENTS = 1_000_000
 
 
 @dataclass
@@ -160,70 +161,63 @@ def streamable(method: Method) -> None:
             "variants); replay it whole")
 
 
-def identify_columns(path: Path, survey: Survey, config: MethodConfig,
-                     window_ns: int) -> list[tuple[ClockParams, ...]]:
-    """Return each time base's per-column Kalman parameters, identified from the SYNCs of
-    the whole log (the first pass of a streamed ``noise = "auto"`` replay)."""
-    stream = EpochStream(survey, config.epochs, None, config.gating.nlos_gap_db,
-                         ranges=False)
-    parts = []
-    for w in iter_windows(path, window_ns, tables=_TABLES, columns=_COLUMNS):
-        parts += stream.push(w.table("rx"), w.table("tx"), w.table("boot"), w.end_ns)
-    parts += stream.close()
+def _identified(parts: list[StreamPart], config: MethodConfig
+                ) -> list[tuple[ClockParams, ...]]:
+    """Return each time base's per-column Kalman parameters from the SYNCs of ``parts``."""
     bases = time_bases(parts)
-    del parts  # the joined time bases hold the SYNCs now
+    del parts[:]  # the joined time bases hold the SYNCs now
     return [column_params(ep.syncs, config.clock) for ep in bases]
 
 
-def _identify_logged(path: Path, survey: Survey, config: MethodConfig, window_ns: int
-                     ) -> tuple[list[tuple[ClockParams, ...]], list[tuple[str, int, str]]]:
-    """Return :func:`identify_columns` and the warnings it logged, for a worker process
-    (whose log records would not reach the command's own lines)."""
-    records: list[tuple[str, int, str]] = []
+class _Spill:
+    """The windows' parts (and the truth around them) of a ``noise = "auto"`` stream, kept
+    in a temporary file until the SYNCs of the whole log have identified the oscillators;
+    their SYNC sides stay here for that (a few kB per SYNC epoch of the log).
 
-    class _Keep(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            records.append((record.name, record.levelno, record.getMessage()))
+    One pass over the log: the stream's SYNC tables are those of the whole-log assembly,
+    so the identification is the whole-log replay's, bit for bit, and the frames wait on
+    disk (about 200 bytes each) instead of the log being read and assembled twice."""
 
-    keep = _Keep(logging.WARNING)
-    root = logging.getLogger()
-    root.addHandler(keep)
-    try:
-        return identify_columns(path, survey, config, window_ns), records
-    finally:
-        root.removeHandler(keep)
+    def __init__(self) -> None:
+        try:
+            self._file = tempfile.TemporaryFile(prefix="uwb-stream-")
+        except OSError as err:
+            raise _spill_error(err) from err
+        self._count = 0
+        self.syncs: list[StreamPart] = []
+
+    def put(self, parts: list[StreamPart], truth: pd.DataFrame) -> None:
+        """Keep one window's parts, their SYNC side in memory, the rest on disk."""
+        if not parts:
+            return
+        self.syncs += [_sync_side(p) for p in parts if len(p.epochs.syncs.t_ns)]
+        try:
+            pickle.dump((parts, truth), self._file, protocol=pickle.HIGHEST_PROTOCOL)
+        except OSError as err:  # a full disk
+            raise _spill_error(err) from err
+        self._count += 1
+
+    def items(self) -> Iterator[tuple[list[StreamPart], pd.DataFrame]]:
+        """Return the kept windows' (parts, truth), in order."""
+        self._file.seek(0)
+        for _ in range(self._count):
+            yield pickle.load(self._file)  # this process's own file
+
+    def close(self) -> None:
+        self._file.close()
 
 
-class _Identification:
-    """The first pass of a ``noise = "auto"`` stream: on a worker process when the solve
-    has them (it then overlaps the second pass's reading and epoch assembly, whose parts
-    are held until it is done, at most ``_HOLD_EVENTS`` radio events of them), else here."""
+def _spill_error(err: OSError) -> MethodError:
+    return MethodError(
+        f"a noise = \"auto\" stream keeps its windows in a temporary file until the log's "
+        f"SYNCs are read, and cannot write one ({err.strerror or err}); set TMPDIR to a "
+        "folder with room (about half the log's size)")
 
-    def __init__(self, path: Path, survey: Survey, config: MethodConfig, window_ns: int,
-                 timer: StageTimer) -> None:
-        self.timer = timer
-        self._future: Future[Any] | None = None
-        self._cols: list[tuple[ClockParams, ...]] | None = None
-        if processes(config.solver.workers) > 1:
-            self._future = submit(_identify_logged, path, survey, config, window_ns,
-                                  requested=config.solver.workers)
-        else:
-            with timer.stage("identify"):
-                self._cols = identify_columns(path, survey, config, window_ns)
 
-    def ready(self, held_events: int) -> bool:
-        """Return whether the columns are known, or the parts held are enough to wait."""
-        return self._future is None or self._future.done() or held_events >= _HOLD_EVENTS
-
-    def columns(self) -> list[tuple[ClockParams, ...]]:
-        """Return the identified columns (waiting for the worker: the ``identify`` stage)."""
-        if self._cols is None:
-            assert self._future is not None
-            with self.timer.stage("identify"):
-                self._cols, records = self._future.result()
-            for name, level, message in records:
-                logging.getLogger(name).log(level, "%s", message)
-        return self._cols
+def _sync_side(part: StreamPart) -> StreamPart:
+    """Return the part without its frames (what the identification reads: the SYNCs)."""
+    frames = FrameTable.concat([], len(part.epochs.column_anchor))
+    return StreamPart(part.segment, replace(part.epochs, frames=frames))
 
 
 def replay_stream(
@@ -241,8 +235,9 @@ def replay_stream(
     ``window_s``, its estimates written to ``estimates`` (.parquet by row group, or .csv).
 
     ``[solver] workers`` other than 1 solves each window on worker processes (in chunks of
-    at most ``_STREAM_CHUNK`` frames, so that a window's waves are split among them) and
-    runs the identification pass of ``noise = "auto"`` on one of them, beside this one.
+    at most ``_STREAM_CHUNK`` frames, so that a window's waves are split among them). With
+    ``noise = "auto"`` the log is read once: the windows' parts wait in a temporary file
+    (:class:`_Spill`) until its SYNCs have identified the oscillators, then are solved.
     ``progress(seconds of log done)`` after each window. MethodError for a method that
     cannot stream or a log without what it needs.
     """
@@ -263,24 +258,18 @@ def replay_stream(
         warm(cfg.solver.workers)
     out = None if estimates is None else _ParquetOut(Path(estimates))
     timer = StageTimer()
-    identification = None
-    if cfg.clock_model in (ClockModel.KF, ClockModel.RTS) and cfg.clock.noise is NoiseSource.AUTO:
-        identification = _Identification(path, site, cfg, window_ns, timer)
     label = method_label(m, cfg)
     result = StreamedReplay(label)
     stream = EpochStream(site, cfg.epochs, tag, cfg.gating.nlos_gap_db)
-    solver = None
+    auto = (cfg.clock_model in (ClockModel.KF, ClockModel.RTS)
+            and cfg.clock.noise is NoiseSource.AUTO)
+    # noise = "auto": the windows wait on disk until the log's SYNCs have been read
+    spill = _Spill() if auto else None
+    solver = None if auto else StreamSolver(site, cfg)
     present = tables_present(path)
     with_truth = present is None or "truth" in present
     truth = pd.DataFrame()
     start: int | None = None
-    held: list[tuple[list[StreamPart], pd.DataFrame]] = []
-    held_events = 0
-
-    def open_solver() -> StreamSolver:
-        """Return the solver, with the identified columns (waiting for them) if any."""
-        return StreamSolver(site, cfg, None if identification is None
-                            else identification.columns())
 
     def emit(pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
         for piece in pieces:
@@ -292,6 +281,14 @@ def replay_stream(
                 if out is not None:
                     out.write(est)
 
+    def take(parts: list[StreamPart], truth: pd.DataFrame) -> None:
+        if solver is not None:
+            emit(solver.take(parts, timer), truth)
+            return
+        assert spill is not None
+        with timer.stage("spill"):
+            spill.put(parts, truth)
+
     try:
         with traceless():  # no clock trace: the clock streams keep what they need
             for w in iter_windows(path, window_ns, tables=_TABLES | {"truth"}, columns=_COLUMNS):
@@ -300,27 +297,26 @@ def replay_stream(
                 truth = _keep_truth(truth, w.table("truth"), w.start_ns - stream.lag_ns)
                 with timer.stage("epochs"):
                     parts = stream.push(rx, tx, w.table("boot"), w.end_ns)
-                held.append((parts, truth))
-                held_events += len(rx) + len(tx)
-                if solver is None and (identification is None or identification.ready(held_events)):
-                    solver = open_solver()
-                if solver is not None:
-                    for waiting, at in held:
-                        emit(solver.take(waiting, timer), at)
-                    held, held_events = [], 0
+                take(parts, truth)
                 start = w.start_ns if start is None else start
                 if progress is not None:
                     progress((w.end_ns - start) * 1e-9)
             with timer.stage("epochs"):
-                held.append((stream.close(), truth))
-            if solver is None:
-                solver = open_solver()
-            for waiting, at in held:
-                emit(solver.take(waiting, timer), at)
+                parts = stream.close()
+            take(parts, truth)
+            if spill is not None:
+                with timer.stage("identify"):
+                    cols = _identified(spill.syncs, cfg)
+                solver = StreamSolver(site, cfg, cols)
+                for waiting, at in _timed(spill.items(), timer):
+                    emit(solver.take(waiting, timer), at)
+            assert solver is not None
             emit(solver.flush(timer), truth)
     finally:
         if out is not None:
             out.close()
+        if spill is not None:
+            spill.close()
     result.counts = dict(stream.counts, **solver.counts)
     result.timings_s = timer.seconds
     result.wall_s = time.perf_counter() - t0
@@ -328,6 +324,16 @@ def replay_stream(
     if processes(cfg.solver.workers) > 1:
         result.worker_peak_rss_mb = worker_peak_rss_mb()
     return result
+
+
+def _timed(items: Iterator[Any], timer: StageTimer) -> Iterator[Any]:
+    """Return ``items``, the time taken to make each one counted as the ``spill`` stage."""
+    while True:
+        with timer.stage("spill"):
+            item = next(items, None)
+        if item is None:
+            return
+        yield item
 
 
 def _keep_truth(kept: pd.DataFrame, new: pd.DataFrame, oldest_ns: int) -> pd.DataFrame:

@@ -4,12 +4,14 @@ is refused with one line."""
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from tests.support.stream_logs import faulty_log
 from workbench.cli.replay import main as replay_main
 from workbench.logformat.reader import read_log
 from workbench.model.errors import MethodError
@@ -47,6 +49,30 @@ def test_a_streamed_replay_writes_the_whole_log_estimates(
     assert got.errors.rmse_m() == pytest.approx(np.sqrt(np.mean(err * err)), rel=1e-12)
     for pct in (50, 95):  # the tally's bins are 0.1 % wide: within 0.05 % and a neighbour
         assert got.errors.cep_m(pct) == pytest.approx(np.percentile(err, pct), rel=1e-3)
+
+
+@pytest.mark.parametrize("window_s", [1.0, 7.0])
+def test_identified_clocks_stream_in_one_pass_across_reboots(tmp_path: Path,
+                                                            window_s: float) -> None:
+    # noise = "auto" over two sync-node time bases and an anchor's second power-up (a
+    # clock column of its own): the windows wait on disk until the log's SYNCs are read
+    log = faulty_log(tmp_path, 40.0)
+    path = tmp_path / "faulty.mcap"
+    got = replay_stream(path, "tdoa-kf", estimates=tmp_path / "f.parquet", window_s=window_s)
+    want = replay(log, "tdoa-kf").estimates
+    assert got.counts["sync_clock_segments"] == 2 and got.counts["clock_columns"] > 3
+    table = pd.read_parquet(tmp_path / "f.parquet")
+    pd.testing.assert_frame_equal(table.drop(columns=["tag", "method", "status"]),
+                                  want.drop(columns=["tag", "method", "status"]))
+    np.testing.assert_array_equal(table["status"].astype(str), want["status"].astype(str))
+
+
+def test_a_stream_without_room_for_its_windows_says_so(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "gone"))
+    with pytest.raises(MethodError, match="set TMPDIR") as err:
+        replay_stream(SAMPLES / "drone-flight.mcap", "tdoa-kf", window_s=4.0)
+    assert "\n" not in str(err.value)
 
 
 def test_a_streamed_csv_matches_the_parquet(tmp_path: Path) -> None:
@@ -90,9 +116,8 @@ def test_the_smoothing_clock_streams_as_a_fixed_lag_smoother(tmp_path: Path) -> 
 
 def test_a_stream_on_worker_processes_gives_the_same_estimates(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    # the identification pass on a worker beside the second pass, each window's solve in
-    # chunks of 16 frames on two processes; the worker's fallback warning (A3 hears no
-    # SYNC) still reaches this process's log
+    # each window's solve in chunks of 16 frames on two processes; the identification's
+    # fallback warning (A3 hears no SYNC) reaches the log
     path = SAMPLES / "drone-flight.mcap"
     config = {"solver": {"chunk": 16, "workers": 2}}
     with caplog.at_level("WARNING"):
