@@ -30,7 +30,9 @@ import pickle
 import resource
 import tempfile
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -68,6 +70,8 @@ _TABLES = frozenset({"rx", "tx", "boot"})
 _COLUMNS = {"rx": ("node", "frame", "src", "seq", "ts", "rxp_dbm", "fpp_dbm", "sync_tx_ts"),
             "tx": ("node", "frame", "seq", "ts"),
             "boot": ("node",)}
+#: Windows whose estimates may wait for the writing thread.
+_WRITES_AHEAD = 2
 #: The estimates' string columns, written to Parquet as plain strings.
 _STR_COLUMNS = ("tag", "method", "status")
 #: A streamed solve on worker processes goes in chunks of at most this many frames, so that
@@ -207,6 +211,39 @@ class _Spill:
         self._file.close()
 
 
+class _Writer:
+    """Runs ``write(pieces, truth)`` on each window's fixes, in order: on a thread of its
+    own when the solve runs on worker processes, so that making and writing a window's
+    estimates overlaps the next window's solve (which waits on the workers), at most
+    ``_WRITES_AHEAD`` windows behind it; here otherwise."""
+
+    def __init__(self, write: Callable[[list[PipelineOutput], pd.DataFrame], None],
+                 threaded: bool) -> None:
+        self._write = write
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="uwb-estimates") \
+            if threaded else None
+        self._pending: deque[Future[None]] = deque()
+
+    def put(self, pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
+        """Write one window's fixes (or queue them), raising what an earlier write raised."""
+        if self._pool is None:
+            self._write(pieces, truth)
+            return
+        self._pending.append(self._pool.submit(self._write, pieces, truth))
+        while self._pending and (len(self._pending) > _WRITES_AHEAD or self._pending[0].done()):
+            self._pending.popleft().result()
+
+    def drain(self) -> None:
+        """Wait for the queued writes (raising what one raised)."""
+        while self._pending:
+            self._pending.popleft().result()
+
+    def close(self) -> None:
+        """Stop the thread once what it runs is done (the queued writes are dropped)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _spill_error(err: OSError) -> MethodError:
     return MethodError(
         f"a noise = \"auto\" stream keeps its windows in a temporary file until the log's "
@@ -271,7 +308,7 @@ def replay_stream(
     truth = pd.DataFrame()
     start: int | None = None
 
-    def emit(pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
+    def write(pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
         for piece in pieces:
             with timer.stage("estimates"):
                 est = estimates_frame(piece, label, truth)
@@ -280,6 +317,9 @@ def replay_stream(
                 _tally(result, est)
                 if out is not None:
                     out.write(est)
+
+    writer = _Writer(write, threaded=processes(cfg.solver.workers) > 1)
+    emit = writer.put
 
     def take(parts: list[StreamPart], truth: pd.DataFrame) -> None:
         if solver is not None:
@@ -312,7 +352,9 @@ def replay_stream(
                     emit(solver.take(waiting, timer), at)
             assert solver is not None
             emit(solver.flush(timer), truth)
+            writer.drain()
     finally:
+        writer.close()
         if out is not None:
             out.close()
         if spill is not None:
