@@ -195,8 +195,9 @@ class _Spill:
         if not parts:
             return
         self.syncs += [_sync_side(p) for p in parts if len(p.epochs.syncs.t_ns)]
+        packed = [_packed(p) for p in parts]
         try:
-            pickle.dump((parts, truth), self._file, protocol=pickle.HIGHEST_PROTOCOL)
+            pickle.dump((packed, truth), self._file, protocol=pickle.HIGHEST_PROTOCOL)
         except OSError as err:  # a full disk
             raise _spill_error(err) from err
         self._count += 1
@@ -205,7 +206,8 @@ class _Spill:
         """Return the kept windows' (parts, truth), in order."""
         self._file.seek(0)
         for _ in range(self._count):
-            yield pickle.load(self._file)  # this process's own file
+            packed, truth = pickle.load(self._file)  # this process's own file
+            yield [_unpacked(p, names) for p, names in packed], truth
 
     def close(self) -> None:
         self._file.close()
@@ -249,6 +251,23 @@ def _spill_error(err: OSError) -> MethodError:
         f"a noise = \"auto\" stream keeps its windows in a temporary file until the log's "
         f"SYNCs are read, and cannot write one ({err.strerror or err}); set TMPDIR to a "
         "folder with room (about half the log's size)")
+
+
+def _packed(part: StreamPart) -> tuple[StreamPart, np.ndarray]:
+    """Return the part with its frames' tags as codes into the names returned (pickling an
+    object array writes every string)."""
+    codes, names = pd.factorize(part.epochs.frames.tag)
+    return _with_tags(part, codes), np.asarray(names, dtype=object)
+
+
+def _unpacked(part: StreamPart, names: np.ndarray) -> StreamPart:
+    """Return the part :func:`_packed` made, its tags names again."""
+    return _with_tags(part, names[part.epochs.frames.tag])
+
+
+def _with_tags(part: StreamPart, tag: np.ndarray) -> StreamPart:
+    frames = replace(part.epochs.frames, tag=tag)
+    return StreamPart(part.segment, replace(part.epochs, frames=frames))
 
 
 def _sync_side(part: StreamPart) -> StreamPart:
