@@ -381,8 +381,8 @@ class EpochStream:
             if self.complete:
                 self._note_sources(src_seg, src_tick, t_ns, len(tx_rows))
         n_tx = len(tx_rows)
-        for i, row in enumerate(with_extra.tolist()):
-            self._reception(src_seg[n_tx + i], src_tick[n_tx + i], row, of_row, local, nlos)
+        self._receptions(src_seg[n_tx:], src_tick[n_tx:], of_row[with_extra],
+                         local[with_extra], nlos[with_extra])
         tx_t = tx["t_ns"][tx_rows].astype(np.int64)
         tx_seq = tx["seq"][tx_rows].astype(np.int64)
         recent = np.column_stack([tx_t, tx_seq, src_seg[:n_tx], src_tick[:n_tx]])
@@ -421,15 +421,23 @@ class EpochStream:
                 ep.last_ns = max(ep.last_ns, t)
                 ep.tx |= i < n_tx
 
-    def _reception(self, segment: int, tick: int, row: int, of_row: np.ndarray,
-                   local: np.ndarray, nlos: np.ndarray) -> None:
-        ep = self._sync_open.get((int(segment), int(tick)))
-        if ep is None:
-            self.counts["sync_receptions_late"] += 1
-            return
-        ep.heard.add(self._column_anchor[int(of_row[row])])
-        if not nlos[row]:
-            ep.rx[int(of_row[row])] = float(local[row])
+    def _receptions(self, segment: np.ndarray, tick: np.ndarray, column: np.ndarray,
+                    local: np.ndarray, nlos: np.ndarray) -> None:
+        """Attach receptions to their open epochs ``(segment, tick)`` in order (a later one
+        of a column replaces an earlier one); those of an epoch handed out are late."""
+        get, anchor_of = self._sync_open.get, self._column_anchor
+        late = 0
+        # Python scalars throughout: indexing numpy arrays row by row costs more than the rest
+        for s, k, c, v, bad in zip(segment.tolist(), tick.tolist(), column.tolist(),
+                                   local.tolist(), nlos.tolist()):
+            ep = get((s, k))
+            if ep is None:
+                late += 1
+                continue
+            ep.heard.add(anchor_of[c])
+            if not bad:
+                ep.rx[c] = v
+        self.counts["sync_receptions_late"] += late
 
     def _match_deferred(self, closing: bool) -> None:
         """Match the RX SYNC rows without sync_tx_ts that have waited a frame gap."""
