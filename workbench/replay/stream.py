@@ -30,9 +30,7 @@ import pickle
 import resource
 import tempfile
 import time
-from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -54,7 +52,7 @@ from workbench.model.survey import Survey, load_survey
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.incremental import StreamSolver
 from workbench.pipelines.output import TRUTH_COLUMNS, PipelineOutput, StageTimer
-from workbench.pipelines.pool import processes, warm, worker_peak_rss_mb
+from workbench.pipelines.pool import map_ordered, processes, warm, worker_peak_rss_mb
 from workbench.pipelines.registry import Layer, Method, method_label
 from workbench.replay.run import estimates_format, estimates_frame, resolve
 
@@ -70,8 +68,6 @@ _TABLES = frozenset({"rx", "tx", "boot"})
 _COLUMNS = {"rx": ("node", "frame", "src", "seq", "ts", "rxp_dbm", "fpp_dbm", "sync_tx_ts"),
             "tx": ("node", "frame", "seq", "ts"),
             "boot": ("node",)}
-#: Windows whose estimates may wait for the writing thread.
-_WRITES_AHEAD = 2
 #: The estimates' string columns, written to Parquet as plain strings.
 _STR_COLUMNS = ("tag", "method", "status")
 #: A streamed solve on worker processes goes in chunks of at most this many frames, so that
@@ -173,10 +169,43 @@ def _identified(parts: list[StreamPart], config: MethodConfig
     return [column_params(ep.syncs, config.clock) for ep in bases]
 
 
+def _identify(parts: list[StreamPart], config: MethodConfig
+              ) -> list[tuple[ClockParams, ...]]:
+    """Return :func:`_identified`, on a worker process when the solve has them: its peak
+    (about 0.5 kB per SYNC and column at its height) then adds to a worker's, not to this
+    process's, whose own is the stream's. The worker's warnings are logged here."""
+    workers = processes(config.solver.workers)
+    if workers <= 1:
+        return _identified(parts, config)
+    cols, records = next(map_ordered(_identified_logged, [(parts, config)], workers))
+    for name, level, message in records:
+        logging.getLogger(name).log(level, "%s", message)
+    return cols
+
+
+def _identified_logged(parts: list[StreamPart], config: MethodConfig
+                       ) -> tuple[list[tuple[ClockParams, ...]], list[tuple[str, int, str]]]:
+    """Return :func:`_identified` and the warnings it logged, for a worker process (whose
+    log records would not reach the command's own lines)."""
+    records: list[tuple[str, int, str]] = []
+
+    class _Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append((record.name, record.levelno, record.getMessage()))
+
+    keep = _Keep(logging.WARNING)
+    root = logging.getLogger()
+    root.addHandler(keep)
+    try:
+        return _identified(parts, config), records
+    finally:
+        root.removeHandler(keep)
+
+
 class _Spill:
     """The windows' parts (and the truth around them) of a ``noise = "auto"`` stream, kept
     in a temporary file until the SYNCs of the whole log have identified the oscillators;
-    their SYNC sides stay here for that (a few kB per SYNC epoch of the log).
+    their SYNC sides stay here for that (about 100 bytes per SYNC epoch of the log).
 
     One pass over the log: the stream's SYNC tables are those of the whole-log assembly,
     so the identification is the whole-log replay's, bit for bit, and the frames wait on
@@ -211,39 +240,6 @@ class _Spill:
 
     def close(self) -> None:
         self._file.close()
-
-
-class _Writer:
-    """Runs ``write(pieces, truth)`` on each window's fixes, in order: on a thread of its
-    own when the solve runs on worker processes, so that making and writing a window's
-    estimates overlaps the next window's solve (which waits on the workers), at most
-    ``_WRITES_AHEAD`` windows behind it; here otherwise."""
-
-    def __init__(self, write: Callable[[list[PipelineOutput], pd.DataFrame], None],
-                 threaded: bool) -> None:
-        self._write = write
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="uwb-estimates") \
-            if threaded else None
-        self._pending: deque[Future[None]] = deque()
-
-    def put(self, pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
-        """Write one window's fixes (or queue them), raising what an earlier write raised."""
-        if self._pool is None:
-            self._write(pieces, truth)
-            return
-        self._pending.append(self._pool.submit(self._write, pieces, truth))
-        while self._pending and (len(self._pending) > _WRITES_AHEAD or self._pending[0].done()):
-            self._pending.popleft().result()
-
-    def drain(self) -> None:
-        """Wait for the queued writes (raising what one raised)."""
-        while self._pending:
-            self._pending.popleft().result()
-
-    def close(self) -> None:
-        """Stop the thread once what it runs is done (the queued writes are dropped)."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _spill_error(err: OSError) -> MethodError:
@@ -327,7 +323,7 @@ def replay_stream(
     truth = pd.DataFrame()
     start: int | None = None
 
-    def write(pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
+    def emit(pieces: list[PipelineOutput], truth: pd.DataFrame) -> None:
         for piece in pieces:
             with timer.stage("estimates"):
                 est = estimates_frame(piece, label, truth)
@@ -336,9 +332,6 @@ def replay_stream(
                 _tally(result, est)
                 if out is not None:
                     out.write(est)
-
-    writer = _Writer(write, threaded=processes(cfg.solver.workers) > 1)
-    emit = writer.put
 
     def take(parts: list[StreamPart], truth: pd.DataFrame) -> None:
         if solver is not None:
@@ -365,15 +358,13 @@ def replay_stream(
             take(parts, truth)
             if spill is not None:
                 with timer.stage("identify"):
-                    cols = _identified(spill.syncs, cfg)
+                    cols = _identify(spill.syncs, cfg)
                 solver = StreamSolver(site, cfg, cols)
                 for waiting, at in _timed(spill.items(), timer):
                     emit(solver.take(waiting, timer), at)
             assert solver is not None
             emit(solver.flush(timer), truth)
-            writer.drain()
     finally:
-        writer.close()
         if out is not None:
             out.close()
         if spill is not None:
