@@ -26,7 +26,7 @@ from workbench.epochs.exchanges import assemble_exchanges, exchange_ranges
 from workbench.model.errors import MethodError
 from workbench.model.survey import Survey
 from workbench.pipelines.track_params import TrackMode
-from workbench.pipelines.twr_params import RangeSource, TwrParams, TwrSolver
+from workbench.pipelines.twr_params import RangeSource, TwrParams, TwrSolver, no_ranges_message
 from workbench.pipelines.twr_stream import Progress, TwrStream, resolve_source
 
 if TYPE_CHECKING:
@@ -78,7 +78,7 @@ def _source(log_: Any, params: TwrParams) -> tuple[RangeSource, pd.DataFrame | N
         return source, None
     table = getattr(log_, "ranges", None)
     if table is None or len(table) == 0:
-        raise MethodError(f"{where}: neither DS-TWR exchanges (RX FINAL lines) nor a ranges table")
+        raise MethodError(f"{where}: {no_ranges_message(params.source)}")
     return source, table
 
 

@@ -173,3 +173,13 @@ def validate_twr(p: TwrParams, source: str) -> None:
         raise MethodError(f"{source}: twr.bounds box needs low < high on x, y and z")
     if p.start_m and len(p.start_m) not in (2, 3):
         raise MethodError(f"{source}: twr.start_m must be [x, y] or [x, y, z]")
+
+
+def no_ranges_message(source: str | RangeSource) -> str:
+    """Return why a TWR method found no ranges: for "auto" the log has neither exchanges nor
+    a ranges table; for "ranges" (twr-meas) it has no ranges table, which is all it reads."""
+    if RangeSource(source) is RangeSource.RANGES:
+        return ("no ranges table (the logged ranges of an imported dataset), which "
+                "[twr] source = \"ranges\" reads (twr-meas); the other TWR methods take "
+                "DS-TWR exchanges")
+    return "neither DS-TWR exchanges (RX FINAL lines) nor a ranges table"

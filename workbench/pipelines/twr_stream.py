@@ -31,7 +31,7 @@ from workbench.model.survey import Survey
 from workbench.pipelines.config import MethodConfig
 from workbench.pipelines.output import PipelineOutput, StageTimer, concat_fixes
 from workbench.pipelines.track_params import TrackMode
-from workbench.pipelines.twr_params import RangeSource, TwrParams, TwrSolver
+from workbench.pipelines.twr_params import RangeSource, TwrParams, TwrSolver, no_ranges_message
 from workbench.solvers.fixes import STATUS_DTYPE, FixBatch, FixStatus
 from workbench.solvers.twoanchor import History, HistoryConfig, solve_carried
 from workbench.solvers.twr import Bounds, Solver, range_residuals_m, solve, solve_batched
@@ -298,7 +298,7 @@ class TwrStream:
         if self.source is RangeSource.EXCHANGES and not self.exchanges.finals:
             raise MethodError("no DS-TWR exchanges (RX FINAL lines) in this log")
         if self.source is RangeSource.RANGES and not self._counts["ranges"]:
-            raise MethodError("neither DS-TWR exchanges (RX FINAL lines) nor a ranges table")
+            raise MethodError(no_ranges_message(self.params.source))
         if self.tag is not None and not self._tag_ranges:
             raise MethodError(f"no ranges of tag {self.tag!r}")
         self.exchanges.report()

@@ -82,7 +82,10 @@ def replay_consumer(path: Path, consumer: TwrWindows, result: StreamedReplay,
             start = w.start_ns if start is None else start
             if progress is not None:
                 progress((w.end_ns - start) * 1e-9)
-        rest = consumer.flush()
+        try:
+            rest = consumer.flush()
+        except MethodError as err:
+            raise MethodError(f"{result.method}: {path.name}: {err}") from err
         _emit(rest if wait is None else wait.held + rest, result,
               None if wait is None else truth, out, timer, on_estimates)
     finally:

@@ -173,6 +173,15 @@ def test_a_log_without_exchanges_is_refused_in_one_line(
     assert err.count("\n") == 1 and err.startswith("error:")
 
 
+@pytest.mark.parametrize("stream", [[], ["--stream", "5"]])
+def test_twr_meas_on_exchanges_says_it_reads_a_ranges_table(
+        capsys: pytest.CaptureFixture[str], stream: list[str]) -> None:
+    # the DS-TWR sample has exchanges and no ranges table: the one line says what is missing
+    assert replay_main([str(SAMPLE), "--method", "twr-meas", "--no-rerun", *stream]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "twr-meas" in err and "no ranges table" in err
+
+
 def test_the_command_streams_a_twr_method(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "f.parquet"
