@@ -24,29 +24,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-CHILD = """
-import json, resource, sys, time, warnings
-warnings.simplefilter("ignore")
-from workbench.logformat.reader import read_log
-from workbench.replay.run import replay
-from workbench.replay.stream import replay_stream
-path, method, mode, window_s, out = sys.argv[1:6]
-t0 = time.perf_counter()
-if mode == "stream":
-    r = replay_stream(path, method, estimates=out, window_s=float(window_s))
-    samples, ok = r.events, r.ok
-else:
-    log = read_log(path)
-    samples = len(log.tdoa)
-    res = replay(log, method)
-    res.estimates.astype({c: str for c in ("tag", "method", "status")}).to_parquet(out)
-    ok = int((res.estimates["status"] == "ok").sum())
-wall = time.perf_counter() - t0
-# VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec, so a child of a large parent
-# would report the parent's size
-hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM"))
-print(json.dumps({"samples": samples, "ok": ok, "wall_s": wall, "peak_mb": hwm / 1024}))
-"""
+#: One replay in a process of its own (its figures as one JSON line).
+CHILD = ROOT / "benchmarks" / "replay_child.py"
 
 MAKE = """
 import sys
@@ -84,11 +63,13 @@ def write_log(minutes: float, out: str | Path) -> None:
 def run(log: Path, method: str, mode: str, window_s: float) -> dict[str, float]:
     """Return the figures of one replay in a process of its own."""
     out = log.with_name(f"{log.stem}-{mode}.parquet")
-    done = subprocess.run([sys.executable, "-c", CHILD, str(log), method, mode, str(window_s),
-                           str(out)], capture_output=True, text=True, cwd=ROOT)
+    done = subprocess.run([sys.executable, str(CHILD), mode, str(log), method, str(window_s),
+                           str(out), "tdoa"], capture_output=True, text=True, cwd=ROOT)
     if done.returncode:
         sys.exit(f"error: the {mode} replay of {log} failed:\n{done.stderr}")
-    return dict(json.loads(done.stdout.strip().splitlines()[-1]))
+    figures = dict(json.loads(done.stdout.strip().splitlines()[-1]))
+    figures["samples"] = figures["events"]
+    return figures
 
 
 def main() -> None:

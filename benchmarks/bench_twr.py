@@ -163,33 +163,13 @@ def twr_hall_text(duration_s: float, n_anchors: int = 8, n_tags: int = 10,
     return "\n".join(lines) + "\n"
 
 
-#: One run of part 3 in a child process: prints its figures as one JSON line.
-CHILD = """
-import json, resource, sys, time
-from pathlib import Path
-mode, path, method, window_s, out = sys.argv[1:6]
-t0 = time.perf_counter()
-if mode == "stream":
-    from workbench.replay.stream import replay_stream
-    r = replay_stream(path, method, estimates=out, window_s=float(window_s))
-    events, fixes = r.events, r.fixes
-else:
-    from workbench.logformat.reader import read_log
-    from workbench.replay.run import replay, write_estimates
-    log = read_log(path)
-    events = len(log.rx) + len(log.tx)
-    est = replay(log, method).estimates
-    write_estimates(est, out)
-    fixes = len(est)
-wall = time.perf_counter() - t0
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-print(json.dumps({"events": events, "fixes": fixes, "wall_s": wall, "peak_mb": peak}))
-"""
+#: One run of part 3 in a process of its own (its figures as one JSON line).
+CHILD = Path(__file__).resolve().parent / "replay_child.py"
 
 
 def _child(mode: str, path: Path, method: str, window_s: float, out: Path) -> dict[str, float]:
-    done = subprocess.run([sys.executable, "-c", CHILD, mode, str(path), method, str(window_s),
-                           str(out)], check=True, capture_output=True, text=True)
+    done = subprocess.run([sys.executable, str(CHILD), mode, str(path), method, str(window_s),
+                           str(out), "rx,tx"], check=True, capture_output=True, text=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 

@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import pandas as pd
 
+from tests.support.live_windows import feed_windows
 from tests.support.paths import SAMPLES
 from workbench.gateway.ingest import Batch, GatewayIngest
 from workbench.live.outputs import LiveOutputs
-from workbench.logformat.reader import iter_raw, read_survey
+from workbench.logformat.reader import read_survey
 from workbench.replay.live import LiveFeed, LivePipeline
 
 LINE = b"$UWB,1,A1,13,RX,RANGE,T3,1,8219833489,-85.0,-86.9,-3.151*38B1\r\n"
@@ -45,15 +46,7 @@ def test_the_feeds_arrays_give_the_fixes_of_the_same_windows_as_dataframes() -> 
     feed = LiveFeed()
     arrays, frames = (LivePipeline(survey, ["tdoa-kf"], LiveOutputs([])) for _ in range(2))
     arrays.keep = frames.keep = True
-    ingests: dict[str, GatewayIngest] = {}
-    t0 = None
-    for chunk in iter_raw(log):
-        t0 = chunk.t_ns if t0 is None else t0
-        if chunk.t_ns - t0 > 4_000_000_000:
-            break
-        ing = ingests.setdefault(chunk.gateway, GatewayIngest(chunk.gateway, chunk.gateway))
-        feed.put(ing.feed(chunk.t_ns, chunk.data))
-        tables, end = feed.window()
+    for tables, end in feed_windows(log, feed, 4.0):
         arrays.push(tables["rx"], tables["tx"], tables["boot"], end)
         frames.push(tables["rx"].table, tables["tx"].table, tables["boot"].table, end)
     assert arrays.published == frames.published > 20

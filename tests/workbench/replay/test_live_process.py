@@ -11,10 +11,11 @@ import time
 
 import pytest
 
+from tests.support.live_windows import raw_batches
 from tests.support.paths import SAMPLES
-from workbench.gateway.ingest import Batch, GatewayIngest
+from workbench.gateway.ingest import Batch
 from workbench.live.outputs import LiveOutputs
-from workbench.logformat.reader import iter_raw, read_survey
+from workbench.logformat.reader import read_survey
 from workbench.model.survey import Survey
 from workbench.replay.live import LiveFeed, LivePipeline
 from workbench.replay.live_process import LiveProcess, LiveProcessError, LiveSpec
@@ -31,15 +32,7 @@ def _survey() -> Survey:
 
 def _batches() -> list[Batch]:
     """Return the first SECONDS of the sample's reads, parsed as the recorder's writer does."""
-    ingests: dict[str, GatewayIngest] = {}
-    out, t0 = [], None
-    for chunk in iter_raw(LOG):
-        t0 = chunk.t_ns if t0 is None else t0
-        if chunk.t_ns - t0 > SECONDS * 1_000_000_000:
-            break
-        ing = ingests.setdefault(chunk.gateway, GatewayIngest(chunk.gateway, chunk.gateway))
-        out.append(ing.feed(chunk.t_ns, chunk.data))
-    return out
+    return list(raw_batches(LOG, SECONDS))
 
 
 def _wait(cond: object, timeout_s: float = 20.0) -> None:

@@ -7,10 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from tests.support.live_windows import feed_windows
 from tests.support.paths import SAMPLES
 from workbench.gateway.ingest import Batch, GatewayIngest
 from workbench.live.outputs import LiveOutputs
-from workbench.logformat.reader import iter_raw, read_survey
+from workbench.logformat.reader import read_survey
 from workbench.replay.live import LiveFeed, LivePipeline
 from workbench.replay.live_stages import STAGES, FixStages, stages_line
 
@@ -59,15 +60,7 @@ def test_every_fix_of_a_live_run_is_traced_and_its_stages_are_its_latency() -> N
     survey = read_survey(LOG)
     assert survey is not None
     feed, pipe = LiveFeed(), LivePipeline(survey, ["tdoa-kf"], LiveOutputs([]))
-    ingests: dict[str, GatewayIngest] = {}
-    t0 = None
-    for chunk in iter_raw(LOG):
-        t0 = chunk.t_ns if t0 is None else t0
-        if chunk.t_ns - t0 > 4_000_000_000:
-            break
-        ing = ingests.setdefault(chunk.gateway, GatewayIngest(chunk.gateway, chunk.gateway))
-        feed.put(ing.feed(chunk.t_ns, chunk.data))
-        tables, end = feed.window()
+    for tables, end in feed_windows(LOG, feed, 4.0):
         pipe.stages.note_window(tables["rx"], feed.stamps, 0, 0)
         pipe.push(tables["rx"], tables["tx"], tables["boot"], end)
     stages = pipe.stages.ms()
