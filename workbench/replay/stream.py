@@ -367,7 +367,7 @@ def replay_stream(
             and cfg.clock.noise is NoiseSource.AUTO)
     # noise = "auto": the windows wait on disk until the log's SYNCs have been read
     spill = _Spill() if auto else None
-    solver = None if auto else StreamSolver(site, cfg)
+    solver = None if auto else _solver(site, cfg)
     present = tables_present(path)
     with_truth = present is None or "truth" in present
     truth = pd.DataFrame()
@@ -403,7 +403,7 @@ def replay_stream(
             if spill is not None:
                 with timer.stage("identify"):
                     cols, result.clocks = _identify(spill.syncs, cfg)
-                solver = StreamSolver(site, cfg, cols)
+                solver = _solver(site, cfg, cols)
                 for waiting, at in _timed(spill.items(), timer):
                     emit(solver.take(waiting, timer), at)
             assert solver is not None
@@ -420,6 +420,15 @@ def replay_stream(
     if processes(cfg.solver.workers) > 1:
         result.worker_peak_rss_mb = worker_peak_rss_mb()
     return result
+
+
+def _solver(site: Survey, cfg: MethodConfig,
+            cols: list[tuple[ClockParams, ...]] | None = None) -> StreamSolver:
+    """Return the stream's solver, making no per-fix measurement table: no output of a
+    streamed replay shows it (the estimates and the Rerun fixes do not)."""
+    solver = StreamSolver(site, cfg, cols)
+    solver.details = False
+    return solver
 
 
 def _timed(items: Iterator[Any], timer: StageTimer) -> Iterator[Any]:

@@ -59,15 +59,16 @@ class FixTally:
         """Count one batch of estimates (rows of an estimates table, docs/methods.md)."""
         if not len(est):
             return
-        status = est["status"].astype(str).to_numpy()
-        ok = status == "ok"
+        codes, names = _codes(est["status"])
+        ok = codes == (names.index("ok") if "ok" in names else -2)
         self.fixes += len(est)
         self.ok += int(ok.sum())
-        names, counts = np.unique(status[~ok], return_counts=True)
-        first = np.argsort([np.flatnonzero(status == n)[0] for n in names], kind="stable")
-        for k in first:
-            self.rejected[str(names[k])] = self.rejected.get(str(names[k]), 0) + int(counts[k])
-        self.tags.update(str(t) for t in pd.unique(est["tag"].astype(str)))
+        seen, first, counts = np.unique(codes[~ok], return_index=True, return_counts=True)
+        for k in np.argsort(first, kind="stable"):  # in the order first seen
+            name = names[seen[k]] if seen[k] >= 0 else "nan"
+            self.rejected[name] = self.rejected.get(name, 0) + int(counts[k])
+        tag_codes, tag_names = _codes(est["tag"])
+        self.tags.update(tag_names[c] if c >= 0 else "nan" for c in np.unique(tag_codes))
         t = est["t_ns"].to_numpy()
         lo, hi = int(t.min()), int(t.max())
         self.t_min_ns = lo if self.t_min_ns is None else min(self.t_min_ns, lo)
@@ -82,9 +83,9 @@ class FixTally:
                                                                               WITHIN_M)]
         if "cov_zz_m2" in est.columns:
             self.three_d = True
-            d = est.loc[ok, ["x_m", "y_m", "z_m"]].to_numpy() - est.loc[
-                ok, ["truth_x_m", "truth_y_m", "truth_z_m"]].to_numpy()
-            h, v = d[:, 0] ** 2 + d[:, 1] ** 2, d[:, 2] ** 2
+            dx, dy, dz = (est[c].to_numpy()[ok] - est[f"truth_{c}"].to_numpy()[ok]
+                          for c in ("x_m", "y_m", "z_m"))
+            h, v = dx**2 + dy**2, dz**2
             self.sq_xy += float(np.nansum(h))
             self.n_xy += int(np.isfinite(h).sum())
             self.sq_z += float(np.nansum(v))
@@ -124,6 +125,15 @@ class FixTally:
     def _pct(self, n: int) -> float:
         """Return ``n`` as a percentage of all fixes (a missing fix is never within)."""
         return 100.0 * n / self.fixes if self.fixes else float("nan")
+
+
+def _codes(column: pd.Series) -> tuple[np.ndarray, list[str]]:
+    """Return a string column as (codes, names): its categories' codes (-1: missing), or
+    its distinct values' for a plain column."""
+    if isinstance(column.dtype, pd.CategoricalDtype):
+        return column.cat.codes.to_numpy(), [str(c) for c in column.cat.categories]
+    names, codes = np.unique(column.astype(str).to_numpy(), return_inverse=True)
+    return codes.ravel(), [str(n) for n in names]
 
 
 def _root_mean(sum_sq: float, n: int) -> float:
