@@ -55,20 +55,6 @@ def window_bounds(t_ns: np.ndarray, params: WindowParams, origin_ns: int, k_from
     return left[keep], right[keep], k[keep]
 
 
-def window_index(t_ns: np.ndarray, params: WindowParams) -> tuple[np.ndarray, np.ndarray]:
-    """Return (idx (m, P) sample indices, -1 padding; newest (m,)) of each non-empty window.
-
-    ``t_ns`` (n,) sorted sample times of one tag. Window k holds the samples in
-    [t0 + k * interval, t0 + k * interval + window): with window = interval every sample
-    is in exactly one window.
-    """
-    step = int(params.fix_interval_ms * 1e6)
-    left, right, _ = window_bounds(t_ns, params, int(t_ns[0]), 0,
-                                   (int(t_ns[-1]) - int(t_ns[0])) // step + 1)
-    p = int(min((right - left).max(initial=1), params.max_meas))
-    return _newest_slots(left, right, p), right - 1
-
-
 def _newest_slots(left: np.ndarray, right: np.ndarray, p: int) -> np.ndarray:
     """Return (m, p) the newest p sample indices of each window [left, right), -1 padding
     in front."""
@@ -188,8 +174,6 @@ class WindowFixes:
         self.counts = dict.fromkeys(("tdoa_samples", "tdoa_samples_unsurveyed", "fixes",
                                      "samples_gated_physical", "samples_gated_residual",
                                      "fixes_gated_residual"), 0)
-        #: The fix of every window with a newest sample at or before this is out, ns.
-        self.out_to_ns: int | None = None
 
     def feed(self, df: pd.DataFrame, unsurveyed: int, end_ns: int | None,
              timer: StageTimer | None = None, progress: Progress | None = None
@@ -328,7 +312,6 @@ class WindowFixes:
         self.counts["fixes_gated_residual"] += int((fixes.status == "residual_gate").sum())
         details = measurement_frame(self.anchors, batch.pair_a, batch.pair_b, batch.measured_m,
                                     batch.sigma_m, batch.gated, resid)
-        self.out_to_ns = int(ready.newest_ns[-1])
         return PipelineOutput(self.dims, ready.newest_ns, ready.tag,
                               np.full(len(ready.tag), -1, dtype=np.int64), fixes,
                               batch.n_anchors, details, pd.DataFrame(), {})

@@ -6,9 +6,9 @@ by Parquet row group.
 holding the log: :func:`workbench.logformat.stream.iter_windows` reads the chunks that
 overlap each window, :class:`workbench.epochs.assembly.EpochStream` and
 :class:`workbench.pipelines.incremental.StreamSolver` carry the stages' state, and each
-window's estimates are written and dropped. What stays in memory grows only with the
-SYNCs (the clock models' history: about 50 bytes per anchor per SYNC) and one float per
-fix for the error statistics.
+window's estimates are written and dropped. What stays in memory is bounded: the clock
+models keep a horizon of SYNCs (:mod:`workbench.clocks.history`) and the summary a
+bounded tally (:mod:`workbench.replay.summary`).
 
 With ``[clock] noise = "auto"`` the Kalman clock needs each column's oscillator before
 its first SYNC, which only the SYNCs of the whole log identify: the log is read once, and
